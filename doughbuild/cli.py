@@ -1,0 +1,393 @@
+"""The doughbuild command line.
+
+Exit codes: 0 success; 1 some units failed (or a check found problems); 2 bad
+specification or usage; 3 the store is locked and --no-wait was given; 4 `verify` found
+corrupt artifacts.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections import Counter, defaultdict
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from .config import SpecError, json_schema, load
+from .keys import StatCache
+from .lock import Lease, LockBusy
+from .partitions import discover
+from .plan import Planner
+from .run import BuildResult, Reporter, build as run_build, make_executor
+from .store import Ref, Store, StoreError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="A make-like builder for dough-manipulation datasets. See README.md.")
+
+EXIT_FAILED, EXIT_SPEC, EXIT_LOCKED, EXIT_CORRUPT = 1, 2, 3, 4
+PIPELINE_OPT = typer.Option(Path("pipeline.yaml"), "--pipeline", "-p", help="The pipeline file.")
+
+
+def err(msg: str) -> None:
+    typer.echo(msg, err=True)
+
+
+class Project:
+    """A loaded pipeline with its store, partitions and a planner."""
+
+    def __init__(self, pipeline_path: Path, episodes: str | None = None, sets: list[str] | None = None):
+        self.pipeline = load(pipeline_path)
+        self.store = Store(self.pipeline.store_path)
+        self.statcache = StatCache(self.store.root / "statcache.json")
+        self.parts = discover(self.pipeline, episodes)
+        self.sets = sets or []
+        self.extra = review_overrides(self.pipeline)
+
+    def planner(self) -> Planner:
+        return Planner(self.pipeline, self.store, self.parts, self.sets, self.extra, self.statcache)
+
+    def lease(self, command: str) -> Lease:
+        return Lease(self.store.root, command)
+
+
+def review_overrides(pipeline) -> list:
+    """Hook for review decisions (reviews.yaml); empty until a review file exists."""
+    return []
+
+
+def _guard(fn):
+    """Turn known error families into messages and exit codes, never tracebacks."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*a, **k):
+        try:
+            return fn(*a, **k)
+        except SpecError as e:
+            err(f"error: {e}")
+            raise typer.Exit(EXIT_SPEC)
+        except LockBusy as e:
+            err(f"error: {e}")
+            raise typer.Exit(EXIT_LOCKED)
+        except StoreError as e:
+            err(f"error: {e}")
+            raise typer.Exit(EXIT_SPEC)
+        except ValueError as e:
+            if "--" in str(e):
+                err(f"error: {e}")
+                raise typer.Exit(EXIT_SPEC)
+            raise
+    return wrapper
+
+
+# --- rendering ----------------------------------------------------------------------------
+
+def render_plan(decisions, out=None) -> list[str]:
+    groups: Counter = Counter()
+    fresh = 0
+    for d in decisions:
+        if d.status == "fresh":
+            fresh += 1
+        else:
+            r = d.reason
+            groups[(d.stage, d.status, r.kind if r else "?", r.detail if r else "")] += 1
+    lines = []
+    for (stage, status, kind, detail), n in sorted(groups.items(), key=lambda kv: kv[0]):
+        verb = "skip" if status == "blocked" else "run if upstream output changes" if kind == "upstream" else "run"
+        lines.append(f"  {stage:<14} {n:>6} × {verb}  {kind}: {detail}")
+    lines.append(f"  {fresh} fresh")
+    return lines
+
+
+class RichReporter(Reporter):
+    def __init__(self, totals: dict[str, int], enabled: bool):
+        self.enabled = enabled and sum(totals.values()) > 0
+        if not self.enabled:
+            return
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        self.progress = Progress(TextColumn("{task.description:<14}"), BarColumn(), MofNCompleteColumn(),
+                                 TextColumn("[red]{task.fields[failed]} failed"), TimeElapsedColumn(),
+                                 TextColumn("eta"), TimeRemainingColumn(), console=Console(stderr=True),
+                                 transient=False)
+        self.estimate = dict(totals)  # refined as each stage learns its real unit count
+        self.overall = self.progress.add_task("all", total=sum(totals.values()), failed=0)
+        self.tasks = {}
+        self.failed = Counter()
+        self.progress.start()
+
+    def stage_started(self, stage, todo, total):
+        if not self.enabled:
+            return
+        self.estimate[stage] = todo
+        self.progress.update(self.overall, total=sum(self.estimate.values()))
+        if todo:
+            self.tasks[stage] = self.progress.add_task(stage, total=todo, failed=0)
+
+    def unit_done(self, d, result):
+        if not self.enabled:
+            return
+        bad = result.get("status") != "ok"
+        self.failed[d.stage] += bad
+        self.failed["all"] += bad
+        self.progress.update(self.tasks[d.stage], advance=1, failed=self.failed[d.stage])
+        self.progress.update(self.overall, advance=1, failed=self.failed["all"])
+
+    def close(self):
+        if self.enabled:
+            self.progress.stop()
+
+
+# --- commands -----------------------------------------------------------------------------
+
+@app.command()
+@_guard
+def build(pipeline: Path = PIPELINE_OPT,
+          dry_run: bool = typer.Option(False, "--dry-run", "-n", help="Print the plan; run nothing."),
+          json_out: bool = typer.Option(False, "--json", help="Machine-readable output on stdout."),
+          jobs: int = typer.Option(1, "--jobs", "-j", help="Parallel units."),
+          scheduler: str = typer.Option("processes", "--scheduler",
+                                        help="threads | processes | local-cluster:N | tcp://HOST:PORT"),
+          episodes: Optional[str] = typer.Option(None, "--episodes", help="Only episodes matching this glob."),
+          set_: list[str] = typer.Option([], "--set", help="STAGE.PARAM=VALUE for this run (keyed like any change)."),
+          no_wait: bool = typer.Option(False, "--no-wait", help="Fail at once if another build holds the store."),
+          quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars.")):
+    """Build every stale (stage, partition) unit, and say why each one ran."""
+    proj = Project(pipeline, episodes, set_)
+    if dry_run:
+        planner = proj.planner()
+        decisions = planner.plan()
+        proj.statcache.save() if _can_write(proj) else None
+        if json_out:
+            typer.echo(json.dumps({"tasks": [{"stage": d.stage, "partition": d.partition, "status": d.status,
+                                              "reason": {"kind": d.reason.kind, "detail": d.reason.detail}}
+                                             for d in decisions if d.status != "fresh"],
+                                   "fresh": sum(d.status == "fresh" for d in decisions)}))
+        else:
+            typer.echo(f"plan for {proj.pipeline.path}:")
+            typer.echo("\n".join(render_plan(decisions)))
+            if planner.skipped_dataset:
+                typer.echo("  (dataset-level stages are skipped when --episodes is given)")
+        return
+    lease = proj.lease("build")
+    lease.acquire(wait=not no_wait, say=err)
+    try:
+        proj.store.reload()  # another build may have committed while we waited
+        proj.store.clear_staging()  # leftovers of a killed build; nothing references them
+        initial = proj.planner().plan()
+        totals = Counter(d.stage for d in initial if d.status in ("stale", "pending"))
+        if not json_out and not quiet:
+            err("\n".join(render_plan(initial)))
+        reporter = RichReporter(dict(totals), enabled=not quiet and not json_out)
+        executor = make_executor(scheduler, jobs)
+        try:
+            res = run_build(proj.planner(), executor, reporter)
+        finally:
+            executor.close()
+            reporter.close() if isinstance(reporter, RichReporter) else None
+        proj.statcache.save()
+    finally:
+        lease.release()
+    # Early cutoff: units that waited on an upstream rebuild and then turned out fresh.
+    waited = {(d.stage, d.partition) for d in initial if d.status == "pending" and d.scope.state != "*"}
+    touched = {(d.stage, d.partition) for d in res.built + res.restored + res.skipped} | \
+        {(d.stage, d.partition) for d, _ in res.failed}
+    cutoff = len(waited - touched)
+    _print_build(res, json_out, cutoff)
+    if res.failed:
+        raise typer.Exit(EXIT_FAILED)
+
+
+def _can_write(proj) -> bool:
+    return not (proj.store.root / "lock.json").exists()
+
+
+def _print_build(res: BuildResult, json_out: bool, cutoff: int) -> None:
+    if json_out:
+        typer.echo(json.dumps({**res.to_json(), "cut_off": cutoff}))
+        return
+    typer.echo(f"built {len(res.built)}, restored {len(res.restored)} from cache, {res.fresh} fresh, "
+               f"{len(res.failed)} failed, {len(res.skipped)} skipped, {cutoff} cut off early "
+               f"in {res.seconds:.1f} s")
+    for d, e in res.failed:
+        typer.echo(f"  FAILED {d.stage} {d.partition}: {e}")
+    by = Counter(d.reason.detail if d.reason else "" for d in res.skipped)
+    for detail, n in by.most_common(5):
+        typer.echo(f"  skipped {n}: {detail}")
+
+
+@app.command()
+@_guard
+def status(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json"),
+           episodes: Optional[str] = typer.Option(None, "--episodes")):
+    """Stage × episode: fresh, stale, failed or missing, with counts."""
+    proj = Project(pipeline, episodes)
+    decisions = proj.planner().plan()
+    cell: dict[str, dict[str, Counter]] = defaultdict(lambda: defaultdict(Counter))
+    totals: dict[str, Counter] = defaultdict(Counter)
+    for d in decisions:
+        st = _status_word(d)
+        row = d.scope.episode or d.scope.session or d.partition
+        cell[row][d.stage][st] += 1
+        totals[d.stage][st] += 1
+    order = proj.pipeline.order
+    if json_out:
+        typer.echo(json.dumps({"stages": {s: dict(totals[s]) for s in order},
+                               "partitions": {r: {s: dict(c) for s, c in row.items()} for r, row in cell.items()}}))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"status of {proj.pipeline.path}")
+    t.add_column("partition")
+    for s in order:
+        t.add_column(s, overflow="fold")
+    colors = {"fresh": "green", "stale": "yellow", "failed": "red", "missing": "magenta", "blocked": "red"}
+    for row in sorted(cell):
+        vals = []
+        for s in order:
+            c = cell[row].get(s)
+            if not c:
+                vals.append("")
+                continue
+            worst = next(w for w in ("failed", "blocked", "missing", "stale", "fresh") if c.get(w))
+            n = sum(c.values())
+            vals.append(f"[{colors[worst]}]{worst}" + (f" {c.get('fresh', 0)}/{n}" if n > 1 else "") + "[/]")
+        t.add_row(row, *vals)
+    t.add_row("[bold]total", *[" ".join(f"{k}:{v}" for k, v in sorted(totals[s].items())) for s in order])
+    Console().print(t)
+
+
+def _status_word(d) -> str:
+    if d.status == "fresh":
+        return "fresh"
+    if d.status == "blocked":
+        return "blocked"
+    if d.reason and d.reason.kind == "failed":
+        return "failed"
+    if d.reason and d.reason.kind == "missing":
+        return "missing"
+    return "stale"
+
+
+@app.command()
+@_guard
+def why(episode: str = typer.Argument(..., help="Episode name (or EPISODE/STATE)."),
+        stage: Optional[str] = typer.Argument(None, help="Only this stage."),
+        pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json"),
+        set_: list[str] = typer.Option([], "--set", help="Explain as if these --set values were given.")):
+    """Explain why each unit of EPISODE is fresh or would rebuild."""
+    ep, _, state = episode.partition("/")
+    proj = Project(pipeline, None, set_)
+    if ep not in proj.parts.episodes:
+        import difflib
+
+        near = difflib.get_close_matches(ep, list(proj.parts.episodes), n=3)
+        err(f"error: no episode '{ep}' in {proj.pipeline.path}" + (f"; did you mean {near}?" if near else ""))
+        raise typer.Exit(EXIT_SPEC)
+    if stage and stage not in proj.pipeline.spec.stages:
+        err(f"error: no stage '{stage}'; stages are {proj.pipeline.order}")
+        raise typer.Exit(EXIT_SPEC)
+    session = proj.parts.session_of(ep)
+    rows = []
+    for d in proj.planner().plan():
+        sc = d.scope
+        if stage and d.stage != stage:
+            continue
+        mine = sc.episode == ep or (sc.level == "session" and sc.session == session)
+        if not mine or (state and sc.state not in (None, state, "*")):
+            continue
+        code = proj.pipeline.spec.stages[d.stage]
+        rule = f"version {code.version!r}" if code.version else "module source + local imports"
+        rows.append({"stage": d.stage, "partition": d.partition, "status": d.status, "key": d.key,
+                     "code_rule": rule,
+                     "reason": None if d.reason is None else {"kind": d.reason.kind, "detail": d.reason.detail}})
+    if json_out:
+        typer.echo(json.dumps(rows))
+        return
+    for r in rows:
+        why_ = "fresh" if r["reason"] is None else f"{r['status']} — {r['reason']['kind']}: {r['reason']['detail']}"
+        extra = f"  [code digest: {r['code_rule']}]" if r["reason"] and r["reason"]["kind"] == "code" else ""
+        typer.echo(f"{r['stage']:<14} {r['partition']:<22} {why_}{extra}")
+
+
+@app.command()
+@_guard
+def verify(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json")):
+    """Re-hash every current artifact against its recorded digest. Corrupt ones rebuild next time."""
+    proj = Project(pipeline)
+    lease = proj.lease("verify")
+    lease.acquire(wait=True, say=err)
+    bad, checked = [], 0
+    try:
+        proj.store.reload()
+        for (stage, part), ref in sorted(proj.store.refs.items()):
+            if ref.status != "ok":
+                continue
+            checked += 1
+            try:
+                got = proj.store.rehash(stage, ref.key)
+                problem = None if got == ref.digest else f"digest {got[:12]} != recorded {ref.digest[:12]}"
+            except Exception as e:  # unreadable chunks are corruption too
+                problem = f"unreadable: {type(e).__name__}: {e}"
+            if problem:
+                bad.append({"stage": stage, "partition": part, "key": ref.key, "problem": problem})
+                proj.store.commit_ref(Ref(**{**ref.__dict__, "status": "corrupt", "error": problem, "time": 0.0}))
+    finally:
+        lease.release()
+    if json_out:
+        typer.echo(json.dumps({"checked": checked, "corrupt": bad}))
+    else:
+        typer.echo(f"verified {checked} artifacts: {len(bad)} corrupt")
+        for b in bad:
+            typer.echo(f"  CORRUPT {b['stage']} {b['partition']}: {b['problem']} (rebuilds on next build)")
+    if bad:
+        raise typer.Exit(EXIT_CORRUPT)
+
+
+@app.command()
+@_guard
+def gc(pipeline: Path = PIPELINE_OPT, dry_run: bool = typer.Option(False, "--dry-run", "-n"),
+       json_out: bool = typer.Option(False, "--json")):
+    """Delete artifacts no ref points at (the run cache), and staging leftovers."""
+    proj = Project(pipeline)
+    lease = proj.lease("gc")
+    lease.acquire(wait=True, say=err)
+    try:
+        proj.store.reload()
+        live = {(s, r.key) for (s, _), r in proj.store.refs.items()}
+        dead = [(s, k) for s, k in proj.store.iter_objects() if (s, k) not in live]
+        size = sum(_du(proj.store.artifact_path(s, k)) for s, k in dead)
+        if not dry_run:
+            for s, k in dead:
+                proj.store.remove_artifact(s, k)
+            proj.store.clear_staging()
+            proj.store.compact()
+    finally:
+        lease.release()
+    if json_out:
+        typer.echo(json.dumps({"removed" if not dry_run else "would_remove": len(dead), "bytes": size}))
+    else:
+        typer.echo(f"{'would remove' if dry_run else 'removed'} {len(dead)} unreferenced artifacts ({size / 1e6:.1f} MB)")
+
+
+def _du(p: Path) -> int:
+    return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+
+
+@app.command()
+def schema():
+    """Print the JSON Schema of pipeline.yaml (for editor completion)."""
+    typer.echo(json.dumps(json_schema(), indent=2))
+
+
+def main():
+    app()
+
+
+if __name__ == "__main__":
+    main()

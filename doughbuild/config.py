@@ -1,0 +1,266 @@
+"""pipeline.yaml: the pydantic schema, and loading with errors that name file, line and field.
+
+The engine reads only this module's models; it never interprets stage parameters beyond
+validating them against the stage's own parameter model (see stageapi.py).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+LEVELS = ("session", "episode", "state", "dataset")
+FIELD_RE = re.compile(r"\{([A-Za-z_][A-Za-z0-9_]*)\}")
+
+
+class SpecError(Exception):
+    """A specification error found at load time. The message is complete; print it as is."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class SourceSpec(_Strict):
+    """Files discovered by a glob pattern with named fields, relative to the pipeline file."""
+
+    glob: str = Field(description="Pattern like 'recordings/{session}/{episode}/*.bag'. "
+                      "{episode} is required; {session} and {state} are optional.")
+
+    @field_validator("glob")
+    @classmethod
+    def _needs_episode(cls, v: str) -> str:
+        names = FIELD_RE.findall(v)
+        if "episode" not in names:
+            raise ValueError("the pattern must contain the field {episode}")
+        unknown = set(names) - {"session", "episode", "state"}
+        if unknown:
+            raise ValueError(f"unknown field(s) {sorted(unknown)}; allowed: session, episode, state")
+        if len(names) != len(set(names)):
+            raise ValueError("each field may appear only once")
+        return v
+
+
+class SessionsSpec(_Strict):
+    """Per-session inputs. Each pattern is formatted with {session} and then globbed."""
+
+    inputs: dict[str, str] = Field(default_factory=dict,
+                                   description="name -> pattern, e.g. calibration: 'calibration/{session}/*.yaml'")
+
+
+class StageSpec(_Strict):
+    function: str = Field(description="'module:function', e.g. 'stages.crop:crop'")
+    partition: Literal["session", "episode", "state", "dataset"] = Field(
+        description="The partition level this stage runs at.")
+    inputs: dict[str, str] = Field(default_factory=dict, description=(
+        "argument name -> 'STAGE' (another stage's output), 'source.NAME' or 'session.NAME'"))
+    params: dict[str, Any] = Field(default_factory=dict, description="Validated by the stage's parameter model.")
+    states_from: str | None = Field(default=None, description=(
+        "For partition: state. A stage whose output attrs list 'partitions', or 'source.NAME' whose "
+        "pattern has a {state} field."))
+    version: str | None = Field(default=None, description=(
+        "Explicit code version. When set, the code digest is this string and source edits are ignored."))
+
+
+class OverrideSpec(_Strict):
+    match: str = Field(description="Episode glob ('s00_e01*') or EPISODE/STATE glob ('s00_e010/2').")
+    set: dict[str, Any] = Field(description="'STAGE.PARAM' (dotted for nested fields) -> value")
+    reason: str | None = None
+
+
+class PipelineSpec(_Strict):
+    version: Literal[1] = 1
+    store: str = Field(default="artifacts/store.zarr", description="Store path, relative to the pipeline file.")
+    pythonpath: list[str] = Field(default_factory=list,
+                                  description="Folders (relative to the pipeline file) added to sys.path for stage modules.")
+    shared: dict[str, Any] = Field(default_factory=dict,
+                                   description="Free-form; a place for YAML anchors. The engine does not read it.")
+    sources: dict[str, SourceSpec]
+    sessions: SessionsSpec = Field(default_factory=SessionsSpec)
+    stages: dict[str, StageSpec]
+    overrides: list[OverrideSpec] = Field(default_factory=list)
+
+
+class Pipeline:
+    """A validated pipeline, with its file location and stages in dependency order."""
+
+    def __init__(self, spec: PipelineSpec, path: Path, lines: dict[tuple, int]):
+        self.spec = spec
+        self.path = path
+        self.root = path.parent
+        self._lines = lines
+        self.order = _check_graph(spec, path, lines)
+
+    @property
+    def store_path(self) -> str:
+        s = self.spec.store
+        if "://" in s:
+            return s
+        return str((self.root / s).resolve())
+
+    def line_of(self, *loc) -> int | None:
+        return _line_for(self._lines, tuple(loc))
+
+    def error(self, loc: tuple, message: str) -> SpecError:
+        return SpecError(_fmt(self.path, self._lines, loc, message))
+
+
+def stage_inputs(st: StageSpec) -> dict[str, tuple[str, str]]:
+    """argument -> (kind, name) with kind in {'stage', 'source', 'session'}."""
+    out = {}
+    for arg, ref in st.inputs.items():
+        if ref.startswith("source."):
+            out[arg] = ("source", ref[len("source."):])
+        elif ref.startswith("session."):
+            out[arg] = ("session", ref[len("session."):])
+        else:
+            out[arg] = ("stage", ref)
+    return out
+
+
+def _check_graph(spec: PipelineSpec, path: Path, lines) -> list[str]:
+    import difflib
+
+    def near(name, pool):
+        m = difflib.get_close_matches(name, list(pool), n=1)
+        return f" (did you mean '{m[0]}'?)" if m else ""
+
+    deps: dict[str, list[str]] = {}
+    for name, st in spec.stages.items():
+        deps[name] = []
+        for arg, (kind, ref) in stage_inputs(st).items():
+            loc = ("stages", name, "inputs", arg)
+            if kind == "source" and ref not in spec.sources:
+                raise SpecError(_fmt(path, lines, loc, f"unknown source '{ref}'{near(ref, spec.sources)}; "
+                                     f"sources are {sorted(spec.sources)}"))
+            if kind == "session" and ref not in spec.sessions.inputs:
+                raise SpecError(_fmt(path, lines, loc, f"unknown session input '{ref}'"
+                                     f"{near(ref, spec.sessions.inputs)}; declared: {sorted(spec.sessions.inputs)}"))
+            if kind == "stage":
+                if ref not in spec.stages:
+                    raise SpecError(_fmt(path, lines, loc, f"unknown stage '{ref}'{near(ref, spec.stages)}"))
+                deps[name].append(ref)
+        if st.partition == "state":
+            loc = ("stages", name, "states_from")
+            sf = st.states_from
+            if sf is None:
+                raise SpecError(_fmt(path, lines, ("stages", name, "partition"),
+                                     "a state-level stage needs 'states_from' (a stage or source.NAME)"))
+            if sf.startswith("source."):
+                src = spec.sources.get(sf[7:])
+                if src is None or "{state}" not in src.glob:
+                    raise SpecError(_fmt(path, lines, loc, f"'{sf}' must be a source whose glob has a {{state}} field"))
+            elif sf not in spec.stages:
+                raise SpecError(_fmt(path, lines, loc, f"unknown stage '{sf}'{near(sf, spec.stages)}"))
+            elif spec.stages[sf].partition != "episode":
+                raise SpecError(_fmt(path, lines, loc, f"states_from stage '{sf}' must be episode-level"))
+            elif sf not in deps[name]:
+                deps[name].append(sf)
+        elif st.states_from is not None:
+            raise SpecError(_fmt(path, lines, ("stages", name, "states_from"),
+                                 "states_from is only allowed on partition: state"))
+    # Topological order with cycle detection; the cycle is printed as a path.
+    order, state = [], {}
+
+    def visit(n, stack):
+        if state.get(n) == 2:
+            return
+        if state.get(n) == 1:
+            cyc = stack[stack.index(n):] + [n]
+            raise SpecError(_fmt(path, lines, ("stages", n, "inputs"), "dependency cycle: " + " -> ".join(cyc)))
+        state[n] = 1
+        for d in deps[n]:
+            visit(d, stack + [n])
+        state[n] = 2
+        order.append(n)
+
+    for n in spec.stages:
+        visit(n, [])
+    return order
+
+
+# --- YAML with line numbers -------------------------------------------------------------
+
+def _compose(text: str, path: Path):
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f"{path}:{mark.line + 1}" if mark else str(path)
+        raise SpecError(f"{where}: not valid YAML: {getattr(e, 'problem', e)}") from None
+    return node
+
+
+def _line_map(node, loc=(), out=None) -> dict[tuple, int]:
+    out = {} if out is None else out
+    if node is None:
+        return out
+    out[loc] = node.start_mark.line + 1
+    if isinstance(node, yaml.MappingNode):
+        for k, v in node.value:
+            key = k.value
+            out[loc + (key,)] = k.start_mark.line + 1
+            _line_map(v, loc + (key,), out)
+            out[loc + (key,)] = k.start_mark.line + 1
+    elif isinstance(node, yaml.SequenceNode):
+        for i, v in enumerate(node.value):
+            _line_map(v, loc + (i,), out)
+    return out
+
+
+def _line_for(lines, loc: tuple) -> int | None:
+    loc = tuple(loc)
+    while loc:
+        if loc in lines:
+            return lines[loc]
+        loc = loc[:-1]
+    return lines.get((), None)
+
+
+def _fmt(path: Path, lines, loc: tuple, message: str) -> str:
+    line = _line_for(lines, loc)
+    field = ".".join(str(p) for p in loc) or "(top level)"
+    return f"{path}:{line or '?'}: {field}: {message}"
+
+
+def format_validation_error(e: ValidationError, path: Path, lines, prefix: tuple = ()) -> str:
+    msgs = []
+    for err in e.errors():
+        loc = prefix + tuple(err["loc"])
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key (not allowed here)"
+        elif err["type"] == "missing":
+            msg = "required field is missing"
+        else:
+            msg = f"{msg} (got {err.get('input')!r})" if "input" in err and not isinstance(err.get("input"), dict) else msg
+        msgs.append(_fmt(path, lines, loc, msg))
+    return "\n".join(msgs)
+
+
+def load(path: str | Path) -> Pipeline:
+    path = Path(path).resolve()
+    if not path.is_file():
+        raise SpecError(f"{path}: pipeline file not found (pass --pipeline PATH)")
+    text = path.read_text()
+    node = _compose(text, path)
+    lines = _line_map(node)
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:  # pragma: no cover - compose already caught syntax errors
+        raise SpecError(f"{path}: not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise SpecError(f"{path}:1: (top level): expected a mapping with 'sources' and 'stages'")
+    try:
+        spec = PipelineSpec.model_validate(data)
+    except ValidationError as e:
+        raise SpecError(format_validation_error(e, path, lines)) from None
+    return Pipeline(spec, path, lines)
+
+
+def json_schema() -> dict:
+    return PipelineSpec.model_json_schema()

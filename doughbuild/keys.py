@@ -1,0 +1,149 @@
+"""Keys and digests.
+
+key = xxh3-128(stage name, partition, code digest, canonical parameters, input digests).
+
+Input digests are *content* digests: an upstream artifact contributes the digest of its
+output bytes (so a rebuild with identical output leaves downstream keys unchanged: early
+cutoff), and a source file contributes the digest of its bytes. Source digests sit behind
+a stat cache of (size, mtime_ns, inode), so an unchanged 40 GB bag is never read again.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+import xxhash
+
+KEY_FORMAT = 1  # bump when the key recipe changes: every key changes, so everything rebuilds once
+
+
+def canonical(obj: Any) -> str:
+    """A stable JSON text for parameters: sorted keys, no whitespace, floats as repr."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=_default, allow_nan=True)
+
+
+def _default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (set, frozenset)):
+        return sorted(o)
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"cannot hash a {type(o).__name__} parameter value")
+
+
+def digest_text(text: str) -> str:
+    return xxhash.xxh3_128_hexdigest(text.encode())
+
+
+def stage_key(stage: str, partition: str, code: str, params_digest: str, inputs: dict[str, str]) -> str:
+    # The partition is part of the key: a stage may read its partition name (e.g. the state
+    # index), so two partitions with equal inputs are still different units.
+    h = xxhash.xxh3_128()
+    h.update(f"doughbuild-key/{KEY_FORMAT}\0{stage}\0{partition}\0{code}\0{params_digest}\0".encode())
+    for name in sorted(inputs):
+        h.update(f"{name}={inputs[name]}\0".encode())
+    return h.hexdigest()
+
+
+def seed_from_key(key: str) -> int:
+    return int(key[:16], 16) & ((1 << 63) - 1)
+
+
+def combine(items: Iterable[tuple[str, str]]) -> str:
+    """Digest of a set of (name, digest) pairs, independent of order."""
+    h = xxhash.xxh3_128()
+    for name, d in sorted(items):
+        h.update(f"{name}={d}\0".encode())
+    return h.hexdigest()
+
+
+# --- output digests ----------------------------------------------------------------------
+
+class OutputHasher:
+    """Digest of a stage result: array names, dtypes, shapes, bytes, and the stage's attrs."""
+
+    def __init__(self):
+        self._parts: dict[str, str] = {}
+
+    def add_array(self, name: str, arr: np.ndarray) -> None:
+        a = np.ascontiguousarray(arr)
+        h = xxhash.xxh3_128()
+        h.update(f"{name}\0{a.dtype.str}\0{a.shape}\0".encode())
+        h.update(a.view(np.uint8).reshape(-1) if a.size else b"")
+        self._parts[name] = h.hexdigest()
+
+    def add_attrs(self, attrs: dict) -> None:
+        self._parts["\0attrs"] = digest_text(canonical(_clean_nan(attrs)))
+
+    def hexdigest(self) -> str:
+        return combine(self._parts.items())
+
+
+def _clean_nan(o):
+    if isinstance(o, float) and math.isnan(o):
+        return "NaN"
+    if isinstance(o, dict):
+        return {k: _clean_nan(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean_nan(v) for v in o]
+    return o
+
+
+# --- source files ------------------------------------------------------------------------
+
+class StatCache:
+    """path -> (size, mtime_ns, inode, digest). Persisted as JSON in the store."""
+
+    def __init__(self, path: Path | None):
+        self.path = path
+        self.entries: dict[str, list] = {}
+        self.dirty = False
+        self.bytes_read = 0
+        if path is not None and path.exists():
+            try:
+                data = json.loads(path.read_text())
+                if data.get("format") == 1:
+                    self.entries = data["entries"]
+            except (ValueError, KeyError):
+                self.entries = {}  # a damaged cache only costs a re-hash
+
+    def digest(self, path: str) -> str:
+        st = os.stat(path)
+        sig = [st.st_size, st.st_mtime_ns, st.st_ino]
+        hit = self.entries.get(path)
+        if hit is not None and hit[:3] == sig:
+            return hit[3]
+        d = hash_file(path)
+        self.bytes_read += st.st_size
+        self.entries[path] = sig + [d]
+        self.dirty = True
+        return d
+
+    def save(self) -> None:
+        if self.path is None or not self.dirty:
+            return
+        tmp = self.path.with_suffix(f".tmp{os.getpid()}")
+        tmp.write_text(json.dumps({"format": 1, "entries": self.entries}))
+        os.replace(tmp, self.path)
+        self.dirty = False
+
+
+def hash_file(path: str, chunk: int = 8 << 20) -> str:
+    h = xxhash.xxh3_128()
+    with open(path, "rb") as f:
+        while True:
+            b = f.read(chunk)
+            if not b:
+                break
+            h.update(b)
+    return h.hexdigest()

@@ -1,0 +1,481 @@
+"""The planner: for every (stage, partition), fresh or stale, and if stale exactly one reason.
+
+Reasons (kind: detail), checked in this order:
+  missing    never built, or its artifact is gone from the store
+  failed     the same key failed last time (the error is shown)
+  corrupt    `verify` found the stored bytes differ from their digest
+  code       the stage's code digest changed (names the module)
+  override   a parameter changed and the change came from an override / review / --set
+  params     a parameter changed (names it, old -> new)
+  input      an input's content digest changed (names the input)
+  upstream   an upstream unit rebuilds first; this unit's key is known only after it
+             (it may turn out fresh: early cutoff)
+
+The planner reads refs and tables from the store and never runs a stage. The runner calls
+`plan_stage` stage by stage, so downstream decisions see what upstream produced.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+from dataclasses import dataclass, field
+from fnmatch import fnmatchcase
+from typing import Any
+
+import yaml
+from pydantic import ValidationError
+
+from .config import Pipeline, SpecError, format_validation_error, stage_inputs
+from .keys import StatCache, canonical, combine, digest_text, stage_key
+from .partitions import Partitions, state_sort_key
+from .stageapi import StageLoadError, add_pythonpath, code_digest, describe, explicit_version_digest
+from .store import Store
+
+RANK = {"session": 0, "episode": 1, "state": 2, "dataset": 3}
+
+
+@dataclass(frozen=True)
+class Scope:
+    level: str
+    name: str
+    session: str | None = None
+    episode: str | None = None
+    state: str | None = None
+
+    def as_dict(self) -> dict:
+        return {"session": self.session, "episode": self.episode, "state": self.state}
+
+
+@dataclass
+class Reason:
+    kind: str
+    detail: str
+
+    def __str__(self) -> str:
+        return f"{self.kind}: {self.detail}"
+
+
+@dataclass
+class Decision:
+    stage: str
+    scope: Scope
+    status: str                        # fresh | stale | pending | blocked | failed (after a run)
+    reason: Reason | None = None
+    key: str | None = None
+    params: dict | None = None
+    params_digest: str = ""
+    code: str = ""
+    inputs: dict[str, str] = field(default_factory=dict)
+    loads: dict[str, Any] = field(default_factory=dict)
+    overrides: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def partition(self) -> str:
+        return self.scope.name
+
+
+@dataclass
+class _StageInfo:
+    name: str
+    level: str
+    fn_ref: str
+    inputs: dict[str, tuple[str, str]]
+    params: dict
+    code: str
+    code_files: tuple
+    patches: list                      # [(match, subpath list, value, label)]
+    validate: Any                      # params dict -> canonical dict
+    cache: dict = field(default_factory=dict)
+
+
+class Planner:
+    def __init__(self, pipeline: Pipeline, store: Store, parts: Partitions,
+                 sets: list[str] | None = None, extra_overrides: list[tuple[str, dict, str]] | None = None,
+                 statcache: StatCache | None = None):
+        self.p = pipeline
+        self.store = store
+        self.parts = parts
+        self.statcache = statcache or StatCache(None)
+        self.decided: dict[tuple[str, str], Decision] = {}
+        self._scopes: dict[str, tuple[list[Scope], list[Decision]]] = {}
+        self.skipped_dataset = False
+        add_pythonpath(str((pipeline.root / d).resolve()) for d in pipeline.spec.pythonpath)
+        overrides = [(o.match, o.set, f"overrides[{i}] (match '{o.match}', line {pipeline.line_of('overrides', i)})")
+                     for i, o in enumerate(pipeline.spec.overrides)]
+        overrides += list(extra_overrides or [])
+        overrides += [("*", patch, "--set") for patch in _parse_sets(sets or [], pipeline)]
+        self.stages = {name: self._prepare(name, overrides) for name in pipeline.order}
+
+    # --- set-up -------------------------------------------------------------------------
+    def _prepare(self, name: str, overrides) -> _StageInfo:
+        st = self.p.spec.stages[name]
+        try:
+            desc = describe(st.function)
+        except StageLoadError as e:
+            raise self.p.error(("stages", name, "function"), str(e)) from None
+        wired = stage_inputs(st)
+        for arg in wired:
+            if arg not in desc.inputs:
+                raise self.p.error(("stages", name, "inputs", arg),
+                                   f"'{st.function}' has no input argument '{arg}'; its inputs are {list(desc.inputs)}")
+        for arg in desc.inputs:
+            if arg not in wired and arg not in desc.optional:
+                raise self.p.error(("stages", name, "inputs"), f"input '{arg}' of '{st.function}' is not wired")
+        for arg, (kind, ref) in wired.items():
+            if kind == "stage" and st.partition != "dataset" and self.p.spec.stages[ref].partition == "dataset":
+                raise self.p.error(("stages", name, "inputs", arg), "only dataset-level stages may read a dataset-level stage")
+        if desc.params_model is None and st.params:
+            raise self.p.error(("stages", name, "params"), f"'{st.function}' takes no params")
+        code, files = explicit_version_digest(st.version) if st.version else code_digest(st.function)
+        patches = []
+        for match, patch, label in overrides:
+            for dotted, value in patch.items():
+                stage, _, sub = dotted.partition(".")
+                if stage not in self.p.spec.stages:
+                    raise SpecError(f"{label}: '{dotted}': unknown stage '{stage}'")
+                if not sub:
+                    raise SpecError(f"{label}: '{dotted}': expected STAGE.PARAM")
+                if stage == name:
+                    patches.append((match, sub.split("."), value, label))
+        model = desc.params_model
+
+        def validate(raw: dict, loc=("stages", name, "params"), label=None) -> dict:
+            if model is None:
+                return {}
+            try:
+                return model.model_validate(raw).model_dump(mode="json")
+            except ValidationError as e:
+                msg = format_validation_error(e, self.p.path, self.p._lines, loc)
+                if label:
+                    msg = f"{label}: {msg}"
+                raise SpecError(msg) from None
+
+        info = _StageInfo(name, st.partition, st.function, wired, st.params, code, files, patches, validate)
+        validate(st.params)  # fail at load time, with the line, not at run time
+        return info
+
+    # --- partitions ---------------------------------------------------------------------
+    def scopes(self, stage: str) -> tuple[list[Scope], list[Decision]]:
+        """(scopes, placeholder decisions for episodes whose states are not known yet)."""
+        if stage in self._scopes:
+            return self._scopes[stage]
+        info = self.stages[stage]
+        out: list[Scope] = []
+        placeholders: list[Decision] = []
+        if info.level == "session":
+            out = [Scope("session", s, session=s) for s in self.parts.sessions]
+        elif info.level == "episode":
+            out = [Scope("episode", e, session=ep.session, episode=e) for e, ep in self.parts.episodes.items()]
+        elif info.level == "dataset":
+            if self.parts_filtered:
+                self.skipped_dataset = True
+            else:
+                out = [Scope("dataset", "all")]
+        else:
+            sf = self.p.spec.stages[stage].states_from
+            for e, ep in self.parts.episodes.items():
+                if sf.startswith("source."):
+                    states = sorted(ep.state_files.get(sf[7:], {}), key=state_sort_key)
+                else:
+                    d = self.decided.get((sf, e))
+                    if d is not None and d.status != "fresh":
+                        status = "pending" if d.status in ("stale", "pending") else "blocked"
+                        why = (Reason("upstream", f"states of {e} are known after '{sf}' runs") if status == "pending"
+                               else Reason("blocked", f"'{sf}' failed for {e}"))
+                        placeholders.append(Decision(stage, Scope("state", f"{e}/*", ep.session, e, "*"), status, why))
+                        continue
+                    ref = self.store.refs.get((sf, e))
+                    states = list(ref.partitions or []) if ref is not None and ref.status == "ok" else []
+                out += [Scope("state", f"{e}/{s}", ep.session, e, s) for s in states]
+        self._scopes[stage] = (out, placeholders)
+        return out, placeholders
+
+    @property
+    def parts_filtered(self) -> bool:
+        return self.parts.filtered
+
+    def forget_scopes(self, stage: str) -> None:
+        self._scopes.pop(stage, None)
+
+    # --- decisions ----------------------------------------------------------------------
+    def plan(self) -> list[Decision]:
+        """Decide every unit of every stage, looking ahead through stale upstream units."""
+        out = []
+        for stage in self.p.order:
+            out += self.plan_stage(stage)
+        return out
+
+    def plan_stage(self, stage: str) -> list[Decision]:
+        self.forget_scopes(stage)
+        scopes, placeholders = self.scopes(stage)
+        decisions = [self.decide(stage, sc) for sc in scopes] + placeholders
+        for d in decisions:
+            self.decided[(stage, d.partition)] = d
+        return decisions
+
+    def _params_for(self, info: _StageInfo, scope: Scope) -> tuple[dict, str, dict]:
+        applied = tuple(i for i, (match, _, _, _) in enumerate(info.patches) if _matches(match, scope))
+        hit = info.cache.get(applied)
+        if hit is None:
+            raw = _deepcopy(info.params)
+            sources = {}
+            label = None
+            for i in applied:
+                _, path, value, label = info.patches[i]
+                _set_path(raw, path, value)
+                sources[".".join(path)] = label
+            params = info.validate(raw, label=label)
+            hit = info.cache[applied] = (params, digest_text(canonical(params)), sources)
+        return hit
+
+    def decide(self, stage: str, scope: Scope) -> Decision:
+        info = self.stages[stage]
+        params, pdigest, sources = self._params_for(info, scope)
+        d = Decision(stage, scope, "stale", params=params, params_digest=pdigest, code=info.code, overrides=sources)
+        pending = blocked = None
+        for arg, (kind, ref) in sorted(info.inputs.items()):
+            if kind == "stage":
+                dig, load, why = self._stage_input(ref, scope)
+                if why is not None:
+                    if why.kind == "upstream":
+                        pending = pending or why
+                    else:
+                        blocked = blocked or why
+                    continue
+            else:
+                files = self._files(kind, ref, scope)
+                root = str(self.p.root)
+                dig = combine((os.path.relpath(f, root), self.statcache.digest(f)) for f in files)
+                load = ("files", files)
+            d.inputs[arg] = dig
+            d.loads[arg] = load
+        old = self.store.refs.get((stage, scope.name))
+        if blocked is not None:
+            d.status, d.reason = "blocked", blocked
+            return d
+        if pending is not None:
+            d.status = "pending"
+            d.reason = self._own_change(info, d, old) or pending
+            return d
+        d.key = stage_key(stage, scope.name, info.code, pdigest, d.inputs)
+        d.reason = self._reason(info, d, old)
+        d.status = "fresh" if d.reason is None else "stale"
+        return d
+
+    def _stage_input(self, up: str, scope: Scope):
+        """(digest, load spec, blocking reason) for an upstream stage's output(s)."""
+        upinfo = self.stages[up]
+        fan_in = RANK[upinfo.level] > RANK[scope.level] or (scope.level == "dataset" and upinfo.level != "dataset")
+        if not fan_in:
+            part = _ancestor(scope, upinfo.level)
+            got = self._one(up, part)
+            if isinstance(got, Reason):
+                return None, None, got
+            ref = got
+            return ref.digest, ("artifact", up, ref.key), None
+        # fan-in: every partition of the finer upstream stage inside this scope
+        scopes, placeholders = self.scopes(up)
+        inside = [s for s in scopes if _within(s, scope)]
+        for ph in placeholders:
+            if _within(ph.scope, scope) and ph.status == "pending":
+                return None, None, Reason("upstream", f"'{up}' partitions of {ph.scope.episode} are not known yet")
+        items, excluded = {}, {}
+        for s in inside:
+            got = self._one(up, s.name)
+            if isinstance(got, Reason):
+                if got.kind == "upstream":
+                    return None, None, got
+                excluded[s.name] = got.detail
+            else:
+                items[s.name] = (up, got.key, got.digest)
+        for ph in placeholders:
+            if _within(ph.scope, scope):
+                excluded[ph.scope.name] = ph.reason.detail if ph.reason else "blocked"
+        dig = combine([(n, v[2]) for n, v in items.items()] + [(n, "excluded") for n in excluded])
+        return dig, ("fanin", {n: (v[0], v[1]) for n, v in items.items()}, excluded), None
+
+    def _one(self, up: str, part: str):
+        d = self.decided.get((up, part))
+        if d is not None and d.status != "fresh":
+            if d.status in ("stale", "pending"):
+                return Reason("upstream", f"'{up}' for {part} rebuilds first")
+            return Reason("blocked", f"'{up}' failed for {part}")
+        ref = self.store.refs.get((up, part))
+        if ref is None or ref.status != "ok":
+            return Reason("blocked", f"'{up}' has no output for {part}" +
+                          (f" ({ref.status})" if ref is not None else ""))
+        return ref
+
+    def _files(self, kind: str, name: str, scope: Scope) -> list[str]:
+        if kind == "session":
+            sessions = [scope.session] if scope.session else list(self.parts.sessions)
+            return [f for s in sessions for f in self.parts.sessions.get(s, {}).get(name, [])]
+        eps = [scope.episode] if scope.episode else [e for e, ep in self.parts.episodes.items()
+                                                     if scope.session is None or ep.session == scope.session]
+        out = []
+        for e in eps:
+            ep = self.parts.episodes[e]
+            if scope.state is not None and name in ep.state_files:
+                out += ep.state_files[name].get(scope.state, [])
+            else:
+                out += ep.files.get(name, [])
+        return out
+
+    # --- reasons ------------------------------------------------------------------------
+    def _reason(self, info: _StageInfo, d: Decision, old) -> Reason | None:
+        if old is None:
+            return Reason("missing", "never built")
+        if old.key == d.key:
+            if old.status == "failed":
+                return Reason("failed", f"failed last time: {_first_line(old.error)}")
+            if old.status == "corrupt":
+                return Reason("corrupt", old.error or "stored bytes do not match their digest")
+            if not self.store.has_artifact(d.stage, d.key):
+                return Reason("missing", "artifact is not in the store")
+            return None
+        own = self._own_change(info, d, old)
+        if own:
+            return own
+        for arg in sorted(set(d.inputs) | set(old.inputs)):
+            if d.inputs.get(arg) != old.inputs.get(arg):
+                kind, ref = info.inputs.get(arg, ("?", arg))
+                what = f"output of '{ref}'" if kind == "stage" else f"{kind} files '{ref}'"
+                return Reason("input", f"{arg}: {what} changed")
+        return Reason("code", "key recipe changed (doughbuild upgrade)")
+
+    def _own_change(self, info: _StageInfo, d: Decision, old) -> Reason | None:
+        if old is None:
+            return Reason("missing", "never built")
+        if old.code != d.code:
+            before = dict(self.store.tables.get(old.code) or [])
+            now = dict(info.code_files)
+            changed = sorted(m for m in set(before) | set(now) if before.get(m) != now.get(m))
+            detail = ", ".join(changed[:4]) + (" ..." if len(changed) > 4 else "") if changed else "digest differs"
+            return Reason("code", f"{detail} changed")
+        if old.params != d.params_digest:
+            before = self.store.tables.get(old.params)
+            diffs = _dict_diff(before, d.params) if isinstance(before, dict) else []
+            text = "; ".join(f"{k}: {_short(a)} → {_short(b)}" for k, a, b in diffs[:3]) or "parameters differ"
+            if len(diffs) > 3:
+                text += f"; and {len(diffs) - 3} more"
+            via = {k: d.overrides.get(k) or old.overrides.get(k) for k, _, _ in diffs}
+            labels = sorted({v for v in via.values() if v})
+            if labels and all(via.values()):
+                return Reason("override", f"{info.name}.{text} (from {', '.join(labels)})")
+            return Reason("params", f"{info.name}.{text}")
+        return None
+
+    def remember(self, d: Decision) -> None:
+        """Store what a decision's digests stand for, so a later `why` can show diffs."""
+        self.store.remember(d.params_digest, d.params)
+        self.store.remember(d.code, [list(x) for x in self.stages[d.stage].code_files])
+
+
+def summarize(decisions: list[Decision]) -> dict:
+    """Group stale units by (stage, reason kind) with counts, for a few-line display."""
+    groups: Counter = Counter()
+    fresh = 0
+    for d in decisions:
+        if d.status == "fresh":
+            fresh += 1
+        else:
+            groups[(d.stage, d.status, d.reason.kind if d.reason else "?")] += 1
+    return {"fresh": fresh, "groups": groups}
+
+
+# --- helpers ------------------------------------------------------------------------------
+
+def _ancestor(scope: Scope, level: str) -> str:
+    if level == "dataset":
+        return "all"
+    if level == "session":
+        return scope.session
+    if level == "episode":
+        return scope.episode
+    return scope.name
+
+
+def _within(s: Scope, outer: Scope) -> bool:
+    if outer.level == "dataset":
+        return True
+    if outer.level == "session":
+        return s.session == outer.session
+    if outer.level == "episode":
+        return s.episode == outer.episode
+    return s.name == outer.name
+
+
+def _matches(match: str, scope: Scope) -> bool:
+    if match == "*":
+        return True
+    if "/" in match:
+        return scope.level == "state" and fnmatchcase(scope.name, match)
+    if scope.episode is not None:
+        return fnmatchcase(scope.episode, match)
+    if scope.level == "session":
+        return fnmatchcase(scope.session or "", match)
+    return False
+
+
+def _parse_sets(sets: list[str], pipeline: Pipeline) -> list[dict]:
+    out = []
+    for s in sets:
+        if "=" not in s or "." not in s.split("=", 1)[0]:
+            raise SpecError(f"--set '{s}': expected STAGE.PARAM=VALUE, e.g. --set mesh.depth=7")
+        k, v = s.split("=", 1)
+        try:
+            value = yaml.safe_load(v) if v.strip() else ""
+        except yaml.YAMLError:
+            value = v
+        out.append({k.strip(): value})
+    return out
+
+
+def _set_path(d: dict, path: list[str], value) -> None:
+    for p in path[:-1]:
+        nxt = d.get(p)
+        if not isinstance(nxt, dict):
+            nxt = d[p] = {}
+        d = nxt
+    d[path[-1]] = value
+
+
+def _deepcopy(o):
+    if isinstance(o, dict):
+        return {k: _deepcopy(v) for k, v in o.items()}
+    if isinstance(o, list):
+        return [_deepcopy(v) for v in o]
+    return o
+
+
+def _flatten(d, prefix=""):
+    out = {}
+    if isinstance(d, dict):
+        for k, v in d.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+        if not d and prefix:
+            out[prefix[:-1]] = {}
+    else:
+        out[prefix[:-1]] = d
+    return out
+
+
+def _dict_diff(a: dict, b: dict) -> list[tuple[str, Any, Any]]:
+    fa, fb = _flatten(a), _flatten(b)
+    missing = object()
+    out = []
+    for k in sorted(set(fa) | set(fb)):
+        va, vb = fa.get(k, missing), fb.get(k, missing)
+        if va != vb:
+            out.append((k, "(absent)" if va is missing else va, "(absent)" if vb is missing else vb))
+    return out
+
+
+def _short(v) -> str:
+    t = canonical(v) if not isinstance(v, str) else v
+    return t if len(t) <= 40 else t[:37] + "..."
+
+
+def _first_line(s: str | None) -> str:
+    return (s or "").strip().splitlines()[0] if s else "(no message)"

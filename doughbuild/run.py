@@ -1,0 +1,276 @@
+"""The runner: executes a plan stage by stage on a dask scheduler.
+
+Each (stage, partition) unit is one task. Workers load their inputs from the store, call
+the stage function, and write the artifact themselves (staging + rename); only a small
+result record comes back, and the client appends the ref. One unit's failure is recorded
+with its message; units downstream of it are skipped; everything else builds.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+from .keys import seed_from_key
+from .plan import Decision, Planner
+from .stageapi import add_pythonpath, describe
+from .store import Ref, Store
+
+
+# --- the task, as a worker sees it --------------------------------------------------------
+
+def make_task(planner: Planner, d: Decision) -> dict:
+    info = planner.stages[d.stage]
+    return {"stage": d.stage, "partition": d.partition, "key": d.key, "function": info.fn_ref,
+            "params": d.params, "loads": d.loads, "scope": d.scope.as_dict(), "store": str(planner.store.root),
+            "pythonpath": [p for p in sys.path if p and os.path.isdir(p)][:16],
+            "provenance": {"stage": d.stage, "partition": d.partition, "key": d.key, "params": d.params,
+                           "code_digest": d.code, "input_digests": d.inputs,
+                           "input_keys": {a: _load_keys(v) for a, v in d.loads.items()},
+                           "overrides": d.overrides}}
+
+
+def _load_keys(load) -> object:
+    if load[0] == "artifact":
+        return f"{load[1]}/{load[2]}"
+    if load[0] == "fanin":
+        return {n: f"{s}/{k}" for n, (s, k) in load[1].items()}
+    return [os.path.basename(f) for f in load[1]]
+
+
+def execute(task: dict) -> dict:
+    """Run one unit. Never raises for a stage failure: the failure is the result."""
+    t0 = time.time()
+    out = {"stage": task["stage"], "partition": task["partition"], "key": task["key"]}
+    try:
+        add_pythonpath(reversed(task["pythonpath"]))
+        store = Store(task["store"], create=False, load_logs=False)
+        desc = describe(task["function"])
+        kwargs, excluded = {}, {}
+        for arg, load in task["loads"].items():
+            if load[0] == "files":
+                kwargs[arg] = list(load[1])
+            elif load[0] == "artifact":
+                kwargs[arg] = store.read_artifact(load[1], load[2])
+            else:
+                kwargs[arg] = {n: store.read_artifact(s, k) for n, (s, k) in load[1].items()}
+                excluded[arg] = dict(load[2])
+        if desc.params_model is not None:
+            kwargs["params"] = desc.params_model.model_validate(task["params"])
+        if desc.wants_partition:
+            kwargs["partition"] = dict(task["scope"])
+        if desc.wants_seed:
+            kwargs["seed"] = seed_from_key(task["key"])
+        if desc.wants_excluded:
+            kwargs["excluded"] = excluded
+        result = desc.func(**kwargs)
+        t1 = time.time()
+        attrs = result.get("attrs", {}) if isinstance(result, dict) else {}
+        parts = attrs.get("partitions") if isinstance(attrs, dict) else None
+        prov = dict(task["provenance"], started=t0, ended=t1, seconds=round(t1 - t0, 6))
+        digest = store.write_artifact(task["stage"], task["key"], result, prov)
+        out.update(status="ok", digest=digest, seconds=time.time() - t0,
+                   partitions=[str(p) for p in parts] if parts is not None else None)
+    except KeyboardInterrupt:
+        raise
+    except BaseException as e:  # a stage may fail in any way; the build goes on
+        out.update(status="failed", error=format_error(e), seconds=time.time() - t0)
+    return out
+
+
+def format_error(e: BaseException) -> str:
+    from stages.errors import StageError  # the one engine→stages touch: how to print a stage's own error
+
+    if isinstance(e, StageError):
+        return str(e)
+    tb = traceback.extract_tb(e.__traceback__)
+    where = f" (at {os.path.basename(tb[-1].filename)}:{tb[-1].lineno} in {tb[-1].name})" if tb else ""
+    return f"{type(e).__name__}: {e}{where}"
+
+
+# --- executors ----------------------------------------------------------------------------
+
+class Executor(Protocol):
+    def run(self, tasks: list[dict], on_done: Callable[[dict, dict], None]) -> None: ...
+    def close(self) -> None: ...
+
+
+class SyncExecutor:
+    """In-process, one at a time (--jobs 1, and unit tests)."""
+
+    def run(self, tasks, on_done):
+        for t in tasks:
+            on_done(t, execute(t))
+
+    def close(self):
+        pass
+
+
+class DaskLocalExecutor:
+    """dask's threaded or multiprocessing scheduler. Process pools use spawn: Open3D's
+    OpenMP deadlocks in forked children once the parent has used it."""
+
+    def __init__(self, kind: str, jobs: int):
+        self.kind, self.jobs = kind, jobs
+        self.pool = None
+        if kind == "processes":
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+
+    def run(self, tasks, on_done):
+        from dask.callbacks import Callback
+
+        if not tasks:
+            return
+        by_key = {f"unit-{i}": t for i, t in enumerate(tasks)}
+
+        class _Commit(Callback):
+            def _posttask(self, key, result, dsk, state, worker_id):
+                if key in by_key:
+                    on_done(by_key[key], result)
+
+        graph = {k: (execute, t) for k, t in by_key.items()}
+        kw = {"num_workers": self.jobs}
+        if self.pool is not None:
+            kw["pool"] = self.pool
+        with _Commit():
+            if self.kind == "threads":
+                from dask.threaded import get
+            else:
+                from dask.multiprocessing import get
+            get(graph, list(by_key), **kw)
+
+    def close(self):
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+class DistributedExecutor:
+    """dask.distributed: an existing scheduler (tcp://HOST:PORT) or local-cluster:N."""
+
+    def __init__(self, address: str, jobs: int):
+        from distributed import Client, LocalCluster
+
+        self.cluster = None
+        if address.startswith("local-cluster"):
+            n = int(address.split(":", 1)[1]) if ":" in address else jobs
+            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                        dashboard_address=None)
+            self.client = Client(self.cluster)
+        else:
+            self.client = Client(address, timeout="20s")
+
+    def run(self, tasks, on_done):
+        from distributed import as_completed
+
+        if not tasks:
+            return
+        keys = [f"{t['stage']}-{t['key']}" for t in tasks]
+        futs = self.client.map(execute, tasks, key=keys, pure=False, retries=2)
+        by_key = dict(zip(keys, tasks))
+        for fut, res in as_completed(futs, with_results=True):
+            on_done(by_key[fut.key], res)
+
+    def close(self):
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+def make_executor(scheduler: str, jobs: int) -> Executor:
+    if scheduler in ("sync", "synchronous") or (scheduler == "threads" and jobs <= 1):
+        return SyncExecutor()
+    if scheduler in ("threads", "processes"):
+        return DaskLocalExecutor(scheduler, jobs)
+    if scheduler.startswith(("tcp://", "tls://", "local-cluster")):
+        return DistributedExecutor(scheduler, jobs)
+    raise ValueError(f"--scheduler '{scheduler}': expected threads, processes, local-cluster:N or tcp://HOST:PORT")
+
+
+# --- the build loop -----------------------------------------------------------------------
+
+@dataclass
+class BuildResult:
+    built: list[Decision] = field(default_factory=list)
+    restored: list[Decision] = field(default_factory=list)
+    failed: list[tuple[Decision, str]] = field(default_factory=list)
+    skipped: list[Decision] = field(default_factory=list)
+    fresh: int = 0
+    seconds: float = 0.0
+
+    def to_json(self) -> dict:
+        return {"built": len(self.built), "restored": len(self.restored), "failed": len(self.failed),
+                "skipped": len(self.skipped), "fresh": self.fresh, "seconds": round(self.seconds, 3),
+                "failures": [{"stage": d.stage, "partition": d.partition, "error": err} for d, err in self.failed]}
+
+
+class Reporter:
+    """What the runner tells the outside world; the CLI renders it with rich."""
+
+    def stage_started(self, stage: str, todo: int, total: int) -> None: ...
+    def unit_done(self, d: Decision, result: dict) -> None: ...
+    def note(self, message: str) -> None: ...
+
+
+def build(planner: Planner, executor: Executor, reporter: Reporter | None = None) -> BuildResult:
+    reporter = reporter or Reporter()
+    store = planner.store
+    res = BuildResult()
+    t0 = time.time()
+    for stage in planner.p.order:
+        decisions = planner.plan_stage(stage)
+        todo: list[Decision] = []
+        for d in decisions:
+            if d.status == "fresh":
+                res.fresh += 1
+            elif d.status in ("blocked", "pending"):
+                res.skipped.append(d)
+            elif _restore(store, d):
+                planner.remember(d)
+                res.restored.append(d)
+            else:
+                planner.remember(d)
+                todo.append(d)
+        reporter.stage_started(stage, len(todo), len(decisions))
+        if not todo:
+            continue
+        by_key = {d.key: d for d in todo}
+
+        def on_done(task: dict, result: dict) -> None:
+            d = by_key[task["key"]]
+            ok = result.get("status") == "ok"
+            store.commit_ref(Ref(stage=d.stage, partition=d.partition, key=d.key,
+                                 status="ok" if ok else "failed", digest=result.get("digest"),
+                                 code=d.code, params=d.params_digest, inputs=d.inputs, overrides=d.overrides,
+                                 partitions=result.get("partitions"), error=result.get("error"),
+                                 seconds=round(result.get("seconds", 0.0), 4)))
+            d.status = "fresh" if ok else "failed"
+            (res.built.append(d) if ok else res.failed.append((d, result.get("error", "?"))))
+            reporter.unit_done(d, result)
+
+        executor.run([make_task(planner, d) for d in todo], on_done)
+    res.seconds = time.time() - t0
+    return res
+
+
+def _restore(store: Store, d: Decision) -> bool:
+    """Run cache: an artifact with this exact key is already stored (e.g. a parameter switched back)."""
+    if not store.has_artifact(d.stage, d.key):
+        return False
+    try:
+        prov = store.provenance(d.stage, d.key)
+        digest = prov["doughbuild"]["output_digest"]
+    except (KeyError, ValueError, OSError):
+        return False
+    parts = prov.get("metrics", {}).get("partitions")
+    store.commit_ref(Ref(stage=d.stage, partition=d.partition, key=d.key, status="ok", digest=digest, code=d.code,
+                         params=d.params_digest, inputs=d.inputs, overrides=d.overrides,
+                         partitions=[str(p) for p in parts] if parts is not None else None))
+    d.status = "fresh"
+    return True

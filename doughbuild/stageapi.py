@@ -1,0 +1,146 @@
+"""The stage API: how the engine finds, describes and calls a stage function.
+
+A stage is a plain function. Its named parameters are its inputs; a parameter called
+`params` is annotated with a pydantic model; optional `partition` and `seed` parameters
+receive the partition names and a seed derived from the stage key; a fan-in stage may
+take `excluded`, {input: {partition: why}} for upstream partitions that failed. It returns a dict of
+name -> numpy array, plus an optional "attrs" dict of JSON-able metrics.
+
+Code digest rule: the xxh3-128 of the source file of the function's module, plus the
+source of every module *inside the same top-level package* that it imports, transitively
+(found by reading import statements, not by running them). Editing a helper module that a
+stage imports therefore re-runs that stage; editing numpy does not. An explicit
+`version:` in pipeline.yaml replaces the rule for that stage.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import importlib.util
+import inspect
+import sys
+import typing
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import xxhash
+from pydantic import BaseModel
+
+RESERVED = {"params", "partition", "seed", "excluded"}
+
+
+class StageLoadError(Exception):
+    pass
+
+
+@dataclass(frozen=True)
+class StageFunction:
+    func: typing.Callable
+    params_model: type[BaseModel] | None
+    inputs: tuple[str, ...]           # names of input parameters, in signature order
+    optional: frozenset[str]          # inputs that have a default (may be left unwired)
+    wants_partition: bool
+    wants_seed: bool
+    wants_excluded: bool              # fan-in stages may ask which upstream partitions were left out
+
+
+def import_function(ref: str) -> typing.Callable:
+    if ":" not in ref:
+        raise StageLoadError(f"'{ref}' is not 'module:function'")
+    mod_name, fn_name = ref.split(":", 1)
+    try:
+        mod = importlib.import_module(mod_name)
+    except ImportError as e:
+        raise StageLoadError(f"cannot import module '{mod_name}': {e}") from None
+    fn = getattr(mod, fn_name, None)
+    if fn is None or not callable(fn):
+        names = [n for n, v in vars(mod).items() if inspect.isfunction(v) and v.__module__ == mod.__name__]
+        raise StageLoadError(f"module '{mod_name}' has no function '{fn_name}'; it defines {names}")
+    return fn
+
+
+@lru_cache(maxsize=None)
+def describe(ref: str) -> StageFunction:
+    fn = import_function(ref)
+    sig = inspect.signature(fn)
+    try:
+        hints = typing.get_type_hints(fn)
+    except Exception:
+        hints = {}
+    model = hints.get("params")
+    if "params" in sig.parameters and not (isinstance(model, type) and issubclass(model, BaseModel)):
+        raise StageLoadError(f"'{ref}': the 'params' argument must be annotated with a pydantic model")
+    names = tuple(n for n in sig.parameters if n not in RESERVED)
+    optional = frozenset(n for n in names if sig.parameters[n].default is not inspect.Parameter.empty)
+    return StageFunction(fn, model if "params" in sig.parameters else None, names, optional,
+                         "partition" in sig.parameters, "seed" in sig.parameters,
+                         "excluded" in sig.parameters)
+
+
+# --- code digests --------------------------------------------------------------------------
+
+def _local_imports(path: Path, module: str, package: str) -> set[str]:
+    tree = ast.parse(path.read_bytes(), filename=str(path))
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                found.add(a.name)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                parts = module.split(".")
+                # a module's package is its dotted prefix; each extra level climbs one package
+                anchor = ".".join(parts[: len(parts) - node.level]) if len(parts) >= node.level else ""
+                mod = f"{anchor}.{node.module}" if node.module else anchor
+            else:
+                mod = node.module or ""
+            found.add(mod)
+            for a in node.names:
+                found.add(f"{mod}.{a.name}")  # 'from pkg import helper' may name a module
+    return {m for m in found if m == package or m.startswith(package + ".")}
+
+
+def _module_file(name: str) -> Path | None:
+    spec = importlib.util.find_spec(name) if name else None
+    if spec is None or not spec.origin or not spec.origin.endswith(".py"):
+        return None
+    return Path(spec.origin)
+
+
+@lru_cache(maxsize=None)
+def code_digest(ref: str) -> tuple[str, tuple[tuple[str, str], ...]]:
+    """(digest, ((module, file digest), ...)) under the rule in the module docstring."""
+    mod_name = ref.split(":", 1)[0]
+    package = mod_name.split(".")[0]
+    seen: dict[str, str] = {}
+    todo = [mod_name]
+    while todo:
+        m = todo.pop()
+        if m in seen:
+            continue
+        try:
+            f = _module_file(m)
+        except (ImportError, ValueError):
+            f = None
+        if f is None:
+            continue
+        data = f.read_bytes()
+        seen[m] = xxhash.xxh3_128_hexdigest(data)
+        todo.extend(_local_imports(f, m if f.name != "__init__.py" else m + ".__init__", package) - set(seen))
+    files = tuple(sorted(seen.items()))
+    h = xxhash.xxh3_128()
+    for m, d in files:
+        h.update(f"{m}={d};".encode())
+    return h.hexdigest(), files
+
+
+def explicit_version_digest(version: str) -> tuple[str, tuple]:
+    return xxhash.xxh3_128_hexdigest(f"version:{version}".encode()), (("version", version),)
+
+
+def add_pythonpath(paths: typing.Iterable[str]) -> None:
+    for p in paths:
+        if p not in sys.path:
+            sys.path.insert(0, p)

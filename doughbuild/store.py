@@ -1,0 +1,312 @@
+"""The artifact store: a zarr v3 hierarchy on disk, plus a ref log.
+
+Layout (STORE = e.g. artifacts/store.zarr):
+  STORE/zarr.json                  root group; attrs carry the store format version
+  STORE/objects/<stage>/<key>/     one artifact: a zarr group of arrays, provenance in attrs
+  STORE/staging/                   artifacts being written; renamed into objects/ when complete
+  STORE/refs.log                   append-only JSON lines: (stage, partition) -> key, status
+  STORE/tables.log                 append-only: digest -> parameters / code files (for `why` diffs)
+  STORE/statcache.json             source-file stat cache
+  STORE/lock.json                  the build lease (lock.py)
+
+Commit protocol: write the artifact under staging/, rename it into objects/ (atomic on one
+filesystem), then append the ref line. A build killed at any instant leaves either no
+artifact, or a complete one that no ref points at yet (reused by the next build as a run
+cache hit). A torn last line of a log is ignored on load, as Ninja does with .ninja_log.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import time
+import uuid
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from . import __version__
+from .keys import OutputHasher
+
+STORE_FORMAT = 1
+
+warnings.filterwarnings("ignore", message=".*does not have a Zarr V3 specification.*")
+
+
+class StoreError(Exception):
+    pass
+
+
+@dataclass
+class Ref:
+    stage: str
+    partition: str
+    key: str
+    status: str                       # ok | failed | corrupt
+    digest: str | None = None         # output content digest (ok only)
+    code: str = ""
+    params: str = ""                  # params digest; the params themselves are in the tables log
+    inputs: dict[str, str] = field(default_factory=dict)
+    overrides: dict[str, str] = field(default_factory=dict)   # dotted param -> where the value came from
+    partitions: list[str] | None = None   # dynamic child partitions published by this artifact
+    error: str | None = None
+    seconds: float | None = None
+    time: float = 0.0
+
+    def to_json(self) -> str:
+        d = {k: v for k, v in self.__dict__.items() if v not in (None, {}, "")}
+        return json.dumps(d, separators=(",", ":"))
+
+
+def _local(path: str) -> Path:
+    if path.startswith("file://"):
+        path = path[len("file://"):]
+    elif "://" in path:
+        raise StoreError(f"store URL scheme of '{path}' is not supported; use a local path or file://")
+    return Path(path)
+
+
+class Store:
+    def __init__(self, root: str | Path, create: bool = True, load_logs: bool = True):
+        self.root = _local(str(root)).resolve()
+        self.objects = self.root / "objects"
+        self.staging = self.root / "staging"
+        self.refs_path = self.root / "refs.log"
+        self.tables_path = self.root / "tables.log"
+        if create:
+            self._init()
+        elif not (self.root / "zarr.json").exists():
+            raise StoreError(f"{self.root}: no store here (run 'doughbuild build' first)")
+        self._check_format()
+        self.refs: dict[tuple[str, str], Ref] = {}
+        self.tables: dict[str, Any] = {}
+        if load_logs:  # workers only read and write artifacts; they never need the logs
+            self.reload()
+
+    # --- layout ---------------------------------------------------------------------------
+    def _init(self) -> None:
+        if (self.root / "zarr.json").exists():
+            return
+        self.root.mkdir(parents=True, exist_ok=True)
+        for d in (self.objects, self.staging):
+            d.mkdir(exist_ok=True)
+        _write_group_json(self.objects, {})
+        _write_group_json(self.root, {"doughbuild_store_format": STORE_FORMAT, "created_by": __version__})
+
+    def _check_format(self) -> None:
+        meta = json.loads((self.root / "zarr.json").read_text())
+        fmt = meta.get("attributes", {}).get("doughbuild_store_format")
+        if fmt != STORE_FORMAT:
+            raise StoreError(f"{self.root}: store format {fmt}, this doughbuild reads format {STORE_FORMAT}. "
+                             "Move the store aside (or delete it) and rebuild.")
+
+    def artifact_path(self, stage: str, key: str) -> Path:
+        return self.objects / stage / key
+
+    def has_artifact(self, stage: str, key: str) -> bool:
+        return (self.objects / stage / key / "zarr.json").exists()
+
+    # --- logs -----------------------------------------------------------------------------
+    def reload(self) -> None:
+        self.refs = {}
+        for d in _read_log(self.refs_path):
+            try:
+                r = Ref(**d)
+            except TypeError:
+                continue
+            self.refs[(r.stage, r.partition)] = r
+        self.tables = {}
+        for d in _read_log(self.tables_path):
+            if "d" in d:
+                self.tables[d["d"]] = d.get("v")
+
+    def commit_ref(self, ref: Ref) -> None:
+        ref.time = ref.time or time.time()
+        _append_line(self.refs_path, ref.to_json())
+        self.refs[(ref.stage, ref.partition)] = ref
+
+    def remember(self, digest: str, value: Any) -> None:
+        """Record what a digest stands for (parameters, code files), once."""
+        if digest in self.tables:
+            return
+        _append_line(self.tables_path, json.dumps({"d": digest, "v": value}, separators=(",", ":")))
+        self.tables[digest] = value
+
+    def compact(self) -> None:
+        """Rewrite the logs with only live lines (atomic replace)."""
+        _rewrite(self.refs_path, (r.to_json() for r in self.refs.values()))
+        live = {r.params for r in self.refs.values()} | {r.code for r in self.refs.values()}
+        _rewrite(self.tables_path, (json.dumps({"d": d, "v": v}, separators=(",", ":"))
+                                    for d, v in self.tables.items() if d in live))
+
+    # --- artifacts ------------------------------------------------------------------------
+    def write_artifact(self, stage: str, key: str, result: dict, provenance: dict) -> str:
+        """Write a stage result atomically; returns its output digest."""
+        import zarr
+        from zarr.storage import LocalStore
+
+        arrays, attrs = split_result(result)
+        hasher = OutputHasher()
+        for name in sorted(arrays):
+            hasher.add_array(name, arrays[name])
+        hasher.add_attrs(attrs)
+        digest = hasher.hexdigest()
+        final = self.artifact_path(stage, key)
+        if final.exists():  # same key, same inputs: a previous build already committed it
+            return digest
+        tmp = self.staging / f"{stage}-{key[:12]}-{uuid.uuid4().hex[:8]}"
+        g = zarr.open_group(store=LocalStore(str(tmp)), mode="w", zarr_format=3)
+        for name in sorted(arrays):
+            a = arrays[name]
+            g.create_array(name, data=a, chunks=_chunks(a), write_data=True)
+        g.attrs.update({"metrics": _jsonable(attrs),
+                        "doughbuild": {**provenance, "output_digest": digest, "doughbuild_version": __version__,
+                                       "host": socket.gethostname()}})
+        stage_dir = self.objects / stage
+        if not (stage_dir / "zarr.json").exists():
+            stage_dir.mkdir(parents=True, exist_ok=True)
+            _write_group_json(stage_dir, {})
+        try:
+            os.rename(tmp, final)
+        except OSError:
+            if final.exists():  # lost a race with an identical write
+                shutil.rmtree(tmp, ignore_errors=True)
+            else:
+                raise
+        return digest
+
+    def read_artifact(self, stage: str, key: str) -> dict:
+        import zarr
+        from zarr.storage import LocalStore
+
+        path = self.artifact_path(stage, key)
+        if not (path / "zarr.json").exists():
+            raise StoreError(f"artifact {stage}/{key} is not in the store at {path}")
+        g = zarr.open_group(store=LocalStore(str(path), read_only=True), mode="r")
+        out: dict[str, Any] = {}
+        _walk(g, "", out)
+        out["attrs"] = dict(g.attrs.get("metrics", {}))
+        return out
+
+    def provenance(self, stage: str, key: str) -> dict:
+        meta = json.loads((self.artifact_path(stage, key) / "zarr.json").read_text())
+        return meta.get("attributes", {})
+
+    def rehash(self, stage: str, key: str) -> str:
+        art = self.read_artifact(stage, key)
+        attrs = art.pop("attrs")
+        h = OutputHasher()
+        for name in sorted(art):
+            h.add_array(name, art[name])
+        h.add_attrs(attrs)
+        return h.hexdigest()
+
+    def iter_objects(self) -> Iterator[tuple[str, str]]:
+        if not self.objects.exists():
+            return
+        for sd in sorted(self.objects.iterdir()):
+            if sd.is_dir():
+                for kd in sorted(sd.iterdir()):
+                    if kd.is_dir():
+                        yield sd.name, kd.name
+
+    def clear_staging(self) -> int:
+        n = 0
+        if self.staging.exists():
+            for p in self.staging.iterdir():
+                shutil.rmtree(p, ignore_errors=True)
+                n += 1
+        return n
+
+    def remove_artifact(self, stage: str, key: str) -> None:
+        # Move out of objects/ first so a reader never sees a half-deleted artifact.
+        src = self.artifact_path(stage, key)
+        tmp = self.staging / f"gc-{stage}-{key}-{uuid.uuid4().hex[:6]}"
+        os.rename(src, tmp)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def split_result(result: dict) -> tuple[dict[str, np.ndarray], dict]:
+    if not isinstance(result, dict):
+        raise TypeError(f"a stage must return a dict of arrays, got {type(result).__name__}")
+    attrs = result.get("attrs", {}) or {}
+    arrays = {}
+    for k, v in result.items():
+        if k == "attrs":
+            continue
+        a = np.asarray(v)
+        if a.dtype == object:
+            raise TypeError(f"output '{k}' has dtype object; return numeric, bool or fixed-width string arrays")
+        arrays[k] = a
+    return arrays, attrs
+
+
+def _chunks(a: np.ndarray):
+    # Chunk along the first axis only, at about 4 MB, so a partial read stays cheap.
+    if a.ndim == 0 or a.nbytes <= 4 << 20:
+        return a.shape if a.ndim else ()
+    row = max(1, a.nbytes // max(1, a.shape[0]))
+    return (max(1, (4 << 20) // row),) + a.shape[1:]
+
+
+def _walk(g, prefix: str, out: dict) -> None:
+    import zarr
+
+    for name, m in g.members():
+        if isinstance(m, zarr.Array):
+            out[prefix + name] = m[...]
+        else:
+            _walk(m, prefix + name + "/", out)
+
+
+def _jsonable(o):
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return o
+
+
+def _write_group_json(path: Path, attrs: dict) -> None:
+    path.mkdir(parents=True, exist_ok=True)
+    tmp = path / f".zarr.json.{uuid.uuid4().hex[:6]}"
+    tmp.write_text(json.dumps({"zarr_format": 3, "node_type": "group", "attributes": attrs}))
+    os.replace(tmp, path / "zarr.json")
+
+
+def _read_log(path: Path) -> Iterator[dict]:
+    if not path.exists():
+        return
+    with open(path, "rb") as f:
+        for line in f:
+            try:
+                yield json.loads(line)
+            except ValueError:
+                continue  # a torn line from a killed writer
+
+
+def _append_line(path: Path, line: str) -> None:
+    # If a killed writer left a torn last line, end it first so this line stays parseable.
+    with open(path, "ab+") as f:
+        if f.tell() > 0:
+            f.seek(-1, os.SEEK_END)
+            if f.read(1) != b"\n":
+                f.write(b"\n")
+        f.write(line.encode() + b"\n")
+
+
+def _rewrite(path: Path, lines) -> None:
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    with open(tmp, "w") as f:
+        for line in lines:
+            f.write(line + "\n")
+    os.replace(tmp, path)

@@ -1,0 +1,382 @@
+"""Reading the published dataset, normalisation, transitions and augmentation.
+
+This module knows the published zarr layout (the contract written by doughbuild's
+publish step) and nothing else: it never imports doughbuild.
+
+Action layout (11 columns, robot base frame, metres):
+    0:3   TCP position x, y, z
+    3:6   first column of the TCP rotation matrix
+    6:9   second column of the TCP rotation matrix (the finger axis: the fingers close
+          along it, as in the Panda hand's TCP frame); the third column, the approach
+          axis, is col1 x col2
+    9     finger width before the grasp
+    10    minimum finger width during the grasp
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .errors import DatasetError
+
+CLOUDS = ("volumetric", "shell")
+ACTION_SIZE = 11
+POS, COL1, COL2 = slice(0, 3), slice(3, 6), slice(6, 9)
+WIDTH_BEFORE, WIDTH_MIN = 9, 10
+ROTATION_STEPS = 60  # 6 degree steps, as in the thesis (5.3)
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def resolve_store(path: str | Path) -> Path:
+    """Accept a vN.zarr directory, a dataset NAME folder holding `latest`, or the
+    `latest` file itself; return the vN.zarr directory."""
+    p = Path(path).expanduser()
+    if not p.exists():
+        raise DatasetError(f"dataset path {p} does not exist; pass a published vN.zarr, "
+                           "its NAME folder, or the NAME/latest file")
+    if p.is_dir() and (p / ".zgroup").exists():
+        return p
+    latest = p if p.is_file() else p / "latest"
+    if not latest.is_file():
+        raise DatasetError(f"{p} is not a published dataset: expected a vN.zarr directory "
+                           "(zarr format 2, with .zgroup) or a NAME folder with a 'latest' file")
+    version = latest.read_text().strip()
+    store = latest.parent / (version if version.endswith(".zarr") else f"{version}.zarr")
+    if not (store / ".zgroup").exists():
+        raise DatasetError(f"{latest} names version {version!r}, but {store} is not a zarr "
+                           "format 2 group; republish the dataset or fix 'latest'")
+    return store
+
+
+@dataclass
+class PublishedDataset:
+    """The published arrays, held in RAM (dense clouds are read on demand)."""
+
+    path: Path
+    shell: np.ndarray          # (S, N, 3) float32, metres
+    volumetric: np.ndarray     # (S, N, 3) float32, metres
+    action: np.ndarray         # (S, 11) float32, NaN where has_action is false
+    has_action: np.ndarray     # (S,) bool
+    episode_ends: np.ndarray   # (E,) int64, cumulative
+    episode_name: np.ndarray   # (E,) str
+    split: np.ndarray          # (E,) str: "train" / "test"
+    session: np.ndarray        # (E,) str
+    state_index: np.ndarray    # (S,) int
+    platform_centre: np.ndarray  # (3,) float64
+    attrs: dict = field(default_factory=dict)
+    dense_offsets: np.ndarray | None = None  # (S+1,) int64
+
+    @property
+    def n_states(self) -> int:
+        return len(self.has_action)
+
+    @property
+    def n_points(self) -> int:
+        return self.volumetric.shape[1]
+
+    def clouds(self, cloud: str) -> np.ndarray:
+        if cloud not in CLOUDS:
+            raise DatasetError(f"unknown cloud {cloud!r}; choose one of {', '.join(CLOUDS)}")
+        return self.shell if cloud == "shell" else self.volumetric
+
+    @property
+    def episode_of_state(self) -> np.ndarray:
+        return np.searchsorted(self.episode_ends, np.arange(self.n_states), side="right")
+
+    def episode_ranges(self, split: str | None = None) -> list[tuple[str, int, int]]:
+        """(name, first state, one past last state) per episode, optionally of one split."""
+        starts = np.concatenate([[0], self.episode_ends[:-1]])
+        return [(str(n), int(a), int(b)) for n, a, b, s in
+                zip(self.episode_name, starts, self.episode_ends, self.split)
+                if split is None or s == split]
+
+    def state_split(self) -> np.ndarray:
+        return self.split[self.episode_of_state]
+
+    def transitions(self, split: str) -> np.ndarray:
+        """Row indices i of transitions (state i, action i, state i+1) in a split."""
+        return np.flatnonzero(self.has_action & (self.state_split() == split))
+
+    def states(self, split: str, inputs_only: bool = False) -> np.ndarray:
+        keep = self.state_split() == split
+        if inputs_only:
+            keep &= self.has_action
+        return np.flatnonzero(keep)
+
+    def dense(self, i: int) -> np.ndarray:
+        """The dense volumetric cloud of state i (read from the store on demand)."""
+        if self.dense_offsets is None:
+            raise DatasetError(f"{self.path} has no dense/points; the resampling floor needs it")
+        import zarr
+        g = zarr.open_group(str(self.path), mode="r")
+        a, b = int(self.dense_offsets[i]), int(self.dense_offsets[i + 1])
+        return np.asarray(g["dense/points"][a:b], dtype=np.float32)
+
+    def summary(self) -> dict:
+        return {
+            "path": str(self.path),
+            "schema_version": self.attrs.get("schema_version"),
+            "states": self.n_states,
+            "points": self.n_points,
+            "episodes": len(self.episode_ends),
+            "train_episodes": int((self.split == "train").sum()),
+            "test_episodes": int((self.split == "test").sum()),
+            "train_transitions": len(self.transitions("train")),
+            "test_transitions": len(self.transitions("test")),
+            "platform_centre": self.platform_centre.tolist(),
+        }
+
+
+def _read(group, name: str, path: Path) -> np.ndarray:
+    try:
+        return np.asarray(group[name][...])
+    except KeyError:
+        raise DatasetError(f"{path} lacks array {name!r} required by the published format") from None
+
+
+def load_dataset(path: str | Path) -> PublishedDataset:
+    """Load a published dataset into RAM and check it against the format."""
+    store = resolve_store(path)
+    import zarr
+    try:
+        g = zarr.open_group(str(store), mode="r")
+    except Exception as e:  # zarr raises several types for a broken store
+        raise DatasetError(f"cannot open {store} as a zarr group: {e}") from None
+    attrs = dict(g.attrs)
+    shell = _read(g, "data/shell", store).astype(np.float32)
+    vol = _read(g, "data/volumetric", store).astype(np.float32)
+    action = _read(g, "data/action", store).astype(np.float32)
+    has_action = _read(g, "data/has_action", store).astype(bool)
+    ends = _read(g, "meta/episode_ends", store).astype(np.int64)
+    names = _read(g, "meta/episode_name", store).astype(str)
+    split = _read(g, "meta/split", store).astype(str)
+    session = _read(g, "meta/session", store).astype(str) if "session" in g["meta"] else np.array([""] * len(ends))
+    state_index = (_read(g, "meta/state_index", store).astype(np.int64) if "state_index" in g["meta"]
+                   else np.zeros(len(has_action), np.int64))
+    offsets = np.asarray(g["dense/offsets"][...], np.int64) if "dense" in g and "offsets" in g["dense"] else None
+
+    S = len(has_action)
+    for name, arr, shape in (("data/shell", shell, (S, None, 3)), ("data/volumetric", vol, (S, None, 3)),
+                             ("data/action", action, (S, ACTION_SIZE))):
+        if arr.ndim != len(shape) or any(want is not None and got != want for got, want in zip(arr.shape, shape)):
+            raise DatasetError(f"{store}: {name} has shape {arr.shape}, expected "
+                               f"({', '.join('N' if s is None else str(s) for s in shape)}) with S={S}")
+    if shell.shape[1] != vol.shape[1]:
+        raise DatasetError(f"{store}: data/shell has {shell.shape[1]} points per state but "
+                           f"data/volumetric has {vol.shape[1]}")
+    if len(ends) == 0 or ends[-1] != S or np.any(np.diff(ends) <= 0):
+        raise DatasetError(f"{store}: meta/episode_ends must be increasing and end at S={S}, got {ends[-3:]}")
+    if len(names) != len(ends) or len(split) != len(ends):
+        raise DatasetError(f"{store}: meta/episode_name and meta/split need one entry per episode ({len(ends)})")
+    bad = sorted(set(split) - {"train", "test"})
+    if bad:
+        raise DatasetError(f"{store}: meta/split has values {bad}; only 'train' and 'test' are allowed")
+    last = np.zeros(S, bool)
+    last[ends - 1] = True
+    if np.any(has_action & last):
+        raise DatasetError(f"{store}: data/has_action is true on the last state of an episode")
+    if not np.all(np.isfinite(action[has_action])):
+        raise DatasetError(f"{store}: data/action has NaN where data/has_action is true")
+    if "platform_centre" not in attrs:
+        raise DatasetError(f"{store}: root attribute 'platform_centre' is missing (needed for augmentation)")
+    if attrs.get("units", "m") != "m":
+        raise DatasetError(f"{store}: units are {attrs['units']!r}; this loader expects metres ('m')")
+    if offsets is not None and len(offsets) != S + 1:
+        raise DatasetError(f"{store}: dense/offsets has {len(offsets)} entries, expected S+1={S + 1}")
+    return PublishedDataset(
+        path=store, shell=shell, volumetric=vol, action=action, has_action=has_action,
+        episode_ends=ends, episode_name=names, split=split, session=session, state_index=state_index,
+        platform_centre=np.asarray(attrs["platform_centre"], np.float64), attrs=attrs, dense_offsets=offsets)
+
+
+# ----------------------------------------------------------------------- normalisation
+
+
+@dataclass(frozen=True)
+class Normaliser:
+    """One similarity transform for the whole dataset: x_n = (x - centre) / scale.
+
+    centre is the platform centre (a point on the augmentation's rotation axis and in
+    its mirror plane), scale the largest distance of a training point from it, so every
+    training cloud and every augmented copy lies in the unit sphere. A single transform
+    (not per cloud) keeps the dough's pose relative to the gripper and the size change a
+    squeeze causes, and is inverted exactly for predictions in metres. Action positions
+    are mapped like points, finger widths are divided by scale, rotation columns stay.
+    """
+
+    centre: tuple[float, float, float]
+    scale: float
+
+    def points(self, x):
+        return (x - _like(self.centre, x)) / self.scale
+
+    def points_to_metres(self, x):
+        return x * self.scale + _like(self.centre, x)
+
+    def action(self, a):
+        out = a.clone() if isinstance(a, torch.Tensor) else np.array(a, copy=True)
+        out[..., POS] = (a[..., POS] - _like(self.centre, a)) / self.scale
+        out[..., WIDTH_BEFORE] = a[..., WIDTH_BEFORE] / self.scale
+        out[..., WIDTH_MIN] = a[..., WIDTH_MIN] / self.scale
+        return out
+
+    def action_to_metres(self, a):
+        out = a.clone() if isinstance(a, torch.Tensor) else np.array(a, copy=True)
+        out[..., POS] = a[..., POS] * self.scale + _like(self.centre, a)
+        out[..., WIDTH_BEFORE] = a[..., WIDTH_BEFORE] * self.scale
+        out[..., WIDTH_MIN] = a[..., WIDTH_MIN] * self.scale
+        return out
+
+    def chamfer_to_mm2(self, cd):
+        """A Chamfer value (squared distances) in normalised units -> mm^2."""
+        return cd * (self.scale * 1000.0) ** 2
+
+    def to_dict(self) -> dict:
+        return {"centre": list(self.centre), "scale": self.scale}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Normaliser":
+        return cls(tuple(float(c) for c in d["centre"]), float(d["scale"]))
+
+
+def _like(v, x):
+    if isinstance(x, torch.Tensor):
+        return torch.as_tensor(v, dtype=x.dtype, device=x.device)
+    return np.asarray(v, dtype=x.dtype)
+
+
+def fit_normaliser(ds: PublishedDataset, cloud: str) -> Normaliser:
+    centre = ds.platform_centre
+    train = ds.states("train")
+    if len(train) == 0:
+        raise DatasetError(f"{ds.path}: no episode has split 'train'")
+    pts = ds.clouds(cloud)[train].reshape(-1, 3).astype(np.float64)
+    scale = float(np.sqrt(((pts - centre) ** 2).sum(-1).max()))
+    return Normaliser(tuple(float(c) for c in centre), scale)
+
+
+# ------------------------------------------------------------------------ augmentation
+
+
+def random_transforms(n: int, generator: torch.Generator, rotation_steps: int = ROTATION_STEPS,
+                      mirror: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+    """n random augmentations: (n,3,3) linear maps T = R_z(k * 360/steps) @ M^m and the
+    (n,) bool mirror flags m, with M = diag(-1, 1, 1) (mirror in the YZ plane).
+
+    In normalised coordinates the platform centre is the origin, so T acts directly."""
+    k = torch.randint(rotation_steps, (n,), generator=generator) if rotation_steps > 1 else torch.zeros(n, dtype=torch.long)
+    m = torch.randint(2, (n,), generator=generator).bool() if mirror else torch.zeros(n, dtype=torch.bool)
+    return make_transforms(k.double() * (2 * math.pi / max(rotation_steps, 1)), m)
+
+
+def make_transforms(angle: torch.Tensor, mirrored: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    c, s = torch.cos(angle), torch.sin(angle)
+    T = torch.zeros(len(angle), 3, 3, dtype=torch.float64)
+    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1], T[:, 2, 2] = c, -s, s, c, 1.0
+    T[:, :, 0] = torch.where(mirrored[:, None], -T[:, :, 0], T[:, :, 0])  # R @ diag(-1,1,1)
+    return T.float(), mirrored
+
+
+def transform_points(points: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """(B,N,3) normalised points, (B,3,3) -> T p for every point."""
+    return points @ T.to(points).transpose(1, 2)
+
+
+def transform_action(action: torch.Tensor, T: torch.Tensor, mirrored: torch.Tensor) -> torch.Tensor:
+    """Apply the same map to a (B,11) normalised action.
+
+    Position and both rotation columns are multiplied by T. A mirror has det T = -1, so
+    [T c1, T c2, T c1 x T c2] would not be the mirrored gripper: (T c1) x (T c2) =
+    -T (c1 x c2) flips the approach axis. The mirrored gripper equals the original one
+    reflected in its own finger axis (the two fingers swap places; the gripper is
+    symmetric under that swap), so for a mirror the second column is negated:
+    R' = T R diag(1, -1, 1), a proper rotation with approach axis T c3 and the same finger
+    contact points. Widths are unchanged.
+    """
+    T = T.to(action)
+    out = action.clone()
+    out[:, POS] = (T @ action[:, POS, None])[..., 0]
+    out[:, COL1] = (T @ action[:, COL1, None])[..., 0]
+    sign = torch.where(mirrored.to(action.device), -1.0, 1.0).to(action)[:, None]
+    out[:, COL2] = sign * (T @ action[:, COL2, None])[..., 0]
+    return out
+
+
+def rotation_from_action(action: np.ndarray | torch.Tensor):
+    """(...,11) -> (...,3,3) TCP rotation [c1, c2, c1 x c2] (columns)."""
+    lib = torch if isinstance(action, torch.Tensor) else np
+    c1, c2 = action[..., COL1], action[..., COL2]
+    c3 = torch.linalg.cross(c1, c2) if lib is torch else np.cross(c1, c2)
+    return lib.stack([c1, c2, c3], -1)
+
+
+def gripper_points(action: np.ndarray, finger_length: float, n: int = 8) -> np.ndarray:
+    """Points on both fingers' inner faces at both recorded widths, from an action.
+
+    A finger runs from the TCP back along the approach axis (-c3) for finger_length; its
+    contact line sits at TCP +- width/2 * c2. Returns (4n, 3). Used by tests (equivariance
+    of the action transform) and by plots (drawing the fingers)."""
+    R = rotation_from_action(action)
+    t = action[POS]
+    s = np.linspace(0.0, finger_length, n)
+    out = []
+    for w in (action[WIDTH_BEFORE], action[WIDTH_MIN]):
+        for side in (-1.0, 1.0):
+            out.append(t + side * w / 2 * R[:, 1] - s[:, None] * R[:, 2])
+    return np.concatenate(out)
+
+
+# ------------------------------------------------------------------- tensors for training
+
+
+@dataclass
+class TrainingData:
+    """Normalised clouds and actions of every state as tensors on one device, the
+    transition/state index sets of each split, and (optionally) each encoder's
+    neighbourhood indices computed once per state."""
+
+    points: torch.Tensor          # (S, N, 3) normalised
+    actions: torch.Tensor         # (S, 11) normalised, zeros where there is no action
+    normaliser: Normaliser
+    cloud: str
+    transitions: dict[str, torch.Tensor]
+    states: dict[str, torch.Tensor]
+    neighbourhoods: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    @classmethod
+    def build(cls, ds: PublishedDataset, cloud: str, normaliser: Normaliser, device: torch.device,
+              ae_states: str = "inputs") -> "TrainingData":
+        pts = torch.from_numpy(normaliser.points(ds.clouds(cloud).astype(np.float32))).float()
+        act = np.nan_to_num(normaliser.action(ds.action.astype(np.float32)), nan=0.0)
+        inputs_only = {"inputs": True, "all": False}[ae_states]
+        return cls(
+            points=pts.to(device), actions=torch.from_numpy(act).float().to(device),
+            normaliser=normaliser, cloud=cloud,
+            transitions={s: torch.from_numpy(ds.transitions(s)).to(device) for s in ("train", "test")},
+            states={s: torch.from_numpy(ds.states(s, inputs_only)).to(device) for s in ("train", "test")})
+
+    @torch.no_grad()
+    def cache_neighbourhoods(self, encoder, chunk: int = 16) -> None:
+        """Run encoder.neighbourhoods once per state and keep the indices (int16/int32)."""
+        parts: dict[str, list[torch.Tensor]] = {}
+        for a in range(0, len(self.points), chunk):
+            for k, v in (encoder.neighbourhoods(self.points[a:a + chunk]) or {}).items():
+                parts.setdefault(k, []).append(v.to(torch.int16 if self.points.shape[1] < 2 ** 15 else torch.int32))
+        self.neighbourhoods = {k: torch.cat(v) for k, v in parts.items()}
+
+    def neighbourhoods_of(self, rows: torch.Tensor) -> dict[str, torch.Tensor] | None:
+        if not self.neighbourhoods:
+            return None
+        return {k: v[rows].long() for k, v in self.neighbourhoods.items()}
+
+    def eval_split(self, kind: str) -> str:
+        """'test' when the split has any rows, else 'train' (tiny datasets)."""
+        table = self.transitions if kind == "transitions" else self.states
+        return "test" if len(table["test"]) else "train"

@@ -1,0 +1,130 @@
+"""Point-cloud kernels in plain torch: farthest point sampling, kNN, ball query, Chamfer.
+
+No torch_cluster / pyg-lib (not installable here). All functions are batched over a
+leading dimension B and return long indices into the second dimension.
+
+Invariance used by the training loop: FPS with a fixed start index, kNN and ball query
+depend only on pairwise distances, so they are unchanged by rotation about z and by
+mirroring. They are computed once per dataset cloud and reused for every augmented copy.
+
+Chamfer convention (the thesis, Achlioptas et al., pytorch3d):
+
+    CD(A, B) = mean_a min_b |a - b|^2  +  mean_b min_a |a - b|^2
+
+i.e. the SUM of both directions' MEAN SQUARED nearest-neighbour distances.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+
+def square_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(B,M,3), (B,N,3) -> (B,M,N) squared Euclidean distances (matmul form, clamped >= 0)."""
+    d = (a * a).sum(-1)[:, :, None] + (b * b).sum(-1)[:, None, :] - 2.0 * a @ b.transpose(1, 2)
+    return d.clamp_min_(0.0)
+
+
+def gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x (B,N,C), idx (B,...) long -> (B,...,C): x[b, idx[b, ...]]."""
+    B, N, C = x.shape
+    flat = idx.reshape(B, -1) + torch.arange(B, device=x.device)[:, None] * N
+    return x.reshape(B * N, C)[flat.reshape(-1)].reshape(*idx.shape, C)
+
+
+@torch.no_grad()
+def farthest_point_sample(points: torch.Tensor, n_samples: int, start: torch.Tensor | int = 0) -> torch.Tensor:
+    """(B,N,3) -> (B,n_samples) indices of a farthest point sampling.
+
+    `start` is the first index (an int for all clouds, or a (B,) tensor). Ties go to the
+    lowest index, so the result is deterministic.
+    """
+    B, N, _ = points.shape
+    if n_samples > N:
+        raise ValueError(f"cannot sample {n_samples} of {N} points")
+    device = points.device
+    rows = torch.arange(B, device=device)
+    current = torch.as_tensor(start, device=device, dtype=torch.long).expand(B).clone()
+    out = torch.empty(B, n_samples, dtype=torch.long, device=device)
+    nearest = torch.full((B, N), float("inf"), dtype=points.dtype, device=device)
+    for i in range(n_samples):
+        out[:, i] = current
+        d = (points - points[rows, current][:, None, :]).pow(2).sum(-1)
+        torch.minimum(nearest, d, out=nearest)
+        current = nearest.argmax(-1)
+    return out
+
+
+def n_sampled(n_points: int, ratio: float) -> int:
+    """How many points a ratio keeps (torch_cluster's rule: ceil(ratio * N))."""
+    return max(1, int(np.ceil(ratio * n_points - 1e-9)))
+
+
+@torch.no_grad()
+def knn(query: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
+    """(B,M,3), (B,N,3) -> (B,M,min(k,N)) indices of the nearest points, nearest first.
+
+    A query that is itself in `points` finds itself first (self is included)."""
+    k = min(k, points.shape[1])
+    return square_distance(query, points).topk(k, dim=-1, largest=False, sorted=True).indices
+
+
+@torch.no_grad()
+def ball_query(query: torch.Tensor, points: torch.Tensor, radius: float, k: int) -> torch.Tensor:
+    """(B,M,3), (B,N,3) -> (B,M,min(k,N)) indices of up to k points within `radius`.
+
+    As in PointNet++'s query_ball_point: the first k hits in index order; slots past the
+    last hit repeat the first hit (harmless under max pooling). A query with no point in
+    range gets its nearest point.
+    """
+    B, N, _ = points.shape
+    k = min(k, N)
+    d = square_distance(query, points)
+    order = torch.arange(N, device=points.device, dtype=torch.int32)
+    key = torch.where(d <= radius * radius, order, torch.tensor(N, dtype=torch.int32, device=points.device))
+    hits = key.topk(k, dim=-1, largest=False, sorted=True).values.long()
+    first = hits[..., :1]
+    empty = first == N
+    if empty.any():
+        first = torch.where(empty, d.argmin(-1, keepdim=True), first)
+    return torch.where(hits == N, first, hits)
+
+
+@torch.no_grad()
+def nearest_index(a: torch.Tensor, b: torch.Tensor, method: str = "auto") -> torch.Tensor:
+    """(B,N,3), (B,M,3) -> (B,N): index into b of each point of a's nearest neighbour.
+
+    method: "kdtree" (scipy cKDTree, CPU), "brute" (dense distance matrix), or "auto"
+    (kdtree for CPU tensors, brute on accelerators)."""
+    if method == "auto":
+        method = "kdtree" if a.device.type == "cpu" else "brute"
+    if method == "brute":
+        return square_distance(a, b).argmin(-1)
+    if method != "kdtree":
+        raise ValueError(f"unknown nearest-neighbour method {method!r} (kdtree, brute, auto)")
+    a_np = a.detach().cpu().numpy()
+    b_np = b.detach().cpu().numpy()
+    out = np.empty(a_np.shape[:2], dtype=np.int64)
+    for i in range(a_np.shape[0]):
+        out[i] = cKDTree(b_np[i]).query(a_np[i], k=1)[1]
+    return torch.from_numpy(out).to(a.device)
+
+
+def chamfer_distance(a: torch.Tensor, b: torch.Tensor, method: str = "auto") -> torch.Tensor:
+    """(B,N,3), (B,M,3) -> (B,) Chamfer distance, sum-of-mean-squared convention.
+
+    Nearest neighbours are found without gradients (KD-tree on CPU); the distances are
+    then recomputed in torch, so value and gradient equal the brute-force minimum's."""
+    ia = nearest_index(a, b, method)
+    ib = nearest_index(b, a, method)
+    d_ab = (a - gather(b, ia)).pow(2).sum(-1).mean(-1)
+    d_ba = (b - gather(a, ib)).pow(2).sum(-1).mean(-1)
+    return d_ab + d_ba
+
+
+def chamfer_brute(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Reference Chamfer (sum convention) from the full difference tensor; for tests."""
+    d = (a[:, :, None, :] - b[:, None, :, :]).pow(2).sum(-1)
+    return d.min(2).values.mean(-1) + d.min(1).values.mean(-1)

@@ -1,0 +1,318 @@
+"""Fine-tune every camera's extrinsic by ICP on the session's block recording (thesis
+4.1.1 "Calibration fine-tuning", fig. 4.1b). Hand-eye calibration leaves 5–8 mm errors;
+the ICP corrections close the layered surfaces they cause.
+
+Methods:
+- reference_camera (the thesis): the static camera that agrees best with the others stays
+  fixed and defines where the block is; each other camera is registered to it, then all
+  are refined jointly, each against the merged cloud of all the others.
+- block_mesh: the block's known mesh is placed on the merged block cloud (feature-based
+  global registration, then ICP); each camera is registered to the placed mesh, then
+  rounds of (re-place the mesh, re-register every camera) refine jointly. The block's true
+  shape replaces one camera's view as the reference, so no single camera's error is
+  inherited; the placement is the cameras' average, the only absolute datum there is.
+
+ICP is a point-to-plane Gauss-Newton in numpy on scipy's kd-tree rather than Open3D's:
+Open3D sums its normal equations across OpenMP threads in completion order, so its
+results can differ in the last bits from run to run, and outputs must be bit-identical."""
+
+from typing import Literal, NamedTuple
+
+import numpy as np
+import open3d as o3d
+import trimesh
+from pydantic import Field
+from scipy.spatial import cKDTree
+
+from stages.cloud import StageParams, o3d_cloud
+from stages.crop import Box
+from stages.errors import StageError
+from stages.merge import DEPTH_RANGE, DEPTH_RANGE_HELP, camera_kinds, camera_points, check_kinds, first_per_voxel
+from stages.merge import in_range, transform
+
+
+class CalibrateParams(StageParams):
+    method: Literal["reference_camera", "block_mesh"] = Field(
+        "reference_camera", description="reference_camera: the thesis method; block_mesh: register to the block's mesh"
+    )
+    reference: str | None = Field(
+        None, description="reference camera for reference_camera; None: the static camera that agrees best with the others"
+    )
+    region: Box = Field(
+        Box(z_min=0.006, z_max=0.15),
+        description="where the block stands; z_min above the platform top so the platform does not anchor ICP",
+    )
+    depth_range: dict[str, tuple[float, float]] = Field(DEPTH_RANGE, description=DEPTH_RANGE_HELP)
+    stride: int = Field(1, ge=1, description="use every stride-th pixel in each image direction")
+    voxel: float = Field(0.002, gt=0, description="ICP works on one point per voxel of this size, m")
+    max_distances: list[float] = Field(
+        [0.02, 0.01, 0.005], min_length=1, description="coarse-to-fine ICP correspondence cut-offs, m"
+    )
+    iterations: int = Field(30, ge=1, description="ICP iterations per cut-off")
+    joint_rounds: int = Field(3, ge=0, description="rounds of joint refinement at the finest cut-off")
+    feature_voxel: float = Field(0.005, gt=0, description="block_mesh: voxel for FPFH global registration, m")
+    ransac_trials: int = Field(20000, ge=1, description="block_mesh: RANSAC hypotheses for global registration")
+    mesh_points: int = Field(20000, ge=100, description="block_mesh: points sampled on the block mesh")
+    skip: list[str] = Field([], description="cameras left at their hand-eye pose (identity correction)")
+    min_points: int = Field(200, ge=3, description="fail when a calibrated camera sees fewer block points")
+
+
+class Registration(NamedTuple):
+    transform: np.ndarray
+    fitness: float
+    rmse: float
+
+
+def rotation(omega: np.ndarray) -> np.ndarray:
+    """Rodrigues: the rotation by |omega| radians about omega."""
+    angle = np.linalg.norm(omega)
+    if angle < 1e-15:
+        return np.eye(3)
+    k = omega / angle
+    cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
+
+
+def icp(source, target, target_normals, init, distances, iterations) -> Registration:
+    """Point-to-plane ICP of source onto target, coarse to fine over the distance cut-offs."""
+    tree = cKDTree(target)
+    current = init.copy()
+    for cutoff in distances:
+        for _ in range(iterations):
+            moved = transform(current, source)
+            dist, idx = tree.query(moved, distance_upper_bound=cutoff)
+            hit = np.isfinite(dist)
+            if hit.sum() < 6:
+                break
+            p, q, n = moved[hit], target[idx[hit]], target_normals[idx[hit]]
+            # Linearise about the source centroid: rotations about a far origin (the robot
+            # base) would couple with translation and condition the 6x6 system badly.
+            center = p.mean(axis=0)
+            a = np.hstack([np.cross(p - center, n), n])
+            b = np.einsum("ij,ij->i", q - p, n)
+            x = np.linalg.lstsq(np.einsum("ni,nj->ij", a, a), np.einsum("ni,n->i", a, b), rcond=None)[0]
+            step = np.eye(4)
+            step[:3, :3] = rotation(x[:3])
+            step[:3, 3] = center + x[3:] - step[:3, :3] @ center
+            current = step @ current
+            if np.linalg.norm(x) < 1e-9:
+                break
+    return score(tree, source, current, distances[-1])
+
+
+def score(tree: cKDTree, source: np.ndarray, t: np.ndarray, cutoff: float) -> Registration:
+    """Fitness (share of source points with a target point within cutoff) and their RMSE."""
+    dist, _ = tree.query(transform(t, source), distance_upper_bound=cutoff)
+    hit = np.isfinite(dist)
+    rmse = float(np.sqrt(np.mean(dist[hit] ** 2))) if hit.any() else None
+    return Registration(t, float(hit.mean()), rmse)
+
+
+def normals(points: np.ndarray, radius: float) -> np.ndarray:
+    pcd = o3d_cloud(points)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
+    return np.asarray(pcd.normals)
+
+
+def kabsch(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Batched least-squares rigid transforms (B,4,4) taking point sets p (B,k,3) onto q."""
+    cp, cq = p.mean(axis=1, keepdims=True), q.mean(axis=1, keepdims=True)
+    u, _, vt = np.linalg.svd(np.swapaxes(p - cp, 1, 2) @ (q - cq))
+    d = np.sign(np.linalg.det(np.swapaxes(vt, 1, 2) @ np.swapaxes(u, 1, 2)))
+    fix = np.tile(np.eye(3), (len(p), 1, 1))
+    fix[:, 2, 2] = d
+    r = np.swapaxes(vt, 1, 2) @ fix @ np.swapaxes(u, 1, 2)
+    out = np.tile(np.eye(4), (len(p), 1, 1))
+    out[:, :3, :3] = r
+    out[:, :3, 3] = cq[:, 0] - np.einsum("bij,bj->bi", r, cp[:, 0])
+    return out
+
+
+def fpfh(points: np.ndarray, point_normals: np.ndarray, voxel: float) -> np.ndarray:
+    pcd = o3d_cloud(points)
+    pcd.normals = o3d.utility.Vector3dVector(point_normals)
+    search = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)
+    return np.asarray(o3d.pipelines.registration.compute_fpfh_feature(pcd, search).data).T
+
+
+def global_registration(source, source_normals, target, target_normals, voxel, trials, rng) -> np.ndarray:
+    """RANSAC over mutual FPFH matches, our own so that `rng` makes it reproducible.
+
+    Both normal sets must face outward (towards the viewer): FPFH depends on their sign."""
+    s_keep, t_keep = first_per_voxel(source, voxel), first_per_voxel(target, voxel)
+    s, t = source[s_keep], target[t_keep]
+    fs = fpfh(s, source_normals[s_keep], voxel)
+    ft = fpfh(t, target_normals[t_keep], voxel)
+    _, s2t = cKDTree(ft).query(fs)
+    _, t2s = cKDTree(fs).query(ft)
+    mutual = np.flatnonzero(t2s[s2t] == np.arange(len(s)))
+    if len(mutual) < 3:
+        raise StageError(f"calibrate: only {len(mutual)} feature matches between block cloud and mesh, need ≥ 3")
+    src, dst = s[mutual], t[s2t[mutual]]
+    picks = rng.integers(0, len(src), size=(trials, 3))
+    p, q = src[picks], dst[picks]
+    # Rigid motions preserve edge lengths: discard samples whose triangles disagree.
+    lp = np.linalg.norm(p - np.roll(p, 1, axis=1), axis=2)
+    lq = np.linalg.norm(q - np.roll(q, 1, axis=1), axis=2)
+    similar = np.all(np.minimum(lp, lq) > 0.9 * np.maximum(lp, lq), axis=1)
+    if not similar.any():
+        raise StageError("calibrate: no consistent feature triple between block cloud and mesh; check region and mesh scale")
+    hypotheses = kabsch(p[similar], q[similar])
+    votes = np.concatenate([
+        (np.linalg.norm(np.einsum("bij,nj->bni", h[:, :3, :3], src) + h[:, None, :3, 3] - dst, axis=2) < 2 * voxel).sum(axis=1)
+        for h in np.array_split(hypotheses, max(1, len(hypotheses) // 1000))
+    ])
+    # Rank by matches, then judge the best few by overlap of the whole cloud.
+    tree = cKDTree(t)
+    ranked = np.argsort(-votes, kind="stable")[:10]
+    fitness = [score(tree, s, hypotheses[b], 2 * voxel).fitness for b in ranked]
+    return hypotheses[ranked[int(np.argmax(fitness))]]
+
+
+def block_clouds(block: dict, params: CalibrateParams) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per camera: its block points in the base frame (hand-eye pose, cropped, voxelised) and its pose."""
+    kinds = camera_kinds(block, "calibrate")
+    check_kinds(kinds, params.depth_range, "calibrate")
+    unknown = [c for c in params.skip if c not in kinds]
+    if unknown:
+        raise StageError(f"calibrate: skip names unknown cameras {unknown} (cameras: {list(kinds)})")
+    clouds = {}
+    for camera, kind in kinds.items():
+        points, _, _ = camera_points(block, camera, params.stride, "calibrate")
+        pose = np.asarray(block[f"cams/{camera}/pose"], dtype=np.float64)
+        base = transform(pose, points[in_range(points, params.depth_range[kind])])
+        base = base[params.region.contains(base)]
+        base = base[first_per_voxel(base, params.voxel)]
+        if camera not in params.skip and len(base) < params.min_points:
+            raise StageError(
+                f"calibrate: camera {camera!r} sees {len(base)} block points in the region, need ≥ {params.min_points}; "
+                "check region, or list the camera under skip"
+            )
+        clouds[camera] = (base, pose)
+    return clouds
+
+
+def pick_reference(clouds: dict, kinds: dict[str, str], params: CalibrateParams) -> str:
+    """The static camera whose block points lie closest to the other cameras' points."""
+    if params.reference is not None:
+        if params.reference not in clouds or params.reference in params.skip:
+            raise StageError(f"calibrate: reference {params.reference!r} is not a calibrated camera ({list(clouds)})")
+        return params.reference
+    candidates = [c for c in clouds if kinds[c] == "static" and c not in params.skip] or [
+        c for c in clouds if c not in params.skip
+    ]
+    agreement = {}
+    for camera in candidates:
+        others = np.concatenate([clouds[o][0] for o in clouds if o != camera])
+        dist, _ = cKDTree(others).query(clouds[camera][0], distance_upper_bound=params.max_distances[0])
+        # Mean over the overlap only, so a camera is judged by alignment, not by view size.
+        close = dist[np.isfinite(dist)]
+        agreement[camera] = float(close.mean()) if len(close) else float("inf")
+    return min(candidates, key=lambda c: agreement[c])
+
+
+def register_to_reference(clouds: dict, active: list[str], reference: str, params: CalibrateParams) -> dict:
+    radius = 3 * params.voxel
+    corrections = {c: np.eye(4) for c in clouds}
+
+    def others(camera: str) -> np.ndarray:
+        return np.concatenate([transform(corrections[o], clouds[o][0]) for o in clouds if o != camera])
+
+    ref_points = clouds[reference][0]
+    ref_normals = normals(ref_points, radius)
+    moving = [c for c in active if c != reference]
+    for camera in moving:
+        corrections[camera] = icp(
+            clouds[camera][0], ref_points, ref_normals, np.eye(4), params.max_distances, params.iterations
+        ).transform
+    for _ in range(params.joint_rounds):
+        for camera in moving:
+            model = others(camera)
+            corrections[camera] = icp(
+                clouds[camera][0], model, normals(model, radius), corrections[camera],
+                params.max_distances[-1:], params.iterations,
+            ).transform
+    # Score every camera, the reference included, against all the others.
+    cutoff = params.max_distances[-1]
+    return {c: score(cKDTree(others(c)), clouds[c][0], corrections[c], cutoff) for c in active}
+
+
+def sample_block_mesh(path: str, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        mesh = trimesh.load(path, force="mesh")
+    except (OSError, ValueError) as error:
+        raise StageError(f"calibrate: cannot read block mesh {path}: {error}") from error
+    if len(mesh.faces) == 0:
+        raise StageError(f"calibrate: block mesh {path} has no faces")
+    points, faces = trimesh.sample.sample_surface(mesh, count, seed=rng)
+    return np.asarray(points, dtype=np.float64), np.asarray(mesh.face_normals[faces], dtype=np.float64)
+
+
+def register_to_mesh(clouds: dict, active: list[str], mesh_path: str, params: CalibrateParams, rng) -> tuple[dict, np.ndarray]:
+    mesh_points, mesh_normals = sample_block_mesh(mesh_path, params.mesh_points, rng)
+    merged = np.concatenate([clouds[c][0] for c in active])
+    # Observed surfaces face their camera: orient the cloud's normals so, as the mesh's are.
+    seen_from = np.concatenate([np.broadcast_to(clouds[c][1][:3, 3], clouds[c][0].shape) for c in active])
+    merged_normals = normals(merged, 3 * params.feature_voxel)
+    flip = np.einsum("ij,ij->i", merged_normals, seen_from - merged) < 0
+    merged_normals[flip] *= -1
+    # to_mesh maps the base frame onto the block's frame: registering the observed cloud
+    # onto the complete mesh gives every observed point a true counterpart.
+    to_mesh = global_registration(
+        merged, merged_normals, mesh_points, mesh_normals, params.feature_voxel, params.ransac_trials, rng
+    )
+    fits = {}
+    for round_index in range(params.joint_rounds + 1):
+        distances = params.max_distances if round_index == 0 else params.max_distances[-1:]
+        merged = np.concatenate([transform(fits[c].transform, clouds[c][0]) if c in fits else clouds[c][0] for c in active])
+        to_mesh = icp(merged, mesh_points, mesh_normals, to_mesh, distances, params.iterations).transform
+        placed = np.linalg.inv(to_mesh)
+        placed_points, placed_normals = transform(placed, mesh_points), mesh_normals @ placed[:3, :3].T
+        for camera in active:
+            init = fits[camera].transform if camera in fits else np.eye(4)
+            fits[camera] = icp(clouds[camera][0], placed_points, placed_normals, init, distances, params.iterations)
+    return fits, np.linalg.inv(to_mesh)
+
+
+def angle_deg(t: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(t[:3, :3]) - 1) / 2, -1.0, 1.0))))
+
+
+def calibrate(block: dict, block_mesh: list[str], params: CalibrateParams, seed: int = 0) -> dict:
+    clouds = block_clouds(block, params)
+    kinds = camera_kinds(block, "calibrate")
+    active = [c for c in clouds if c not in params.skip]
+    attrs = {"method": params.method, "cameras": list(clouds)}
+    if params.method == "reference_camera":
+        attrs["reference"] = pick_reference(clouds, kinds, params)
+        fits = register_to_reference(clouds, active, attrs["reference"], params)
+    else:
+        if not block_mesh:
+            raise StageError("calibrate: method block_mesh needs the block's mesh as source block_mesh[0]")
+        fits, block_pose = register_to_mesh(clouds, active, block_mesh[0], params, np.random.default_rng(seed))
+        attrs["block_pose"] = block_pose.tolist()
+    # Corrections are reported at the platform centre: a rotation about the far-away base
+    # origin would otherwise read as a large translation.
+    center = np.array([*params.region.center, (params.region.z_min + params.region.z_max) / 2])
+    corrections, corrections_cam, refined, per_camera = [], [], [], {}
+    for camera, (points, pose) in clouds.items():
+        fit = fits.get(camera, Registration(np.eye(4), None, None))
+        corrections.append(fit.transform)
+        corrections_cam.append(np.linalg.inv(pose) @ fit.transform @ pose)
+        refined.append(fit.transform @ pose)
+        per_camera[camera] = {
+            "correction_mm": float(np.linalg.norm(transform(fit.transform, center[None])[0] - center) * 1000),
+            "correction_deg": angle_deg(fit.transform),
+            "fitness": fit.fitness,
+            "rmse_mm": None if fit.rmse is None else fit.rmse * 1000,
+            "points": len(points),
+            "skipped": camera in params.skip,
+        }
+    attrs.update(per_camera=per_camera, points_in=sum(len(p) for p, _ in clouds.values()),
+                 points_out=sum(len(clouds[c][0]) for c in active))
+    return {
+        "corrections": np.stack(corrections),
+        "corrections_cam": np.stack(corrections_cam),
+        "refined_poses": np.stack(refined),
+        "attrs": attrs,
+    }

@@ -1,0 +1,60 @@
+"""What the point-cloud stages share: the artifact layout, the parameter base class,
+subsetting that keeps the per-point arrays together, and the too-few-points failure.
+
+A cloud artifact holds `points` (N,3) float32 metres in the robot base frame and,
+until FPS, `colors` (N,3) uint8 RGB and `camera` (N,) int16 camera index."""
+
+import numpy as np
+import open3d as o3d
+from pydantic import BaseModel, ConfigDict
+from scipy.spatial import cKDTree
+
+from stages.errors import StageError
+
+PER_POINT = ("points", "colors", "camera")
+
+
+class StageParams(BaseModel):
+    """Base of every parameter model: unknown keys in a config are errors, not ignored."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+def points_of(artifact: dict, step: str) -> np.ndarray:
+    """The artifact's (N,3) points, checked, as float64 for the geometry libraries."""
+    if "points" not in artifact:
+        raise StageError(f"{step}: input has no 'points' array (has {sorted(k for k in artifact if k != 'attrs')})")
+    points = np.asarray(artifact["points"])
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise StageError(f"{step}: 'points' must be (N,3), got {points.shape}")
+    return points.astype(np.float64)
+
+
+def subset(artifact: dict, keep: np.ndarray) -> dict:
+    """The per-point arrays of `artifact` restricted to `keep` (mask or indices), in order."""
+    return {name: np.ascontiguousarray(artifact[name][keep]) for name in PER_POINT if name in artifact}
+
+
+def cloud_arrays(points: np.ndarray, colors: np.ndarray, camera: np.ndarray) -> dict:
+    """The canonical dtypes of a cloud artifact."""
+    return {
+        "points": np.ascontiguousarray(points, dtype=np.float32),
+        "colors": np.ascontiguousarray(colors, dtype=np.uint8),
+        "camera": np.ascontiguousarray(camera, dtype=np.int16),
+    }
+
+
+def require(step: str, kept: int, total: int, need: int) -> None:
+    """Fail the state when a step leaves fewer points than the next steps need."""
+    if kept < need:
+        raise StageError(f"{step}: {kept} of {total} points kept, need ≥ {need}")
+
+
+def o3d_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+
+
+def spacing(points: np.ndarray) -> float:
+    """Median nearest-neighbour distance: the cloud's sampling density as a length."""
+    distances, _ = cKDTree(points).query(points, k=2)
+    return float(np.median(distances[:, 1]))

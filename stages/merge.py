@@ -1,0 +1,136 @@
+"""Merge all cameras into one coloured cloud in the robot base frame (thesis 4.1.3,
+fig. 4.1a/b): deproject each depth image with its intrinsics (or take the camera's
+PointCloud2 points), drop readings outside the camera model's valid depth range, and
+move the points by the camera's pose, refined by `calibrate`'s corrections when given.
+
+Colour is assumed registered to depth (same H×W), as the RealSense driver publishes
+with `align_depth`; `camera` records which camera saw each point."""
+
+import numpy as np
+from pydantic import Field
+
+from stages.cloud import StageParams, cloud_arrays, require
+from stages.errors import StageError
+
+
+# Valid depth per camera kind: the thesis rig's D435i static cameras and D405 wrist cameras.
+DEPTH_RANGE = {"static": (0.3, 3.0), "wrist": (0.07, 0.5)}
+DEPTH_RANGE_HELP = "valid depth (min, max) in m per camera kind: D435i static 0.3–3 m, D405 wrist 0.07–0.5 m"
+
+
+class MergeParams(StageParams):
+    depth_range: dict[str, tuple[float, float]] = Field(DEPTH_RANGE, description=DEPTH_RANGE_HELP)
+    stride: int = Field(1, ge=1, description="use every stride-th pixel in each image direction, to bound size")
+    voxel: float = Field(0.0, ge=0, description="keep one point per voxel of this size, m (the first seen); 0: off")
+    min_points: int = Field(200, ge=1, description="fail the state when fewer points are left")
+
+
+def camera_kinds(artifact: dict, step: str) -> dict[str, str]:
+    """Camera name -> kind; the ingest attrs give kinds as a mapping or a list parallel to cameras."""
+    attrs = artifact.get("attrs", {})
+    cameras, kinds = attrs.get("cameras"), attrs.get("kinds")
+    if not cameras or kinds is None:
+        raise StageError(f"{step}: input attrs need 'cameras' and 'kinds', got keys {sorted(attrs)}")
+    if isinstance(kinds, dict):
+        missing = [c for c in cameras if c not in kinds]
+        if missing:
+            raise StageError(f"{step}: attrs 'kinds' has no entry for cameras {missing}")
+        return {c: kinds[c] for c in cameras}
+    if len(kinds) != len(cameras):
+        raise StageError(f"{step}: {len(kinds)} kinds for {len(cameras)} cameras in attrs")
+    return dict(zip(cameras, kinds))
+
+
+def deproject(depth_m: np.ndarray, K: np.ndarray, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole back-projection of a depth image (optical frame: x right, y down, z forward).
+
+    Returns (N,3) float64 points of the pixels with a reading, and their flat pixel indices."""
+    v, u = np.mgrid[0 : depth_m.shape[0] : stride, 0 : depth_m.shape[1] : stride]
+    z = depth_m[v, u].astype(np.float64)
+    has_reading = np.isfinite(z) & (z > 0)
+    z, u, v = z[has_reading], u[has_reading], v[has_reading]
+    x = (u - K[0, 2] - K[0, 1] * (v - K[1, 2]) / K[1, 1]) * z / K[0, 0]
+    y = (v - K[1, 2]) * z / K[1, 1]
+    return np.stack([x, y, z], axis=1), v * depth_m.shape[1] + u
+
+
+def camera_points(artifact: dict, camera: str, stride: int, step: str) -> tuple[np.ndarray, np.ndarray, int]:
+    """One camera's points in its optical frame, their RGB, and how many readings it offered."""
+    prefix = f"cams/{camera}/"
+    if prefix + "points" in artifact:
+        points = np.asarray(artifact[prefix + "points"], dtype=np.float64)
+        colors = np.asarray(artifact[prefix + "colors"], dtype=np.uint8)
+        finite = np.all(np.isfinite(points), axis=1)
+        return points[finite], colors[finite], len(points)
+    if prefix + "depth" not in artifact:
+        raise StageError(f"{step}: camera {camera!r} has neither {prefix}depth nor {prefix}points")
+    depth, color = artifact[prefix + "depth"], artifact[prefix + "color"]
+    if color.shape[:2] != depth.shape:
+        raise StageError(
+            f"{step}: camera {camera!r} colour {color.shape[:2]} and depth {depth.shape} differ; "
+            "colour must be registered to depth"
+        )
+    points, flat = deproject(depth, np.asarray(artifact[prefix + "K"], dtype=np.float64), stride)
+    return points, color.reshape(-1, 3)[flat], depth[::stride, ::stride].size
+
+
+def in_range(points_cam: np.ndarray, depth_range: tuple[float, float]) -> np.ndarray:
+    return (points_cam[:, 2] >= depth_range[0]) & (points_cam[:, 2] <= depth_range[1])
+
+
+def transform(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points @ pose[:3, :3].T + pose[:3, 3]
+
+
+def refined_pose(artifact: dict, camera: str, calibrate: dict | None, step: str) -> np.ndarray:
+    """The camera's pose (camera -> base), with the session's ICP correction applied.
+
+    The correction is applied in the camera frame (pose @ corrections_cam): for a static
+    camera this equals corrections @ pose, and for a wrist camera it moves with the hand,
+    so a correction found at the block recording's arm pose holds at every other one."""
+    pose = np.asarray(artifact[f"cams/{camera}/pose"], dtype=np.float64)
+    if calibrate is None:
+        return pose
+    cameras = calibrate["attrs"]["cameras"]
+    if camera not in cameras:
+        raise StageError(f"{step}: camera {camera!r} has no calibration (calibrated: {cameras})")
+    return pose @ calibrate["corrections_cam"][cameras.index(camera)]
+
+
+def first_per_voxel(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Sorted indices of the first point in each occupied voxel (deterministic, keeps real colours)."""
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return np.sort(first)
+
+
+def check_kinds(kinds: dict[str, str], depth_range: dict, step: str) -> None:
+    unknown = sorted({k for k in kinds.values() if k not in depth_range})
+    if unknown:
+        raise StageError(f"{step}: no depth_range for camera kinds {unknown} (configured: {sorted(depth_range)})")
+
+
+def merge(ingest: dict, calibrate: dict | None, params: MergeParams) -> dict:
+    kinds = camera_kinds(ingest, "merge")
+    check_kinds(kinds, params.depth_range, "merge")
+    parts, per_camera, offered = [], {}, 0
+    for index, (camera, kind) in enumerate(kinds.items()):
+        points, colors, readings = camera_points(ingest, camera, params.stride, "merge")
+        keep = in_range(points, params.depth_range[kind])
+        base = transform(refined_pose(ingest, camera, calibrate, "merge"), points[keep])
+        parts.append((base, colors[keep], np.full(len(base), index, dtype=np.int16)))
+        per_camera[camera] = int(keep.sum())
+        offered += readings
+    points, colors, camera_index = (np.concatenate(column) for column in zip(*parts))
+    if params.voxel > 0:
+        kept = first_per_voxel(points, params.voxel)
+        points, colors, camera_index = points[kept], colors[kept], camera_index[kept]
+    require("merge", len(points), offered, params.min_points)
+    attrs = {
+        "points_in": offered,
+        "points_out": len(points),
+        "cameras": list(kinds),
+        "points_per_camera": per_camera,
+        "calibrated": calibrate is not None,
+    }
+    return {**cloud_arrays(points, colors, camera_index), "attrs": attrs}
