@@ -231,6 +231,10 @@ def build(planner: Planner, executor: Executor, reporter: Reporter | None = None
                 res.fresh += 1
             elif d.status in ("blocked", "pending"):
                 res.skipped.append(d)
+            elif d.reason is not None and d.reason.kind == "corrupt":
+                store.remove_artifact(d.stage, d.key)  # never restore bytes that failed verify
+                planner.remember(d)
+                todo.append(d)
             elif _restore(store, d):
                 planner.remember(d)
                 res.restored.append(d)

@@ -50,6 +50,13 @@ class Message:
     offset: float   # the bag's clock offset, for stamps nested inside the message (tf)
 
 
+def where(partition: dict | None) -> str:
+    """How errors name the partition: the episode (and state) or the session."""
+    p = partition or {}
+    parts = [f"{k} {p[k]!r}" for k in ("session", "episode", "state") if p.get(k) is not None]
+    return ", ".join(parts) if parts else "recording"
+
+
 def bag_path(path: str | Path) -> Path:
     """The path rosbags opens: a ROS1 .bag file, or a ROS2 bag's directory (given it or a file in it)."""
     p = Path(path)

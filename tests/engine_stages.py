@@ -1,5 +1,7 @@
 """Cheap stages for engine tests: no point clouds, just bytes and counts."""
 
+import time
+
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
@@ -13,6 +15,7 @@ class ScaleParams(BaseModel):
     factor: float = 1.0
     states: int = 3
     fail_on: str = ""
+    delay: float = 0.0
 
 
 def read(files: list[str], partition: dict, params: ScaleParams) -> dict:
@@ -30,6 +33,7 @@ def per_state(read: dict, partition: dict, params: ScaleParams, seed: int) -> di
     CALLS.append(("per_state", f"{partition['episode']}/{partition['state']}"))
     if f"{partition['episode']}/{partition['state']}" == params.fail_on:
         raise StageError("injected state failure")
+    time.sleep(params.delay)
     k = int(partition["state"])
     v = read["values"]
     rng = np.random.default_rng(seed)

@@ -76,10 +76,12 @@ def _jacobian(links: np.ndarray, p_hand: np.ndarray) -> np.ndarray:
 
 
 def solve_ik(T_target_hand: np.ndarray, q_init: np.ndarray, iters: int = 200, tol: float = 1e-7) -> np.ndarray:
-    """Damped least squares IK for the hand pose, with a null-space pull to Q_READY.
+    """Damped least squares IK for the hand pose.
 
-    Raises ValueError when the pose is not reached (the rig only asks for poses
-    well inside the workspace, so this indicates a planning bug)."""
+    While far from the target a null-space term pulls the redundant joint towards
+    Q_READY (so the elbow stays in a natural place); close to it, plain Newton steps
+    converge quadratically.  Raises ValueError when the pose is not reached (the rig
+    only asks for poses well inside the workspace, so this indicates a planning bug)."""
     q = np.array(q_init, float)
     for _ in range(iters):
         links = link_poses(q)[0]
@@ -87,12 +89,15 @@ def solve_ik(T_target_hand: np.ndarray, q_init: np.ndarray, iters: int = 200, to
         err = np.concatenate(
             [T_target_hand[:3, 3] - T[:3, 3], Rotation.from_matrix(T_target_hand[:3, :3] @ T[:3, :3].T).as_rotvec()]
         )
-        if np.linalg.norm(err) < tol:
+        err_norm = np.linalg.norm(err)
+        if err_norm < tol:
             return q
         J = _jacobian(links, T[:3, 3])
-        J_pinv = J.T @ np.linalg.inv(J @ J.T + 1e-6 * np.eye(6))
-        null = (np.eye(7) - J_pinv @ J) @ (0.1 * (Q_READY - q))
-        q = np.clip(q + J_pinv @ err + null, JOINT_LOWER, JOINT_UPPER)
+        J_pinv = J.T @ np.linalg.inv(J @ J.T + 1e-8 * np.eye(6))
+        step = J_pinv @ err
+        if err_norm > 1e-4:
+            step += (np.eye(7) - J_pinv @ J) @ (0.1 * (Q_READY - q))
+        q = np.clip(q + step, JOINT_LOWER, JOINT_UPPER)
     raise ValueError(f"Panda IK did not converge for hand pose\n{T_target_hand}\n(residual {np.linalg.norm(err):.2e})")
 
 

@@ -1,0 +1,86 @@
+"""Estimate the dough's unseen bottom (thesis 4.1.4, figs. 4.1g and 4.2): project the
+surface onto the platform plane like a shadow, fill that shadow into a footprint, and
+cover the footprint with floor points as dense as the surface, so meshing sees a closed
+shell instead of a cloud with a hole where the dough meets the platform.
+
+The footprint is an occupancy grid: the projected points marked on a fine grid, then a
+morphological closing bridges the gaps between neighbouring projections. Projected points
+alone would leave a sparse, hole-riddled floor. Cell (i, j) covers
+x in origin[0] + [i, i+1)·resolution and y in origin[1] + [j, j+1)·resolution."""
+
+import numpy as np
+from pydantic import Field
+from scipy import ndimage
+
+from stages.cloud import StageParams, points_of, spacing
+
+
+class FloorParams(StageParams):
+    plane_z: float = Field(0.003, description="height of the platform top, m (thesis rig: a 3 mm platform on the table)")
+    resolution: float = Field(0.0005, gt=0, description="footprint grid cell, m")
+    closing_radius: float | None = Field(
+        None, gt=0, description="closing radius that bridges gaps between projected points, m; None: the point spacing"
+    )
+    spacing: float | None = Field(
+        None, gt=0, description="floor point spacing, m; None: the surface's median nearest-neighbour distance"
+    )
+
+
+def disk(radius_cells: float) -> np.ndarray:
+    r = int(np.ceil(radius_cells))
+    i, j = np.mgrid[-r : r + 1, -r : r + 1]
+    return i**2 + j**2 <= radius_cells**2
+
+
+def cells(xy: np.ndarray, origin: np.ndarray, resolution: float) -> np.ndarray:
+    return np.floor((xy - origin) / resolution).astype(np.int64)
+
+
+def inside(footprint: np.ndarray, origin: np.ndarray, resolution: float, xy: np.ndarray) -> np.ndarray:
+    """Whether each (x, y) falls in an occupied footprint cell (outside the grid: no)."""
+    ij = cells(xy, origin, resolution)
+    on_grid = np.all((ij >= 0) & (ij < footprint.shape), axis=1)
+    hit = np.zeros(len(xy), dtype=bool)
+    hit[on_grid] = footprint[ij[on_grid, 0], ij[on_grid, 1]]
+    return hit
+
+
+def footprint_of(xy: np.ndarray, resolution: float, closing_radius: float) -> tuple[np.ndarray, np.ndarray]:
+    # Pad by the closing radius: scipy's erosion treats the border as empty, which would
+    # otherwise eat into a footprint that touches the grid edge.
+    pad = (np.ceil(closing_radius / resolution) + 2) * resolution
+    origin = xy.min(axis=0) - pad
+    shape = tuple(np.ceil((xy.max(axis=0) + pad - origin) / resolution).astype(int))
+    grid = np.zeros(shape, dtype=bool)
+    ij = cells(xy, origin, resolution)
+    grid[ij[:, 0], ij[:, 1]] = True
+    return ndimage.binary_closing(grid, structure=disk(closing_radius / resolution)), origin
+
+
+def floor(cloud: dict, params: FloorParams) -> dict:
+    points = points_of(cloud, "floor")
+    step = params.spacing or spacing(points)
+    footprint, origin = footprint_of(points[:, :2], params.resolution, params.closing_radius or step)
+    # A lattice at the surface's spacing over the grid; its nodes in the footprint are the floor.
+    extent = origin + np.asarray(footprint.shape) * params.resolution
+    gx, gy = np.meshgrid(np.arange(origin[0] + step / 2, extent[0], step), np.arange(origin[1] + step / 2, extent[1], step), indexing="ij")
+    lattice = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    lattice = lattice[inside(footprint, origin, params.resolution, lattice)]
+    floor_points = np.column_stack([lattice, np.full(len(lattice), params.plane_z)]).astype(np.float32)
+    attrs = {
+        "points_in": len(points),
+        "points_out": len(points) + len(floor_points),
+        "floor_points": len(floor_points),
+        "spacing_mm": step * 1000,
+        "footprint_area_m2": float(footprint.sum() * params.resolution**2),
+        # Far above zero means plane_z or the crop is off: the floor would float under the dough.
+        "gap_to_plane_mm": float((points[:, 2].min() - params.plane_z) * 1000),
+    }
+    return {
+        "points": np.concatenate([np.asarray(cloud["points"], dtype=np.float32), floor_points]),
+        "floor_points": floor_points,
+        "footprint": footprint,
+        "footprint_origin": origin,
+        "footprint_resolution": np.asarray(params.resolution, dtype=np.float64),
+        "attrs": attrs,
+    }

@@ -1,0 +1,230 @@
+"""Key frames and grasp actions from the robot state alone (thesis 4.1.2 and 4.3.2).
+
+The only pass over a whole episode: it reads /joint_states and /tf (a few MB), never an
+image. The finger width w(t) is the sum of the finger joints.
+
+- Grasp start: the last sample before the fingers start closing. The thesis rule is
+  "velocity zero, acceleration non-zero"; on the smoothed width we find closing phases
+  (dw/dt < -velocity_eps), keep those whose onset accelerates by at least accel_eps and
+  that close by at least min_close, then step back to the last raw sample still on the
+  rest plateau (within the measured width noise), because smoothing blurs the onset
+  earlier, when the arm may still be descending.
+- Grasp end: the last sample at the minimum width (fingers closest, about to reopen).
+- Dough states: a hover frame is a sample at the centre of a hover_still_time window in
+  which the hand moves slower than hover_speed, with the hand at least hover_min_lift
+  above its height at the grasp. P_0 is the last hover frame before the first grasp;
+  P_{i+1} the first hover frame after grasp i ends (and before grasp i+1).
+- Action per grasp: TCP position in the base frame, the first and second column of the
+  TCP rotation, the width before the grasp and the minimum width (11 floats).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from stages.bagio import Recording, TfBuffer, where
+from stages.errors import StageError
+from stages.recording import RecordingSpec, RobotSpec
+
+# Width changes below this are not motion even on noise-free data (encoder resolution).
+WIDTH_RESOLUTION_M = 1e-6
+# Median absolute deviation -> standard deviation for Gaussian noise.
+MAD_TO_SIGMA = 1.4826
+# A raw sample within this many noise sigmas of the rest width still counts as at rest.
+REST_SIGMAS = 4.0
+
+
+class KeyframeParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    recording: RecordingSpec = Field(default_factory=RecordingSpec, description="the recording description")
+    smooth_window: float = Field(0.05, gt=0, description="moving-average window (s) for width and hand position before differentiating")
+    velocity_eps: float = Field(0.005, gt=0, description="finger-width speed (m/s) below which the fingers are at rest")
+    accel_eps: float = Field(0.05, ge=0, description="width acceleration (m/s^2) a grasp onset must reach; slower creeping is not a grasp")
+    min_close: float = Field(0.005, gt=0, description="minimum width decrease (m) for a closing to count as a grasp")
+    hover_speed: float = Field(0.005, gt=0, description="hand speed (m/s) below which the arm is still")
+    hover_still_time: float = Field(0.2, gt=0, description="length (s) of the still window centred on a hover frame")
+    hover_min_lift: float = Field(0.02, description="height (m) of the hand above its grasp height for a hover frame")
+
+
+@dataclass(frozen=True)
+class Grasp:
+    start: int          # index into the width trace
+    end: int
+    width_before: float
+    width_min: float
+
+
+def read_finger_width(rec: Recording, robot: RobotSpec) -> tuple[np.ndarray, np.ndarray, str]:
+    """(times, width, bag file) from the joint-states topic; width = sum of the finger joints."""
+    times, widths, index, bag = [], [], {}, ""
+    for m in rec.read(robot.joint_states):
+        names = tuple(m.msg.name)
+        if names not in index:
+            index[names] = [names.index(j) for j in robot.finger_joints] if set(robot.finger_joints) <= set(names) else None
+        idx = index[names]
+        if idx is None:
+            continue
+        pos = np.asarray(m.msg.position)
+        times.append(m.stamp)
+        widths.append(float(sum(pos[i] for i in idx)))
+        bag = m.bag
+    if not times:
+        seen = sorted({n for names in index for n in names})
+        raise StageError(f"{rec.context}: no {robot.joint_states} message in {rec.names()} carries all of "
+                         f"{robot.finger_joints}; joint names seen: {seen or 'none (topic empty)'}")
+    t, w = np.asarray(times), np.asarray(widths)
+    order = np.argsort(t, kind="stable")
+    t, w = t[order], w[order]
+    keep = np.append(True, np.diff(t) > 0)   # repeated stamps carry no new information
+    return t[keep], w[keep], bag
+
+
+def smooth(x: np.ndarray, n: int) -> np.ndarray:
+    """Centred moving average over n samples (odd), edges padded with the end values."""
+    if n <= 1:
+        return x.astype(np.float64)
+    pad = [(n // 2, n // 2)] + [(0, 0)] * (x.ndim - 1)
+    c = np.cumsum(np.pad(x.astype(np.float64), pad, mode="edge"), axis=0)
+    c = np.concatenate([np.zeros((1,) + x.shape[1:]), c])
+    return (c[n:] - c[:-n]) / n
+
+
+def window_samples(t: np.ndarray, seconds: float) -> int:
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+    return max(1, int(round(seconds / dt))) | 1
+
+
+def _runs(labels: np.ndarray) -> list[tuple[int, int, int]]:
+    """(sign, first, last) of the motion phases, with rests between same-sign runs merged."""
+    runs = []
+    for i in np.flatnonzero(labels):
+        s = int(labels[i])
+        if runs and runs[-1][0] == s:
+            runs[-1][2] = int(i)
+        else:
+            runs.append([s, int(i), int(i)])
+    return [tuple(r) for r in runs]
+
+
+def detect_grasps(t: np.ndarray, w: np.ndarray, p: KeyframeParams) -> tuple[list[Grasp], dict]:
+    """Grasps in a finger-width trace, and counts of the closing phases rejected and why."""
+    n = window_samples(t, p.smooth_window)
+    ws = smooth(w, n)
+    v = np.gradient(ws, t)
+    a = np.gradient(v, t)
+    labels = np.where(v < -p.velocity_eps, -1, np.where(v > p.velocity_eps, 1, 0))
+    rest_tol = max(REST_SIGMAS * MAD_TO_SIGMA * float(np.median(np.abs(w - ws))), WIDTH_RESOLUTION_M)
+    runs = _runs(labels)
+    grasps, rejected = [], {"starts_closing": 0, "gradual": 0, "small": 0}
+    for k, (sign, first, last) in enumerate(runs):
+        if sign > 0:
+            continue
+        if first == 0:
+            rejected["starts_closing"] += 1   # no rest before it: its starting width is unknown
+            continue
+        i0 = first - 1                        # last smoothed sample before the closing phase
+        if a[i0:first + n].min() > -p.accel_eps:
+            rejected["gradual"] += 1
+            continue
+        # The minimum lies before the fingers reopen; without a reopening, before the trace ends.
+        stop = next((f for s, f, _ in runs[k + 1:] if s > 0), len(w) - 1)
+        seg = w[i0:stop + 1]
+        bottom = int(np.argmin(seg))
+        rest = w[max(0, i0 - n):i0 + 1][labels[max(0, i0 - n):i0 + 1] == 0]
+        w0 = float(np.median(rest)) if rest.size else float(w[i0])
+        on_rest = np.flatnonzero(seg[:bottom + 1] >= w0 - rest_tol)
+        start = i0 + int(on_rest[-1]) if on_rest.size else i0
+        near_min = np.flatnonzero(seg[bottom:] <= seg[bottom] + rest_tol)
+        # the bottom plateau ends where the width first rises out of it
+        gaps = np.flatnonzero(np.diff(near_min) > 1)
+        end = i0 + bottom + int(near_min[gaps[0]] if gaps.size else near_min[-1])
+        w_min = float(np.median(w[i0 + bottom:end + 1]))
+        if w0 - w_min < p.min_close:
+            rejected["small"] += 1
+            continue
+        grasps.append(Grasp(start, end, w0, w_min))
+    return grasps, rejected
+
+
+def _hover_mask(t: np.ndarray, speed: np.ndarray, p: KeyframeParams) -> np.ndarray:
+    """Samples at the centre of a hover_still_time window in which the hand stays still."""
+    still = speed < p.hover_speed
+    mask = np.zeros(len(t), dtype=bool)
+    half = p.hover_still_time / 2
+    for sign, first, last in _runs(np.where(still, 1, 0)):
+        inside = (t >= t[first] + half) & (t <= t[last] - half)
+        mask[first:last + 1] |= inside[first:last + 1]
+    return mask
+
+
+def _state_times(t, z, hover, grasps: list[Grasp], p: KeyframeParams, context: str) -> np.ndarray:
+    idx = np.arange(len(t))
+    states = []
+    for i, g in enumerate([grasps[0]] + grasps):
+        lifted = hover & (z >= z[g.start] + p.hover_min_lift)
+        if i == 0:
+            cand = idx[lifted & (idx < g.start)]
+            pick, what = (cand[-1] if cand.size else None), "before grasp 1"
+        else:
+            nxt = grasps[i].start if i < len(grasps) else len(t)
+            cand = idx[lifted & (idx > g.end) & (idx < nxt)]
+            pick, what = (cand[0] if cand.size else None), f"after grasp {i} (between t={t[g.end]:.3f} and {t[min(nxt, len(t) - 1)]:.3f})"
+        if pick is None:
+            lift = float(z.max() - z[g.start])
+            raise StageError(
+                f"{context}: no hover frame {what}: need the hand still (< {p.hover_speed} m/s) for "
+                f"{p.hover_still_time} s at >= {p.hover_min_lift} m above its grasp height; the hand rises at most "
+                f"{lift:.3f} m above it in this episode")
+        states.append(t[pick])
+    return np.asarray(states, dtype=np.float64)
+
+
+def keyframes(bags: list[str], params: KeyframeParams, partition: dict | None = None) -> dict:
+    """Episode level: key-frame (dough state) times, grasp times and 11-D actions."""
+    context = where(partition)
+    robot = params.recording.robot
+    with Recording(bags, params.recording.clock_offset, context) as rec:
+        t, w, js_bag = read_finger_width(rec, robot)
+        tf = TfBuffer(context)
+        tf.read(rec, robot.tf, static=False)
+        if rec.has(robot.tf_static):
+            tf.read(rec, robot.tf_static, static=True)
+
+    grasps, rejected = detect_grasps(t, w, params)
+    stats = {"min": float(w.min()), "max": float(w.max()), "median": float(np.median(w)),
+             "samples": int(len(w)), "rate_hz": float((len(t) - 1) / (t[-1] - t[0])) if len(t) > 1 else 0.0}
+    if not grasps:
+        raise StageError(
+            f"{context}: no grasp found in {robot.joint_states} of {js_bag}: width "
+            f"{'+'.join(robot.finger_joints)} ranges {stats['min']:.4f}..{stats['max']:.4f} m "
+            f"(median {stats['median']:.4f}) over {stats['samples']} samples, {t[-1] - t[0]:.1f} s; a grasp "
+            f"closes by >= {params.min_close} m at > {params.velocity_eps} m/s (rejected closings: {rejected})")
+
+    hand = tf.lookup(robot.base_frame, robot.hand_frame, t)[:, :3, 3]
+    n = window_samples(t, params.smooth_window)
+    speed = np.linalg.norm(np.gradient(smooth(hand, n), t, axis=0), axis=1)
+    times = _state_times(t, hand[:, 2], _hover_mask(t, speed, params), grasps, params, context)
+
+    starts = np.array([t[g.start] for g in grasps])
+    tcp = tf.lookup(robot.base_frame, robot.tcp_frame, starts)
+    widths = np.array([[g.width_before, g.width_min] for g in grasps])
+    actions = np.concatenate([tcp[:, :3, 3], tcp[:, :3, 0], tcp[:, :3, 1], widths], axis=1).astype(np.float32)
+    return {
+        "times": times,
+        "grasp_start": starts,
+        "grasp_end": np.array([t[g.end] for g in grasps]),
+        "actions": actions,
+        "width_t": t,
+        "width": w.astype(np.float32),
+        "attrs": {
+            "partitions": [str(k) for k in range(len(times))],
+            "n_states": len(times),
+            "n_grasps": len(grasps),
+            "width": stats,
+            "rejected_closings": rejected,
+        },
+    }

@@ -1,0 +1,187 @@
+"""Close the floored shell into a mesh (thesis 4.1.4, fig. 4.1h): Poisson surface
+reconstruction, or alpha shapes, tried in a configurable fallback order. A mesh is
+accepted by how well it agrees with the cloud, not by `is_watertight`: the inside test
+downstream (generalized winding number) tolerates small holes, so what matters is that
+the surface lies on the cloud, the cloud lies on the surface, and it encloses a solid.
+
+Poisson needs outward normals: Open3D estimates them unoriented, so they are propagated
+consistently over the surface and the whole set is then flipped if most point inward.
+Poisson runs with n_threads=1: with more it segfaults at random (Open3D #6828).
+
+Alpha shapes are computed here from scipy's Delaunay tetrahedra rather than by Open3D,
+whose version in 0.20 logs "invalid tetra" and returns a truncated mesh on some clouds
+and orients its triangles inconsistently, which breaks both volume and winding number.
+Taking each boundary face from its tetrahedron gives a consistent outward orientation.
+Note that on a surface-only cloud alpha must exceed about half the dough's thickness,
+or the interior tetrahedra drop out and the shape is a hollow skin."""
+
+from typing import Literal
+
+import numpy as np
+import open3d as o3d
+import point_cloud_utils as pcu
+import trimesh
+from pydantic import Field
+from scipy.spatial import ConvexHull, Delaunay, QhullError, cKDTree
+
+from stages.cloud import StageParams, o3d_cloud, points_of
+from stages.errors import StageError
+
+
+class MeshParams(StageParams):
+    methods: list[Literal["poisson", "alpha"]] = Field(
+        ["poisson", "alpha"], min_length=1, description="reconstructions to try, in order, until one is accepted"
+    )
+    poisson_depth: int = Field(6, ge=1, le=12, description="Poisson octree depth (RoboCraft's value, which the thesis used)")
+    poisson_scale: float = Field(1.1, gt=1, description="Poisson bounding cube over the cloud's bounding box")
+    density_quantile: float = Field(
+        0.0, ge=0, lt=1, description="drop Poisson vertices below this density quantile; 0: keep all (trimming opens the surface)"
+    )
+    normal_neighbors: int = Field(30, ge=3, description="neighbours for normal estimation")
+    orient_neighbors: int = Field(15, ge=3, description="neighbours of the graph that propagates normal orientation")
+    alphas: list[float] = Field(
+        [0.01, 0.015, 0.02, 0.03], min_length=1, description="alpha values (m) tried in order"
+    )
+    max_cloud_to_mesh: float = Field(0.003, gt=0, description="accept: 95th percentile cloud-to-mesh distance at most this, m")
+    max_mesh_to_cloud: float = Field(0.005, gt=0, description="accept: 95th percentile mesh-to-cloud distance at most this, m")
+    max_boundary_edges: float = Field(
+        0.02, ge=0, description="accept: at most this share of open edges (winding numbers stay right with a few % missing)"
+    )
+    min_solidity: float = Field(
+        0.2, ge=0, le=1, description="accept: volume over convex-hull volume at least this (rejects hollow skins)"
+    )
+    agreement_samples: int = Field(20000, ge=100, description="mesh surface samples for the mesh-to-cloud distance")
+
+
+def outward_normals(points: np.ndarray, params: MeshParams) -> o3d.geometry.PointCloud:
+    pcd = o3d_cloud(points)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(params.normal_neighbors))
+    pcd.orient_normals_consistent_tangent_plane(params.orient_neighbors)
+    normals = np.asarray(pcd.normals)
+    if np.mean(np.einsum("ij,ij->i", points - points.mean(axis=0), normals) > 0) < 0.5:
+        pcd.normals = o3d.utility.Vector3dVector(-normals)
+    return pcd
+
+
+def poisson(points: np.ndarray, params: MeshParams) -> tuple[np.ndarray, np.ndarray]:
+    mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+        outward_normals(points, params), depth=params.poisson_depth, scale=params.poisson_scale, n_threads=1
+    )
+    if params.density_quantile > 0:
+        densities = np.asarray(densities)
+        mesh.remove_vertices_by_mask(densities < np.quantile(densities, params.density_quantile))
+    return np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+
+
+# Faces of a positively oriented tetrahedron (a, b, c, d), each wound to face away from
+# the vertex it omits.
+TETRA_FACES = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+
+
+def alpha_shape(points: np.ndarray, alpha: float, tetrahedra: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    a, b, c, d = (points[tetrahedra[:, k]] for k in range(4))
+    u, v, w = b - a, c - a, d - a
+    six_volume = np.einsum("ij,ij->i", u, np.cross(v, w))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        center = (
+            np.einsum("i,ij->ij", np.einsum("ij,ij->i", u, u), np.cross(v, w))
+            + np.einsum("i,ij->ij", np.einsum("ij,ij->i", v, v), np.cross(w, u))
+            + np.einsum("i,ij->ij", np.einsum("ij,ij->i", w, w), np.cross(u, v))
+        ) / (2 * six_volume[:, None])
+        radius = np.linalg.norm(center, axis=1)
+    keep = (np.abs(six_volume) > 0) & (radius < alpha)
+    kept = tetrahedra[keep].copy()
+    negative = six_volume[keep] < 0
+    kept[negative] = kept[negative][:, [1, 0, 2, 3]]
+    faces = kept[:, TETRA_FACES].reshape(-1, 3)
+    # A face shared by two kept tetrahedra is interior; the boundary is the faces seen once.
+    _, first, counts = np.unique(np.sort(faces, axis=1), axis=0, return_index=True, return_counts=True)
+    faces = faces[np.sort(first[counts == 1])]
+    used, faces = np.unique(faces, return_inverse=True)
+    return points[used], faces.reshape(-1, 3)
+
+
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Divergence-theorem volume: negative when the faces are wound inward."""
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6)
+
+
+def surface_samples(vertices: np.ndarray, faces: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    tri = vertices[faces]
+    area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    pick = rng.choice(len(faces), size=count, p=area / area.sum())
+    r1, r2 = rng.random((2, count))
+    s = np.sqrt(r1)
+    weights = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    return np.einsum("ij,ijk->ik", weights, tri[pick])
+
+
+def assess(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, params: MeshParams, rng) -> dict:
+    """Agreement with the cloud and closedness, as JSON-able metrics (lengths in mm)."""
+    to_mesh, _, _ = pcu.closest_points_on_mesh(points, vertices, faces.astype(np.int64))
+    to_cloud, _ = cKDTree(points).query(surface_samples(vertices, faces, params.agreement_samples, rng))
+    tm = trimesh.Trimesh(vertices, faces, process=False)
+    edges = np.sort(tm.edges, axis=1)
+    _, edge_counts = np.unique(edges, axis=0, return_counts=True)
+    volume = signed_volume(vertices, faces)
+    return {
+        "cloud_to_mesh_mean_mm": float(np.mean(to_mesh) * 1000),
+        "cloud_to_mesh_p95_mm": float(np.quantile(to_mesh, 0.95) * 1000),
+        "mesh_to_cloud_mean_mm": float(np.mean(to_cloud) * 1000),
+        "mesh_to_cloud_p95_mm": float(np.quantile(to_cloud, 0.95) * 1000),
+        "boundary_edge_fraction": float(np.mean(edge_counts == 1)),
+        "watertight": bool(tm.is_watertight),
+        "volume_m3": volume,
+        "solidity": volume / ConvexHull(vertices).volume,
+    }
+
+
+def rejection(metrics: dict, params: MeshParams) -> str | None:
+    """Why a mesh is not usable, or None if it is."""
+    if metrics["cloud_to_mesh_p95_mm"] > params.max_cloud_to_mesh * 1000:
+        return f"cloud-to-mesh p95 {metrics['cloud_to_mesh_p95_mm']:.2f} mm > {params.max_cloud_to_mesh * 1000:g} mm"
+    if metrics["mesh_to_cloud_p95_mm"] > params.max_mesh_to_cloud * 1000:
+        return f"mesh-to-cloud p95 {metrics['mesh_to_cloud_p95_mm']:.2f} mm > {params.max_mesh_to_cloud * 1000:g} mm"
+    if metrics["boundary_edge_fraction"] > params.max_boundary_edges:
+        return f"open edges {metrics['boundary_edge_fraction']:.1%} > {params.max_boundary_edges:.1%}"
+    if metrics["solidity"] < params.min_solidity:
+        return f"solidity {metrics['solidity']:.2f} < {params.min_solidity:g} (hollow or inside-out)"
+    return None
+
+
+def candidates(points: np.ndarray, params: MeshParams):
+    """(method, setting, vertices, faces) for every reconstruction, in the configured order."""
+    tetrahedra = None
+    for method in params.methods:
+        if method == "poisson":
+            yield "poisson", params.poisson_depth, *poisson(points, params)
+            continue
+        if tetrahedra is None:
+            tetrahedra = Delaunay(points).simplices
+        for alpha in params.alphas:
+            yield "alpha", alpha, *alpha_shape(points, alpha, tetrahedra)
+
+
+def mesh(cloud: dict, params: MeshParams, seed: int = 0) -> dict:
+    points = points_of(cloud, "mesh")
+    attempts = []
+    try:
+        for method, setting, vertices, faces in candidates(points, params):
+            if len(faces) < 4:
+                attempts.append({"method": method, "setting": setting, "rejected": f"{len(faces)} faces"})
+                continue
+            if signed_volume(vertices, faces) < 0:
+                faces = faces[:, ::-1]
+            # The same seed for every attempt, so an attempt's metrics don't depend on its place in the order.
+            metrics = assess(points, vertices, faces, params, np.random.default_rng(seed))
+            reason = rejection(metrics, params)
+            attempts.append({"method": method, "setting": setting, "rejected": reason})
+            if reason is None:
+                attrs = {"points_in": len(points), "points_out": len(vertices), "method": method,
+                         "setting": setting, **metrics, "faces": len(faces), "attempts": attempts}
+                return {"vertices": vertices.astype(np.float32), "faces": faces.astype(np.int32), "attrs": attrs}
+    except QhullError as error:
+        raise StageError(f"mesh: Delaunay of {len(points)} points failed: {error}") from error
+    tried = "; ".join(f"{a['method']} {a['setting']}: {a['rejected']}" for a in attempts)
+    raise StageError(f"mesh: no reconstruction of {len(points)} points accepted ({tried})")

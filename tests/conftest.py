@@ -1,0 +1,42 @@
+import os
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+REAL = SHARED / "real"
+sys.path.insert(0, str(REPO))
+
+ENGINE_PIPELINE = """
+pythonpath: [{repo}]
+sources:
+  rec: {{glob: "rec/{{session}}/{{episode}}/*.bin"}}
+stages:
+  read: {{function: "tests.engine_stages:read", partition: episode, inputs: {{files: source.rec}}}}
+  per_state:
+    function: "tests.engine_stages:per_state"
+    partition: state
+    states_from: read
+    inputs: {{read: read}}
+  quantize: {{function: "tests.engine_stages:quantize", partition: state, states_from: read, inputs: {{per_state: per_state}}}}
+  gather: {{function: "tests.engine_stages:gather", partition: dataset, inputs: {{quantize: quantize}}}}
+{extra}
+"""
+
+
+def write_engine_project(root: Path, episodes=("e1", "e2", "e3"), extra: str = "") -> Path:
+    for i, e in enumerate(episodes):
+        d = root / "rec" / "s1" / e
+        d.mkdir(parents=True, exist_ok=True)
+        (d / "a.bin").write_bytes(bytes((i * 7 + j) % 251 for j in range(3000)))
+    p = root / "pipeline.yaml"
+    p.write_text(textwrap.dedent(ENGINE_PIPELINE.format(repo=REPO, extra=extra)))
+    return p
+
+
+@pytest.fixture
+def engine_project(tmp_path):
+    return write_engine_project(tmp_path)

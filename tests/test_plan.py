@@ -1,0 +1,152 @@
+"""The planner's rebuild sets and reasons: exactly what rebuilds, and why."""
+
+import os
+import time
+
+from doughbuild.cli import Project
+from doughbuild.run import SyncExecutor, build
+
+from tests.conftest import write_engine_project
+
+
+def run(path, sets=(), episodes=None):
+    proj = Project(path, episodes, list(sets))
+    res = build(proj.planner(), SyncExecutor())
+    proj.statcache.save()
+    return res, proj
+
+
+def built(res):
+    return {(d.stage, d.partition) for d in res.built}
+
+
+def reasons(path, sets=()):
+    proj = Project(path, None, list(sets))
+    return {(d.stage, d.partition): d.reason for d in proj.planner().plan() if d.status != "fresh"}
+
+
+def test_first_build_then_noop(engine_project):
+    res, _ = run(engine_project)
+    assert len(res.built) == 3 + 9 + 9 + 1 and not res.failed
+    res, _ = run(engine_project)
+    assert built(res) == set() and res.fresh == 22
+
+
+def test_parameter_change_rebuilds_that_stage_and_downstream(engine_project):
+    run(engine_project)
+    text = engine_project.read_text().replace(
+        'inputs: {read: read}', 'inputs: {read: read}\n    params: {factor: 3.0}')
+    engine_project.write_text(text)
+    r = reasons(engine_project)
+    assert r[("per_state", "e1/0")].kind == "params"
+    assert "factor: 1.0 → 3.0" in r[("per_state", "e1/0")].detail
+    res, _ = run(engine_project)
+    # per_state everywhere; quantize only where its input changed; gather only if a total changed
+    assert {s for s, _ in built(res)} >= {"per_state"}
+    assert {p for s, p in built(res) if s == "per_state"} == {f"{e}/{k}" for e in ("e1", "e2", "e3") for k in "012"}
+    assert not any(s == "read" for s, _ in built(res))
+
+
+def test_set_is_keyed_like_a_parameter_and_switching_back_reuses(engine_project):
+    run(engine_project)
+    r = reasons(engine_project, ["per_state.factor=2"])
+    assert r[("per_state", "e2/1")].kind == "override" and "--set" in r[("per_state", "e2/1")].detail
+    res, _ = run(engine_project, ["per_state.factor=2"])
+    assert {s for s, _ in built(res)} - {"quantize", "gather"} == {"per_state"}
+    res, _ = run(engine_project)  # back to the default: the run cache has every artifact
+    assert built(res) == set() and len(res.restored) >= 9
+
+
+def test_per_episode_and_per_state_override(tmp_path):
+    p = write_engine_project(tmp_path, extra="""
+overrides:
+  - {match: "e2", set: {per_state.factor: 5}}
+""")
+    res, _ = run(p)
+    assert not res.failed
+    p.write_text(p.read_text().replace('match: "e2"', 'match: "e3/1"'))
+    r = reasons(p)
+    ps = {k for k in r if k[0] == "per_state"}
+    assert ps == {("per_state", "e2/0"), ("per_state", "e2/1"), ("per_state", "e2/2"), ("per_state", "e3/1")}
+    assert all(r[k].kind == "override" for k in ps)
+    res, _ = run(p)
+    assert {x for x in built(res) if x[0] == "per_state"} == ps
+
+
+def test_code_change_names_the_module(tmp_path, monkeypatch):
+    import doughbuild.stageapi as sa
+
+    p = write_engine_project(tmp_path)
+    run(p)
+    real = sa.code_digest
+
+    def fake(ref):
+        d, files = real(ref)
+        if ref.endswith(":quantize"):
+            return "0" * 32, (("tests.engine_stages", "edited"),)
+        return d, files
+
+    monkeypatch.setattr("doughbuild.plan.code_digest", fake)
+    r = reasons(p)
+    assert {k[0] for k in r} - {"gather"} == {"quantize"}
+    assert r[("quantize", "e1/0")].kind == "code" and "tests.engine_stages" in r[("quantize", "e1/0")].detail
+
+
+def test_touched_identical_source_is_not_reread(engine_project):
+    _, proj = run(engine_project)
+    f = engine_project.parent / "rec" / "s1" / "e1" / "a.bin"
+    data = f.read_bytes()
+    f.write_bytes(data)  # new mtime, same bytes
+    os.utime(f, ns=(time.time_ns(), time.time_ns() + 10**9))
+    res, proj = run(engine_project)
+    assert built(res) == set()
+    assert proj.statcache.bytes_read == len(data)  # re-hashed once, because the stat changed
+    res, proj = run(engine_project)
+    assert proj.statcache.bytes_read == 0  # and never read again
+
+
+def test_changed_source_rebuilds_only_that_episode(engine_project):
+    run(engine_project)
+    f = engine_project.parent / "rec" / "s1" / "e2" / "a.bin"
+    f.write_bytes(b"\x05" * 3000)
+    r = reasons(engine_project)
+    assert r[("read", "e2")].kind == "input" and "rec" in r[("read", "e2")].detail
+    res, _ = run(engine_project)
+    eps = {p.split("/")[0] for s, p in built(res) if s != "gather"}
+    assert eps == {"e2"}
+
+
+def test_early_cutoff(engine_project):
+    """quantize's output rarely changes: downstream of an unchanged output stays fresh."""
+    run(engine_project)
+    # factor 1.000001 changes per_state's bytes but not quantize's floor(total / 1e6)
+    res, _ = run(engine_project, ["per_state.factor=1.000001"])
+    stages = {s for s, _ in built(res)}
+    assert "per_state" in stages and "quantize" in stages
+    assert "gather" not in stages  # quantize rebuilt with identical output: gather is cut off
+
+
+def test_added_episode_builds_only_it(engine_project):
+    run(engine_project)
+    d = engine_project.parent / "rec" / "s1" / "e9"
+    d.mkdir(parents=True)
+    (d / "a.bin").write_bytes(b"\x01" * 50)
+    res, _ = run(engine_project)
+    assert {p.split("/")[0] for s, p in built(res) if s != "gather"} == {"e9"}
+    assert ("gather", "all") in built(res)
+
+
+def test_failure_is_isolated_and_retried(engine_project):
+    res, _ = run(engine_project, ["read.fail_on=e2"])
+    assert [(d.stage, d.partition) for d, _ in res.failed] == [("read", "e2")]
+    assert "injected failure" in res.failed[0][1]
+    assert {p.split("/")[0] for s, p in built(res) if s == "quantize"} == {"e1", "e3"}
+    gathered = [d for d in res.built if d.stage == "gather"]
+    assert gathered  # the dataset still builds from the good episodes
+    r = reasons(engine_project, ["read.fail_on=e2"])
+    assert r[("read", "e2")].kind == "failed"
+
+
+def test_episodes_filter_skips_dataset_stages(engine_project):
+    res, _ = run(engine_project, episodes="e1")
+    assert {p.split("/")[0] for s, p in built(res)} == {"e1"}

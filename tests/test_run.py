@@ -1,0 +1,99 @@
+"""The runner under faults: kill -9 at random points, two concurrent builds, schedulers."""
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from doughbuild.store import Store
+from tests.conftest import write_engine_project
+from tests.test_plan import built, run
+
+
+def cli(*args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "doughbuild.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+def test_kill9_at_random_points_then_rebuild_is_clean(tmp_path):
+    p = write_engine_project(tmp_path, episodes=("e1", "e2"),
+                             extra="")
+    p.write_text(p.read_text().replace("inputs: {read: read}", "inputs: {read: read}\n    params: {delay: 0.15}"))
+    rng = random.Random(0)
+    for trial in range(4):
+        proc = cli("build", "-q", "-p", str(p), "--set", f"per_state.factor={trial + 2}")
+        time.sleep(rng.uniform(0.8, 2.5))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        done = subprocess.run([sys.executable, "-m", "doughbuild.cli", "build", "-q", "--json", "-p", str(p),
+                               "--set", f"per_state.factor={trial + 2}"], capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        v = subprocess.run([sys.executable, "-m", "doughbuild.cli", "verify", "--json", "-p", str(p)],
+                           capture_output=True, text=True)
+        assert v.returncode == 0 and json.loads(v.stdout)["corrupt"] == [], v.stdout + v.stderr
+        staging = tmp_path / "artifacts" / "store.zarr" / "staging"
+        assert not any(staging.iterdir())
+
+
+def test_second_build_waits_or_fails_with_no_wait(tmp_path):
+    p = write_engine_project(tmp_path, episodes=("e1",))
+    p.write_text(p.read_text().replace("inputs: {read: read}", "inputs: {read: read}\n    params: {delay: 0.7}"))
+    first = cli("build", "-q", "-p", str(p))
+    lock = tmp_path / "artifacts" / "store.zarr" / "lock.json"
+    for _ in range(100):
+        if lock.exists():
+            break
+        time.sleep(0.05)
+    second = subprocess.run([sys.executable, "-m", "doughbuild.cli", "build", "-q", "--no-wait", "-p", str(p)],
+                            capture_output=True, text=True)
+    assert second.returncode == 3 and "locked by build" in second.stderr
+    waiting = cli("build", "-q", "--json", "-p", str(p))
+    out, errs = waiting.communicate(timeout=60)
+    assert first.wait(timeout=60) == 0
+    assert waiting.returncode == 0 and "waiting for it" in errs
+    assert json.loads(out)["built"] == 0  # everything was built by the first; the second found it fresh
+
+
+def test_stale_lease_of_a_dead_process_is_taken_over(engine_project):
+    run(engine_project)
+    lock = engine_project.parent / "artifacts" / "store.zarr" / "lock.json"
+    lock.write_text(json.dumps({"host": os.uname().nodename, "pid": 999999, "expires": time.time() + 600}))
+    out = subprocess.run([sys.executable, "-m", "doughbuild.cli", "build", "-q", "--no-wait", "-p",
+                          str(engine_project)], capture_output=True, text=True)
+    assert out.returncode == 0 and "stale lease" in out.stderr
+
+
+def _published(path):
+    s = Store(path.parent / "artifacts" / "store.zarr")
+    ref = s.refs[("gather", "all")]
+    return s.read_artifact("gather", ref.key)
+
+
+def test_threads_and_processes_give_identical_artifacts(tmp_path):
+    a = write_engine_project(tmp_path / "a")
+    b = write_engine_project(tmp_path / "b")
+    run(a)
+    out = subprocess.run([sys.executable, "-m", "doughbuild.cli", "build", "-q", "--json", "-j", "2",
+                          "--scheduler", "processes", "-p", str(b)], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["built"] == 22
+    x, y = _published(a), _published(b)
+    assert np.array_equal(x["totals"], y["totals"]) and list(x["names"]) == list(y["names"])
+    sa = Store(tmp_path / "a" / "artifacts" / "store.zarr")
+    sb = Store(tmp_path / "b" / "artifacts" / "store.zarr")
+    assert {k: r.digest for k, r in sa.refs.items()} == {k: r.digest for k, r in sb.refs.items()}
+
+
+def test_build_exit_code_and_json_on_failure(engine_project):
+    out = subprocess.run([sys.executable, "-m", "doughbuild.cli", "build", "-q", "--json", "-p", str(engine_project),
+                          "--set", "read.fail_on=e1"], capture_output=True, text=True)
+    assert out.returncode == 1
+    j = json.loads(out.stdout)
+    assert j["failed"] == 1 and j["failures"][0] == {"stage": "read", "partition": "e1",
+                                                     "error": "episode e1: injected failure"}
+    assert "Traceback" not in out.stderr

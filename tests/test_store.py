@@ -1,0 +1,85 @@
+"""The store: atomic artifacts, digests, verify, gc."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from doughbuild.store import Store, StoreError
+from tests.test_plan import built, run
+
+
+def doughbuild(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "doughbuild.cli", *args], capture_output=True, text=True, cwd=cwd)
+
+
+def test_artifact_roundtrip_and_provenance(tmp_path):
+    s = Store(tmp_path / "s.zarr")
+    res = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "cams/c1/depth": np.ones((2, 2)),
+           "names": np.array(["x", "yz"]), "attrs": {"points_in": 6}}
+    d = s.write_artifact("st", "k1", res, {"stage": "st", "partition": "p"})
+    back = s.read_artifact("st", "k1")
+    assert np.array_equal(back["a"], res["a"]) and back["cams/c1/depth"].shape == (2, 2)
+    assert list(back["names"]) == ["x", "yz"] and back["attrs"] == {"points_in": 6}
+    assert s.rehash("st", "k1") == d
+    prov = s.provenance("st", "k1")["doughbuild"]
+    assert prov["output_digest"] == d and "host" in prov and "doughbuild_version" in prov
+    assert not list((tmp_path / "s.zarr" / "staging").iterdir())
+
+
+def test_store_format_mismatch_is_a_clear_error(tmp_path):
+    Store(tmp_path / "s.zarr")
+    meta = tmp_path / "s.zarr" / "zarr.json"
+    m = json.loads(meta.read_text())
+    m["attributes"]["doughbuild_store_format"] = 99
+    meta.write_text(json.dumps(m))
+    with pytest.raises(StoreError, match="format 99"):
+        Store(tmp_path / "s.zarr")
+
+
+def test_torn_ref_line_is_ignored(engine_project):
+    run(engine_project)
+    refs = engine_project.parent / "artifacts" / "store.zarr" / "refs.log"
+    with open(refs, "a") as f:
+        f.write('{"stage": "read", "partit')  # a writer killed mid-line
+    res, _ = run(engine_project)
+    assert built(res) == set()
+    for line in refs.read_text().splitlines()[-2:]:
+        if line.startswith('{"stage": "read", "partit'):
+            continue
+        json.loads(line)
+
+
+def test_verify_finds_flipped_bytes_and_build_repairs(engine_project):
+    run(engine_project)
+    store = engine_project.parent / "artifacts" / "store.zarr"
+    chunks = sorted(p for p in (store / "objects" / "per_state").rglob("c/*") if p.is_file())
+    victim = chunks[0]
+    data = bytearray(victim.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    victim.write_bytes(bytes(data))
+    out = doughbuild("verify", "--json", "-p", str(engine_project))
+    assert out.returncode == 4, out.stderr
+    report = json.loads(out.stdout)
+    assert len(report["corrupt"]) == 1 and report["corrupt"][0]["stage"] == "per_state"
+    bad = (report["corrupt"][0]["stage"], report["corrupt"][0]["partition"])
+    # the corrupt artifact must be rebuilt, not reused from the run cache
+    res, _ = run(engine_project)
+    assert bad in built(res)
+    out = doughbuild("verify", "--json", "-p", str(engine_project))
+    assert out.returncode == 0 and json.loads(out.stdout)["corrupt"] == []
+
+
+def test_gc_removes_unreferenced_only(engine_project):
+    run(engine_project)
+    run(engine_project, ["per_state.factor=2"])
+    out = doughbuild("gc", "--dry-run", "--json", "-p", str(engine_project))
+    assert json.loads(out.stdout)["would_remove"] >= 9
+    out = doughbuild("gc", "--json", "-p", str(engine_project))
+    assert json.loads(out.stdout)["removed"] >= 9
+    res, _ = run(engine_project, ["per_state.factor=2"])
+    assert built(res) == set()  # the live artifacts survived
+    assert doughbuild("verify", "-p", str(engine_project)).returncode == 0
