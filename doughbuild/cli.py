@@ -380,6 +380,138 @@ def _du(p: Path) -> int:
 
 
 @app.command()
+@_guard
+def publish(pipeline: Path = PIPELINE_OPT, name: str = typer.Option("dough", "--name", help="Dataset name."),
+            stage: str = typer.Option("publish", "--stage", help="The dataset-level stage to publish."),
+            out: Optional[Path] = typer.Option(None, "--out", help="Default: artifacts/published next to the store."),
+            jobs: int = typer.Option(1, "--jobs", "-j"), scheduler: str = typer.Option("processes", "--scheduler"),
+            json_out: bool = typer.Option(False, "--json"), quiet: bool = typer.Option(False, "--quiet", "-q"),
+            no_wait: bool = typer.Option(False, "--no-wait")):
+    """Bring the dataset stage up to date, then write artifacts/published/NAME/vN.zarr and move `latest`.
+
+    Unchanged inputs create no new version. Older versions stay until removed."""
+    from .publish import export, lineage
+
+    if stage not in load(pipeline).spec.stages:
+        err(f"error: no stage '{stage}' in {pipeline}")
+        raise typer.Exit(EXIT_SPEC)
+    proj = Project(pipeline)
+    lease = proj.lease("publish")
+    lease.acquire(wait=not no_wait, say=err)
+    try:
+        proj.store.reload()
+        proj.store.clear_staging()
+        reporter = RichReporter({}, enabled=False) if quiet or json_out else _reporter_for(proj)
+        executor = make_executor(scheduler, jobs)
+        try:
+            res = run_build(proj.planner(), executor, reporter)
+        finally:
+            executor.close()
+            reporter.close()
+        proj.statcache.save()
+        ref = proj.store.refs.get((stage, "all"))
+        if ref is None or ref.status != "ok":
+            why = ref.error if ref is not None else "it was not built"
+            err(f"error: stage '{stage}' has no output to publish: {why}")
+            raise typer.Exit(EXIT_FAILED)
+        dest = out or (proj.store.root.parent / "published")
+        path, created = export(proj.store, stage, ref.key, dest / name, lineage(proj.store, proj.pipeline, stage))
+    finally:
+        lease.release()
+    info = {"path": str(path), "created": created, "build": res.to_json()}
+    if json_out:
+        typer.echo(json.dumps(info))
+    else:
+        _print_build(res, False, 0)
+        typer.echo(f"{'published' if created else 'unchanged, still'} {path}")
+    if res.failed:
+        raise typer.Exit(EXIT_FAILED)
+
+
+def _reporter_for(proj) -> "RichReporter":
+    initial = proj.planner().plan()
+    return RichReporter(dict(Counter(d.stage for d in initial if d.status in ("stale", "pending"))), enabled=True)
+
+
+@app.command()
+def bag(file: Path = typer.Argument(..., help="A ROS1 .bag file or ROS2 bag folder."),
+        json_out: bool = typer.Option(False, "--json")):
+    """Topics, types, message counts and time range of a bag (to write the recording section)."""
+    from stages.bagio import bag_summary
+    from stages.errors import StageError
+
+    try:
+        info = bag_summary(file)
+    except StageError as e:
+        err(f"error: {e}")
+        raise typer.Exit(EXIT_SPEC)
+    if json_out:
+        typer.echo(json.dumps(info, default=str))
+        return
+    for k, v in info.items():
+        if k != "topics":
+            typer.echo(f"{k}: {v}")
+    for t in info.get("topics", []):
+        typer.echo(f"  {t.get('topic', t)}  {t.get('type', '')}  {t.get('count', '')} msgs  "
+                   f"{t.get('connections', '')} conn")
+
+
+@app.command()
+def simulate(outdir: Path = typer.Argument(..., help="Where recordings/, calibration/ and ground_truth/ go."),
+             episodes: int = typer.Option(3, "--episodes"), sessions: int = typer.Option(1, "--sessions"),
+             seed: int = typer.Option(0, "--seed"),
+             resolution: Optional[str] = typer.Option(None, "--resolution", help="WxH, e.g. 320x240"),
+             fps: Optional[float] = typer.Option(None, "--fps", help="Image rate (robot state is >= 100 Hz)."),
+             json_out: bool = typer.Option(False, "--json")):
+    """Simulate the 6-camera rig: real ROS1 bags of a robot squeezing dough, with ground truth."""
+    summary = _simulate(outdir, episodes, sessions, seed, resolution, fps, quiet=json_out)
+    if json_out:
+        typer.echo(json.dumps(summary, default=str))
+
+
+def _simulate(outdir, episodes, sessions, seed, resolution, fps, quiet=False) -> dict:
+    from . import rig
+
+    kw = {}
+    if resolution:
+        try:
+            w, h = (int(x) for x in resolution.lower().split("x"))
+        except ValueError:
+            err(f"error: --resolution '{resolution}': expected WxH, e.g. 320x240")
+            raise typer.Exit(EXIT_SPEC)
+        kw["resolution"] = (w, h)
+    if fps:
+        kw["fps"] = fps
+    say = (lambda m: None) if quiet else (lambda m: err(m))
+    t = time.time()
+    summary = rig.simulate(Path(outdir), episodes=episodes, sessions=sessions, seed=seed, progress=say, **kw)
+    say(f"simulated {episodes} episodes in {time.time() - t:.1f} s into {outdir}")
+    return summary
+
+
+@app.command()
+def demo(dir: Path = typer.Argument(Path("demo"), help="Demo folder (default ./demo)."),
+         episodes: int = typer.Option(3, "--episodes"), jobs: int = typer.Option(2, "--jobs", "-j"),
+         seed: int = typer.Option(0, "--seed"), resolution: Optional[str] = typer.Option(None, "--resolution"),
+         fps: Optional[float] = typer.Option(None, "--fps")):
+    """Simulate recordings into DIR, write DIR/pipeline.yaml, build every stage and publish."""
+    import shutil
+
+    template = Path(__file__).resolve().parents[1] / "pipeline.yaml"
+    if not template.exists():
+        err(f"error: the demo needs the project's pipeline.yaml (looked in {template.parent})")
+        raise typer.Exit(EXIT_SPEC)
+    dir.mkdir(parents=True, exist_ok=True)
+    if not (dir / "recordings").exists():
+        _simulate(dir, episodes, 1, seed, resolution, fps)
+    else:
+        err(f"{dir}/recordings exists: reusing it (delete it to simulate afresh)")
+    shutil.copyfile(template, dir / "pipeline.yaml")
+    publish(pipeline=dir / "pipeline.yaml", name="dough", stage="publish", out=None, jobs=jobs,
+            scheduler="processes", json_out=False, quiet=False, no_wait=False)
+
+
+@app.command()
 def schema():
     """Print the JSON Schema of pipeline.yaml (for editor completion)."""
     typer.echo(json.dumps(json_schema(), indent=2))

@@ -57,6 +57,9 @@ class CalibrateParams(StageParams):
     min_points: int = Field(200, ge=3, description="fail when a calibrated camera sees fewer block points")
 
 
+COMPATIBLE = np.cos(np.radians(30))  # |cos| of the largest angle between paired normals
+
+
 class Registration(NamedTuple):
     transform: np.ndarray
     fitness: float
@@ -73,16 +76,33 @@ def rotation(omega: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
 
 
-def icp(source, target, target_normals, init, distances, iterations) -> Registration:
-    """Point-to-plane ICP of source onto target, coarse to fine over the distance cut-offs."""
+def damped(jtj: np.ndarray, damping: float = 1e-3) -> np.ndarray:
+    """Normal equations with a little Tikhonov damping, scaled per block (rotation, translation).
+
+    Views that overlap only on a plane leave in-plane motion unconstrained; undamped,
+    noise then drives huge steps along those directions instead of none."""
+    out = jtj.copy()
+    out[:3, :3] += damping * np.trace(jtj[:3, :3]) / 3 * np.eye(3)
+    out[3:, 3:] += damping * np.trace(jtj[3:, 3:]) / 3 * np.eye(3)
+    return out
+
+
+def icp(source, source_normals, target, target_normals, init, distances, iterations) -> Registration:
+    """Point-to-plane ICP of source onto target, coarse to fine over the distance cut-offs.
+
+    Pairs whose normals differ by more than 30° are dropped: where two views overlap only
+    partly, a wall point's nearest neighbour often lies on the other view's top face, and
+    such pairs bias the fit by degrees."""
     tree = cKDTree(target)
     current = init.copy()
     for cutoff in distances:
         for _ in range(iterations):
             moved = transform(current, source)
             dist, idx = tree.query(moved, distance_upper_bound=cutoff)
-            hit = np.isfinite(dist)
-            if hit.sum() < 6:
+            hit = np.flatnonzero(np.isfinite(dist))
+            turned = source_normals[hit] @ current[:3, :3].T
+            hit = hit[np.abs(np.einsum("ij,ij->i", turned, target_normals[idx[hit]])) > COMPATIBLE]
+            if len(hit) < 6:
                 break
             p, q, n = moved[hit], target[idx[hit]], target_normals[idx[hit]]
             # Linearise about the source centroid: rotations about a far origin (the robot
@@ -90,7 +110,7 @@ def icp(source, target, target_normals, init, distances, iterations) -> Registra
             center = p.mean(axis=0)
             a = np.hstack([np.cross(p - center, n), n])
             b = np.einsum("ij,ij->i", q - p, n)
-            x = np.linalg.lstsq(np.einsum("ni,nj->ij", a, a), np.einsum("ni,n->i", a, b), rcond=None)[0]
+            x = np.linalg.solve(damped(np.einsum("ni,nj->ij", a, a)), np.einsum("ni,n->i", a, b))
             step = np.eye(4)
             step[:3, :3] = rotation(x[:3])
             step[:3, 3] = center + x[3:] - step[:3, :3] @ center
@@ -169,14 +189,25 @@ def global_registration(source, source_normals, target, target_normals, voxel, t
     return hypotheses[ranked[int(np.argmax(fitness))]]
 
 
-def block_clouds(block: dict, params: CalibrateParams) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Per camera: its block points in the base frame (hand-eye pose, cropped, voxelised) and its pose."""
+class View(NamedTuple):
+    """One camera's block points in the base frame at its hand-eye pose."""
+
+    points: np.ndarray
+    normals: np.ndarray  # unit, facing the camera, as the mesh's outward normals do where seen
+    pose: np.ndarray
+
+    def moved(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return transform(t, self.points), self.normals @ t[:3, :3].T
+
+
+def block_views(block: dict, params: CalibrateParams) -> dict[str, View]:
+    """Per camera: its block points (hand-eye pose, cropped to the region, voxelised)."""
     kinds = camera_kinds(block, "calibrate")
     check_kinds(kinds, params.depth_range, "calibrate")
     unknown = [c for c in params.skip if c not in kinds]
     if unknown:
         raise StageError(f"calibrate: skip names unknown cameras {unknown} (cameras: {list(kinds)})")
-    clouds = {}
+    views = {}
     for camera, kind in kinds.items():
         points, _, _ = camera_points(block, camera, params.stride, "calibrate")
         pose = np.asarray(block[f"cams/{camera}/pose"], dtype=np.float64)
@@ -188,53 +219,65 @@ def block_clouds(block: dict, params: CalibrateParams) -> dict[str, tuple[np.nda
                 f"calibrate: camera {camera!r} sees {len(base)} block points in the region, need ≥ {params.min_points}; "
                 "check region, or list the camera under skip"
             )
-        clouds[camera] = (base, pose)
-    return clouds
+        facing = normals(base, 3 * params.voxel)
+        facing[np.einsum("ij,ij->i", facing, pose[:3, 3] - base) < 0] *= -1
+        views[camera] = View(base, facing, pose)
+    return views
 
 
-def pick_reference(clouds: dict, kinds: dict[str, str], params: CalibrateParams) -> str:
+def pick_reference(views: dict[str, View], kinds: dict[str, str], active: list[str], params: CalibrateParams) -> str:
     """The static camera whose block points lie closest to the other cameras' points."""
     if params.reference is not None:
-        if params.reference not in clouds or params.reference in params.skip:
-            raise StageError(f"calibrate: reference {params.reference!r} is not a calibrated camera ({list(clouds)})")
+        if params.reference not in active:
+            raise StageError(f"calibrate: reference {params.reference!r} is not a calibrated camera ({active})")
         return params.reference
-    candidates = [c for c in clouds if kinds[c] == "static" and c not in params.skip] or [
-        c for c in clouds if c not in params.skip
-    ]
+    candidates = [c for c in active if kinds[c] == "static"] or active
     agreement = {}
     for camera in candidates:
-        others = np.concatenate([clouds[o][0] for o in clouds if o != camera])
-        dist, _ = cKDTree(others).query(clouds[camera][0], distance_upper_bound=params.max_distances[0])
+        others = np.concatenate([views[o].points for o in active if o != camera])
+        dist, _ = cKDTree(others).query(views[camera].points, distance_upper_bound=params.max_distances[0])
         # Mean over the overlap only, so a camera is judged by alignment, not by view size.
         close = dist[np.isfinite(dist)]
         agreement[camera] = float(close.mean()) if len(close) else float("inf")
     return min(candidates, key=lambda c: agreement[c])
 
 
-def register_to_reference(clouds: dict, active: list[str], reference: str, params: CalibrateParams) -> dict:
-    radius = 3 * params.voxel
-    corrections = {c: np.eye(4) for c in clouds}
+def register_to_reference(views: dict[str, View], active: list[str], reference: str, params: CalibrateParams) -> dict:
+    corrections = {c: np.eye(4) for c in active}
 
-    def others(camera: str) -> np.ndarray:
-        return np.concatenate([transform(corrections[o], clouds[o][0]) for o in clouds if o != camera])
+    def model(cameras: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        parts = [views[c].moved(corrections[c]) for c in cameras]
+        return np.concatenate([p for p, _ in parts]), np.concatenate([n for _, n in parts])
 
-    ref_points = clouds[reference][0]
-    ref_normals = normals(ref_points, radius)
-    moving = [c for c in active if c != reference]
-    for camera in moving:
+    # Grow the model from the reference, adding next the camera that overlaps it most:
+    # a camera facing the reference from the opposite side shares little more than the
+    # top face with it, which pins too few degrees of freedom.
+    placed, pending = [reference], [c for c in active if c != reference]
+    while pending:
+        points, point_normals = model(placed)
+        tree = cKDTree(points)
+        overlap = [score(tree, views[c].points, np.eye(4), params.max_distances[0]).fitness for c in pending]
+        camera = pending.pop(int(np.argmax(overlap)))
+        view = views[camera]
         corrections[camera] = icp(
-            clouds[camera][0], ref_points, ref_normals, np.eye(4), params.max_distances, params.iterations
+            view.points, view.normals, points, point_normals, np.eye(4), params.max_distances, params.iterations
         ).transform
+        placed.append(camera)
+    moving = [c for c in active if c != reference]
     for _ in range(params.joint_rounds):
         for camera in moving:
-            model = others(camera)
+            points, point_normals = model([o for o in active if o != camera])
+            view = views[camera]
             corrections[camera] = icp(
-                clouds[camera][0], model, normals(model, radius), corrections[camera],
+                view.points, view.normals, points, point_normals, corrections[camera],
                 params.max_distances[-1:], params.iterations,
             ).transform
     # Score every camera, the reference included, against all the others.
     cutoff = params.max_distances[-1]
-    return {c: score(cKDTree(others(c)), clouds[c][0], corrections[c], cutoff) for c in active}
+    return {
+        c: score(cKDTree(model([o for o in active if o != c])[0]), views[c].points, corrections[c], cutoff)
+        for c in active
+    }
 
 
 def sample_block_mesh(path: str, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -248,30 +291,29 @@ def sample_block_mesh(path: str, count: int, rng: np.random.Generator) -> tuple[
     return np.asarray(points, dtype=np.float64), np.asarray(mesh.face_normals[faces], dtype=np.float64)
 
 
-def register_to_mesh(clouds: dict, active: list[str], mesh_path: str, params: CalibrateParams, rng) -> tuple[dict, np.ndarray]:
+def register_to_mesh(views: dict[str, View], active: list[str], mesh_path: str, params: CalibrateParams, rng):
+    """Per-camera fits against the placed block mesh, and the block's pose (block frame -> base)."""
     mesh_points, mesh_normals = sample_block_mesh(mesh_path, params.mesh_points, rng)
-    merged = np.concatenate([clouds[c][0] for c in active])
-    # Observed surfaces face their camera: orient the cloud's normals so, as the mesh's are.
-    seen_from = np.concatenate([np.broadcast_to(clouds[c][1][:3, 3], clouds[c][0].shape) for c in active])
-    merged_normals = normals(merged, 3 * params.feature_voxel)
-    flip = np.einsum("ij,ij->i", merged_normals, seen_from - merged) < 0
-    merged_normals[flip] *= -1
-    # to_mesh maps the base frame onto the block's frame: registering the observed cloud
-    # onto the complete mesh gives every observed point a true counterpart.
-    to_mesh = global_registration(
-        merged, merged_normals, mesh_points, mesh_normals, params.feature_voxel, params.ransac_trials, rng
-    )
+    corrections = {c: np.eye(4) for c in active}
+
+    def merged() -> tuple[np.ndarray, np.ndarray]:
+        parts = [views[c].moved(corrections[c]) for c in active]
+        return np.concatenate([p for p, _ in parts]), np.concatenate([n for _, n in parts])
+
+    # to_mesh maps the base frame onto the block's: registering the observed cloud onto
+    # the complete mesh gives every observed point a true counterpart.
+    to_mesh = global_registration(*merged(), mesh_points, mesh_normals, params.feature_voxel, params.ransac_trials, rng)
     fits = {}
     for round_index in range(params.joint_rounds + 1):
         distances = params.max_distances if round_index == 0 else params.max_distances[-1:]
-        merged = np.concatenate([transform(fits[c].transform, clouds[c][0]) if c in fits else clouds[c][0] for c in active])
-        to_mesh = icp(merged, mesh_points, mesh_normals, to_mesh, distances, params.iterations).transform
-        placed = np.linalg.inv(to_mesh)
-        placed_points, placed_normals = transform(placed, mesh_points), mesh_normals @ placed[:3, :3].T
+        to_mesh = icp(*merged(), mesh_points, mesh_normals, to_mesh, distances, params.iterations).transform
+        block_pose = np.linalg.inv(to_mesh)
+        placed = transform(block_pose, mesh_points), mesh_normals @ block_pose[:3, :3].T
         for camera in active:
-            init = fits[camera].transform if camera in fits else np.eye(4)
-            fits[camera] = icp(clouds[camera][0], placed_points, placed_normals, init, distances, params.iterations)
-    return fits, np.linalg.inv(to_mesh)
+            view = views[camera]
+            fits[camera] = icp(view.points, view.normals, *placed, corrections[camera], distances, params.iterations)
+            corrections[camera] = fits[camera].transform
+    return fits, block_pose
 
 
 def angle_deg(t: np.ndarray) -> float:
@@ -279,23 +321,22 @@ def angle_deg(t: np.ndarray) -> float:
 
 
 def calibrate(block: dict, block_mesh: list[str], params: CalibrateParams, seed: int = 0) -> dict:
-    clouds = block_clouds(block, params)
-    kinds = camera_kinds(block, "calibrate")
-    active = [c for c in clouds if c not in params.skip]
-    attrs = {"method": params.method, "cameras": list(clouds)}
+    views = block_views(block, params)
+    active = [c for c in views if c not in params.skip]
+    attrs = {"method": params.method, "cameras": list(views)}
     if params.method == "reference_camera":
-        attrs["reference"] = pick_reference(clouds, kinds, params)
-        fits = register_to_reference(clouds, active, attrs["reference"], params)
+        attrs["reference"] = pick_reference(views, camera_kinds(block, "calibrate"), active, params)
+        fits = register_to_reference(views, active, attrs["reference"], params)
     else:
         if not block_mesh:
             raise StageError("calibrate: method block_mesh needs the block's mesh as source block_mesh[0]")
-        fits, block_pose = register_to_mesh(clouds, active, block_mesh[0], params, np.random.default_rng(seed))
+        fits, block_pose = register_to_mesh(views, active, block_mesh[0], params, np.random.default_rng(seed))
         attrs["block_pose"] = block_pose.tolist()
     # Corrections are reported at the platform centre: a rotation about the far-away base
     # origin would otherwise read as a large translation.
     center = np.array([*params.region.center, (params.region.z_min + params.region.z_max) / 2])
     corrections, corrections_cam, refined, per_camera = [], [], [], {}
-    for camera, (points, pose) in clouds.items():
+    for camera, (points, _, pose) in views.items():
         fit = fits.get(camera, Registration(np.eye(4), None, None))
         corrections.append(fit.transform)
         corrections_cam.append(np.linalg.inv(pose) @ fit.transform @ pose)
@@ -308,8 +349,8 @@ def calibrate(block: dict, block_mesh: list[str], params: CalibrateParams, seed:
             "points": len(points),
             "skipped": camera in params.skip,
         }
-    attrs.update(per_camera=per_camera, points_in=sum(len(p) for p, _ in clouds.values()),
-                 points_out=sum(len(clouds[c][0]) for c in active))
+    attrs.update(per_camera=per_camera, points_in=sum(len(v.points) for v in views.values()),
+                 points_out=sum(len(views[c].points) for c in active))
     return {
         "corrections": np.stack(corrections),
         "corrections_cam": np.stack(corrections_cam),

@@ -69,7 +69,8 @@ def decode_depth(msg, scale: float, where: str) -> np.ndarray:
     if _is_compressed(msg):
         return _decode_compressed_depth(msg, scale, where)
     if msg.encoding in ("16UC1", "mono16"):
-        return _raw_pixels(msg, where, "u2", 1).astype(np.float32) * np.float32(scale)
+        # scaled in float64 so that e.g. 700 mm becomes exactly float32(0.7)
+        return (_raw_pixels(msg, where, "u2", 1) * float(scale)).astype(np.float32)
     if msg.encoding == "32FC1":
         depth = _raw_pixels(msg, where, "f4", 1).copy()
         depth[~np.isfinite(depth)] = 0.0
@@ -93,7 +94,7 @@ def _decode_compressed_depth(msg, scale: float, where: str) -> np.ndarray:
         with np.errstate(divide="ignore"):
             depth = np.where(v > quant_b, quant_a / (v - quant_b), 0.0).astype(np.float32)
         return depth
-    return png.astype(np.float32) * np.float32(scale)
+    return (png * float(scale)).astype(np.float32)
 
 
 def intrinsics(msg, where: str) -> tuple[np.ndarray, tuple[int, int]]:

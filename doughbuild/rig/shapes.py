@@ -79,6 +79,11 @@ def polygon(vertices) -> Sdf2d:
     return sdf
 
 
+def inflate(part: Sdf2d, radius: float) -> Sdf2d:
+    """Grow an outline by ``radius`` mm, which also rounds its convex corners."""
+    return lambda p: part(p) - radius
+
+
 def union(*parts: Sdf2d, k: float = 5.0) -> Sdf2d:
     """Smooth union (polynomial smooth minimum with blend width ``k`` mm)."""
 
@@ -97,7 +102,7 @@ def union(*parts: Sdf2d, k: float = 5.0) -> Sdf2d:
 SHAPES: dict[str, tuple[Sdf2d, float]] = {
     "H": (union(rounded_box((-25, 0), (10, 35)), rounded_box((25, 0), (10, 35)), rounded_box((0, 0), (20, 10))), 30),
     "C": (arc(25, 10, np.radians(135)), 32),
-    "fish": (union(ellipse((8, 0), 30, 18), polygon([(-16, 0), (-44, 20), (-36, 0), (-44, -20)])), 30),
+    "fish": (union(ellipse((6, 0), 26, 19), inflate(polygon([(-12, 0), (-35, 14), (-29, 0), (-35, -14)]), 2.5)), 34),
     "disc": (disc((0, 0), 32), 36),
     "square": (rounded_box((0, 0), (30, 30), 8), 34),
     "L": (union(rounded_box((-22, 0), (12, 38)), rounded_box((6, -26), (28, 12))), 32),
@@ -131,24 +136,23 @@ def make_shape(name: str, grid: Grid, rng: np.random.Generator) -> np.ndarray:
     height = nominal_height + rng.uniform(-2, 2)
     x, y = np.meshgrid(grid.centres(0), grid.centres(1), indexing="ij")
     xy_mm = (np.column_stack([x.ravel(), y.ravel()]) - PLATFORM["center_xy"]) * 1000
-    target_voxels = TARGET_VOLUME / grid.voxel**3
 
+    scale = _scale_for_volume(sdf, height, xy_mm, grid, TARGET_VOLUME / grid.voxel**3)
+    # Candidate anchors (shape-frame points that will sit on the rod): deep inside
+    # the outline and among the quarter nearest to its area centroid.
+    local = xy_mm / scale
+    d = sdf(local) * scale
+    inside = local[d <= -ROD_CLEARANCE_MM]
+    centroid = local[d <= 0].mean(0)
+    anchors = inside[np.argsort(np.linalg.norm(inside - centroid, axis=1))[: max(1, len(inside) // 4)]]
     for _ in range(100):
         yaw = rng.uniform(0, 2 * np.pi)
         c, s = np.cos(yaw), np.sin(yaw)
         R = np.array([[c, -s], [s, c]])
-        scale = _scale_for_volume(sdf, height, xy_mm @ R, grid, target_voxels)
-        # Anchor: an interior point near the area centroid sits on the rod.
-        local = xy_mm @ R / scale  # points in the unscaled shape frame, rod at the centre
-        d = sdf(local) * scale
-        inside = local[d <= -ROD_CLEARANCE_MM]
-        centroid = local[d <= 0].mean(0)
-        near = inside[np.argsort(np.linalg.norm(inside - centroid, axis=1))[: max(1, len(inside) // 4)]]
-        anchor = near[rng.integers(len(near))] + rng.uniform(-1, 1, 2)
-        shifted = sdf(xy_mm @ R / scale + anchor) * scale
-        if sdf(anchor[None])[0] * scale > -ROD_CLEARANCE_MM:
-            continue
-        occupancy = _occupancy(grid, shifted.reshape(x.shape), height)
+        anchor = anchors[rng.integers(len(anchors))]
+        # world point p <-> shape point u = R^T p / scale + anchor (rows: p @ R = R^T p)
+        sdf_world = sdf(xy_mm @ R / scale + anchor) * scale
+        occupancy = _occupancy(grid, sdf_world.reshape(x.shape), height)
         footprint = np.argwhere(occupancy.any(2))
         m = EDGE_MARGIN_MM
         if footprint.min() >= m and (footprint.max(0) < np.array(grid.shape[:2]) - m).all():

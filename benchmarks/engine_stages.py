@@ -1,0 +1,23 @@
+"""Cheap stand-in stages for the engine benchmarks: the engine's cost, not the work's."""
+
+import time
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+
+class P(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    step: int = 0
+    busy: float = 0.0
+
+
+def first(files: list[str], params: P) -> dict:
+    return {"n": np.array(len(files) + params.step)}
+
+
+def step(prev: dict, params: P) -> dict:
+    t = time.perf_counter()
+    while time.perf_counter() - t < params.busy:  # a CPU-bound stand-in, not a sleep
+        pass
+    return {"n": np.array(int(prev["n"]) + 1 + params.step)}

@@ -1,0 +1,107 @@
+"""Export a dataset-level artifact as a versioned, immutable zarr v2 dataset.
+
+    artifacts/published/NAME/vN.zarr   one complete version; never modified after the rename
+    artifacts/published/NAME/latest    text file "vN", replaced atomically after vN is complete
+
+zarr_format=2 so zarr-python 2.18 readers (diffusion_policy pins zarr 2) open it too.
+Chunks split the first axis only, at about 1.5 MB, Blosc-compressed; every array carries
+`_ARRAY_DIMENSIONS` so `xarray.open_zarr` works. Re-publishing an unchanged artifact
+creates no version: each version records the key of the artifact it came from.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .keys import canonical, digest_text
+from .store import Store
+
+CHUNK_BYTES = 3 << 19  # 1.5 MB
+
+
+def versions(dest: Path) -> list[int]:
+    if not dest.exists():
+        return []
+    return sorted(int(p.name[1:-5]) for p in dest.glob("v*.zarr") if p.name[1:-5].isdigit())
+
+
+def latest(dest: Path) -> Path | None:
+    f = dest / "latest"
+    if not f.exists():
+        return None
+    return dest / (f.read_text().strip() + ".zarr")
+
+
+def export(store: Store, stage: str, key: str, dest: Path, lineage: dict) -> tuple[Path, bool]:
+    """Write a new version unless the latest already holds this artifact. (path, created)."""
+    import numcodecs
+    import zarr
+    from zarr.storage import LocalStore
+
+    dest.mkdir(parents=True, exist_ok=True)
+    cur = latest(dest)
+    if cur is not None and cur.exists():
+        attrs = json.loads((cur / ".zattrs").read_text())
+        if attrs.get("source_key") == key:
+            return cur, False
+    art = store.read_artifact(stage, key)
+    attrs = dict(art.pop("attrs"))
+    dims = attrs.pop("dims", {})
+    n = (versions(dest) or [0])[-1] + 1
+    tmp = dest / f".v{n}.zarr.tmp-{uuid.uuid4().hex[:8]}"
+    root = zarr.open_group(store=LocalStore(str(tmp)), mode="w", zarr_format=2)
+    blosc = numcodecs.Blosc(cname="zstd", clevel=5, shuffle=numcodecs.Blosc.SHUFFLE)
+    for name in sorted(art):
+        a = np.ascontiguousarray(art[name])
+        rows = max(1, CHUNK_BYTES // max(1, a[0].nbytes if a.ndim and len(a) else 1)) if a.ndim else None
+        chunks = (min(rows, max(1, a.shape[0])),) + a.shape[1:] if a.ndim else ()
+        arr = root.create_array(name, shape=a.shape, dtype=a.dtype, chunks=chunks, compressors=blosc,
+                                fill_value=None if a.dtype.kind == "U" else 0)
+        arr[...] = a
+        arr.attrs["_ARRAY_DIMENSIONS"] = dims.get(name, [f"{name.replace('/', '_')}_{i}" for i in range(a.ndim)])
+    root.attrs.update({**attrs, "source_stage": stage, "source_key": key, "version": n,
+                       "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                       "doughbuild_version": __version__, "lineage": lineage})
+    zarr.consolidate_metadata(LocalStore(str(tmp)), zarr_format=2)
+    final = dest / f"v{n}.zarr"
+    os.rename(tmp, final)
+    pointer = dest / f".latest.tmp-{uuid.uuid4().hex[:6]}"
+    pointer.write_text(f"v{n}\n")
+    os.replace(pointer, dest / "latest")
+    return final, True
+
+
+def lineage(store: Store, pipeline, stage: str) -> dict:
+    """Pipeline digest, each partition's stage keys, and the source digests they came from."""
+    from .config import stage_inputs
+
+    keys: dict[str, dict[str, str]] = {}
+    sources: dict[str, dict[str, str]] = {}
+    for (st, part), ref in sorted(store.refs.items()):
+        if ref.status != "ok" or st == stage or st not in pipeline.spec.stages:
+            continue
+        keys.setdefault(part, {})[st] = ref.key
+        for arg, (kind, name) in stage_inputs(pipeline.spec.stages[st]).items():
+            if kind != "stage" and arg in ref.inputs:
+                sources.setdefault(part, {})[f"{kind}.{name}"] = ref.inputs[arg]
+    return {"pipeline_digest": digest_text(canonical(pipeline.spec.model_dump(mode="json"))),
+            "stage_keys": keys, "source_digests": sources}
+
+
+def gc_versions(dest: Path, keep: int) -> list[Path]:
+    """Drop all but the newest `keep` versions (never the one `latest` names)."""
+    cur = latest(dest)
+    vs = versions(dest)
+    drop = [dest / f"v{v}.zarr" for v in vs[:-keep]] if keep > 0 else []
+    drop = [p for p in drop if p != cur]
+    for p in drop:
+        shutil.rmtree(p)
+    return drop

@@ -1,0 +1,118 @@
+"""PNG figures: example predictions (top-down and side), rollout strips, training curves.
+
+All clouds are in metres (robot base frame) and drawn in millimetres."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .data import gripper_points  # noqa: E402
+
+COLOURS = {"truth": "tab:blue", "initial P_t": "tab:gray", "truth P_t+1": "tab:blue",
+           "prediction": "tab:red", "reconstruction": "tab:red"}
+VIEWS = (("top", 0, 1), ("side", 0, 2))
+FINGER_LENGTH = 0.03
+
+
+def _limits(clouds):
+    pts = np.concatenate([c for c in clouds]) * 1000
+    centre = (pts.max(0) + pts.min(0)) / 2
+    half = (pts.max(0) - pts.min(0)).max() / 2 * 1.15 + 1e-6
+    return centre, half
+
+
+def _draw(ax, cloud, colour, view, centre, half, title=None):
+    _, i, j = view
+    p = cloud * 1000
+    order = np.argsort(p[:, 3 - i - j])  # draw far points first
+    ax.scatter(p[order, i], p[order, j], s=2, c=colour, alpha=0.6, linewidths=0)
+    ax.set_xlim(centre[i] - half, centre[i] + half)
+    ax.set_ylim(centre[j] - half, centre[j] + half)
+    ax.set_aspect("equal")
+    ax.tick_params(labelsize=6)
+    if title:
+        ax.set_title(title, fontsize=7)
+
+
+def plot_examples(path: Path, samples: list[dict]) -> None:
+    """One row per sample; for each labelled cloud a top-down (x-y) and a side (x-z) view.
+    A sample's "_action" (metres) draws the closed fingers on every panel."""
+    labels = [k for k in samples[0] if not k.startswith("_")]
+    fig, axes = plt.subplots(len(samples), 2 * len(labels), figsize=(2.0 * 2 * len(labels), 2.1 * len(samples)),
+                             squeeze=False)
+    for r, s in enumerate(samples):
+        centre, half = _limits([s[k] for k in labels])
+        fingers = gripper_points(s["_action"], FINGER_LENGTH) if "_action" in s else None
+        for c, label in enumerate(labels):
+            for v, view in enumerate(VIEWS):
+                ax = axes[r, 2 * c + v]
+                _draw(ax, s[label], COLOURS.get(label, "tab:green"), view, centre, half,
+                      f"{label} ({view[0]}, mm)" if r == 0 else None)
+                if fingers is not None:
+                    n = len(fingers) // 4
+                    closed = fingers[2 * n:] * 1000
+                    for finger in (closed[:n], closed[n:]):
+                        ax.plot(finger[:, view[1]], finger[:, view[2]], "k-o", lw=1.5, ms=2)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_rollout(path: Path, truth: list[np.ndarray], pred: list[np.ndarray], cd_mm2: list[float], name: str) -> None:
+    """Top-down strip: truth (top row) and fed-back prediction (bottom row) per step."""
+    n = len(truth)
+    fig, axes = plt.subplots(2, n, figsize=(2.0 * n, 4.2), squeeze=False)
+    centre, half = _limits(truth + pred)
+    for k in range(n):
+        _draw(axes[0, k], truth[k], "tab:blue", VIEWS[0], centre, half, f"truth step {k}")
+        title = "start (given)" if k == 0 else f"pred step {k}: CD {cd_mm2[k - 1]:.3g} mm²"
+        _draw(axes[1, k], pred[k], "tab:red", VIEWS[0], centre, half, title)
+    fig.suptitle(f"rollout {name} (top-down, mm)", fontsize=8)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_rollout_curve(path: Path, per_step: dict) -> None:
+    fig, ax = plt.subplots(figsize=(4.5, 3.2))
+    for mode, style in (("cloud", "r-o"), ("latent", "m--s"), ("no_change", "k:^")):
+        ys = [s["cd_mm2"] for s in per_step[mode]]
+        ax.plot(range(1, len(ys) + 1), ys, style, ms=4, label={"cloud": "rollout (re-encoded)",
+                "latent": "rollout (latent)", "no_change": "no change CD(P0, Pk)"}[mode])
+    ax.set_xlabel("step k")
+    ax.set_ylabel("Chamfer (sum convention), mm²")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_history(path: Path, history: dict) -> None:
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    if history.get("train"):
+        s, y = np.array(history["train"]).T
+        ax.plot(s, y, color="tab:blue", alpha=0.25, lw=0.8)
+        w = max(1, len(y) // 50)
+        if len(y) >= w:
+            ax.plot(s[w - 1:], np.convolve(y, np.ones(w) / w, "valid"), color="tab:blue", label="train")
+    if history.get("test"):
+        t = np.array(history["test"])
+        ax.plot(t[:, 0], t[:, 1], "o-", color="tab:red", ms=3, label="test")
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def _save(fig, path: Path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,115 @@
+# doughbuild pipeline for recordings of the simulated rig (`doughbuild simulate DIR`),
+# laid out as the thesis rig records them. `doughbuild demo DIR` copies this file into
+# DIR; every path is relative to the file, so the folder can be moved.
+# `doughbuild schema` prints the JSON Schema of this file.
+version: 1
+store: artifacts/store.zarr
+
+shared:
+  # The recording description, shared by keyframes, ingest and ingest_block (YAML anchor).
+  recording: &recording
+    cameras:
+      - {name: cam1, kind: static}
+      - {name: cam2, kind: static}
+      - {name: cam3, kind: static}
+      - {name: cam4, kind: static}
+      - {name: cam5, kind: wrist}
+      - {name: cam6, kind: wrist}
+    robot:
+      joint_states: /joint_states
+      finger_joints: [panda_finger_joint1, panda_finger_joint2]
+      base_frame: panda_link0
+      hand_frame: panda_hand
+      tcp_frame: panda_hand_tcp
+    # pc2's clock runs 15 ms ahead of pc1 (the robot's); add this to bring it back.
+    clock_offsets: {"pc2*.bag": -0.015}
+  platform: &platform {center: [0.5, 0.0], size: [0.15, 0.15], z_min: 0.0, z_max: 0.1}
+
+sources:
+  recordings: {glob: "recordings/{session}/{episode}/*.bag"}
+
+sessions:
+  inputs:
+    calibration: "calibration/{session}/*.yaml"
+    block: "calibration/{session}/block/*.bag"
+    block_mesh: "calibration/{session}/block.ply"
+
+stages:
+  keyframes:
+    function: stages.keyframes:keyframes
+    partition: episode
+    inputs: {bags: source.recordings}
+    params: {recording: *recording}
+  ingest_block:
+    function: stages.ingest:ingest_block
+    partition: session
+    inputs: {bags: session.block, calibration: session.calibration}
+    params: {recording: *recording}
+  calibrate:
+    function: stages.calibrate:calibrate
+    partition: session
+    inputs: {block: ingest_block, block_mesh: session.block_mesh}
+    params: {method: block_mesh}
+  ingest:
+    function: stages.ingest:ingest
+    partition: state
+    states_from: keyframes
+    inputs: {bags: source.recordings, calibration: session.calibration, keyframes: keyframes}
+    params: {recording: *recording}
+  merge:
+    function: stages.merge:merge
+    partition: state
+    states_from: keyframes
+    inputs: {ingest: ingest, calibrate: calibrate}
+  crop:
+    function: stages.crop:crop
+    partition: state
+    states_from: keyframes
+    inputs: {cloud: merge}
+    params: *platform
+  hsv_mask:
+    function: stages.hsv_mask:hsv_mask
+    partition: state
+    states_from: keyframes
+    inputs: {cloud: crop}
+  outliers:
+    function: stages.outliers:outliers
+    partition: state
+    states_from: keyframes
+    inputs: {cloud: hsv_mask}
+  fps_shell:
+    function: stages.fps:fps_shell
+    partition: state
+    states_from: keyframes
+    inputs: {cloud: outliers}
+  floor:
+    function: stages.floor:floor
+    partition: state
+    states_from: keyframes
+    inputs: {cloud: outliers}
+  mesh:
+    function: stages.mesh:mesh
+    partition: state
+    states_from: keyframes
+    inputs: {cloud: floor}
+  inside_sample:
+    function: stages.inside_sample:inside_sample
+    partition: state
+    states_from: keyframes
+    inputs: {mesh: mesh}
+  refine:
+    function: stages.refine:refine
+    partition: state
+    states_from: keyframes
+    inputs: {cloud: inside_sample, floor: floor}
+  fps_volume:
+    function: stages.fps:fps_volume
+    partition: state
+    states_from: keyframes
+    inputs: {cloud: refine}
+  publish:
+    function: stages.publish:publish
+    partition: dataset
+    inputs: {keyframes: keyframes, shell: fps_shell, volumetric: fps_volume, dense: refine}
+
+overrides: []
