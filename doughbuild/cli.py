@@ -176,19 +176,23 @@ def build(pipeline: Path = PIPELINE_OPT,
     lease = proj.lease("build")
     lease.acquire(wait=not no_wait, say=err)
     try:
-        proj.store.reload()  # another build may have committed while we waited
+        proj.store.reload_if_changed()  # another build may have committed while we waited
         proj.store.clear_staging()  # leftovers of a killed build; nothing references them
         initial = proj.planner().plan()
         totals = Counter(d.stage for d in initial if d.status in ("stale", "pending"))
         if not json_out and not quiet:
             err("\n".join(render_plan(initial)))
-        reporter = RichReporter(dict(totals), enabled=not quiet and not json_out)
-        executor = make_executor(scheduler, jobs)
-        try:
-            res = run_build(proj.planner(), executor, reporter)
-        finally:
-            executor.close()
-            reporter.close() if isinstance(reporter, RichReporter) else None
+        if not totals:  # nothing stale: the plan already is the result
+            res = BuildResult(fresh=sum(d.status == "fresh" for d in initial),
+                              skipped=[d for d in initial if d.status == "blocked"])
+        else:
+            reporter = RichReporter(dict(totals), enabled=not quiet and not json_out)
+            executor = make_executor(scheduler, jobs)
+            try:
+                res = run_build(proj.planner(), executor, reporter)
+            finally:
+                executor.close()
+                reporter.close()
         proj.statcache.save()
     finally:
         lease.release()
@@ -452,8 +456,8 @@ def bag(file: Path = typer.Argument(..., help="A ROS1 .bag file or ROS2 bag fold
         if k != "topics":
             typer.echo(f"{k}: {v}")
     for t in info.get("topics", []):
-        typer.echo(f"  {t.get('topic', t)}  {t.get('type', '')}  {t.get('count', '')} msgs  "
-                   f"{t.get('connections', '')} conn")
+        typer.echo(f"  {t['topic']}  {', '.join(t.get('types', []))}  {t.get('messages', '?')} msgs  "
+                   f"{t.get('connections', '?')} connection(s)")
 
 
 @app.command()

@@ -112,7 +112,17 @@ class Store:
         return (self.objects / stage / key / "zarr.json").exists()
 
     # --- logs -----------------------------------------------------------------------------
+    def _log_stamp(self) -> tuple:
+        return tuple((p.stat().st_size, p.stat().st_mtime_ns) if p.exists() else None
+                     for p in (self.refs_path, self.tables_path))
+
+    def reload_if_changed(self) -> None:
+        """Re-read the logs only if another process appended to them since we read them."""
+        if self._log_stamp() != getattr(self, "_loaded_stamp", None):
+            self.reload()
+
     def reload(self) -> None:
+        self._loaded_stamp = self._log_stamp()
         self.refs = {}
         for d in _read_log(self.refs_path):
             try:

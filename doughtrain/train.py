@@ -15,6 +15,7 @@ Losses:
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -203,10 +204,10 @@ def _prepare_run(out: Path, resume: bool, config: dict) -> None:
     if resume:
         if not (out / "checkpoints" / "last.pt").is_file():
             raise RunError(f"--resume: {out} has no checkpoints/last.pt to resume from")
-        old = read_json(cfg_file)
-        changed = sorted(k for k in config if k not in ("train", "dataset") and old.get(k) != config[k])
-        changed += sorted(f"train.{k}" for k in config["train"]
-                          if k not in ("steps", "eval_every", "device") and old["train"].get(k) != config["train"][k])
+        old, new = read_json(cfg_file), json.loads(json.dumps(config))   # tuples -> lists, as stored
+        changed = sorted(k for k in new if k not in ("train", "dataset") and old.get(k) != new[k])
+        changed += sorted(f"train.{k}" for k in new["train"]
+                          if k not in ("steps", "eval_every", "device") and old["train"].get(k) != new["train"][k])
         if changed:
             raise RunError(f"--resume: settings differ from the run in {out}: {', '.join(changed)}; "
                            "only --steps, --eval-every and --device may change")

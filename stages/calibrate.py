@@ -24,7 +24,7 @@ import trimesh
 from pydantic import Field
 from scipy.spatial import cKDTree
 
-from stages.cloud import StageParams, o3d_cloud
+from stages.cloud import StageParams, o3d_cloud, spacing
 from stages.crop import Box
 from stages.errors import StageError
 from stages.merge import DEPTH_RANGE, DEPTH_RANGE_HELP, camera_kinds, camera_points, check_kinds, first_per_voxel
@@ -87,12 +87,13 @@ def damped(jtj: np.ndarray, damping: float = 1e-3) -> np.ndarray:
     return out
 
 
-def icp(source, source_normals, target, target_normals, init, distances, iterations) -> Registration:
+def icp(source, source_normals, target, target_normals, init, distances, iterations, spacing) -> Registration:
     """Point-to-plane ICP of source onto target, coarse to fine over the distance cut-offs.
 
-    Pairs whose normals differ by more than 30° are dropped: where two views overlap only
-    partly, a wall point's nearest neighbour often lies on the other view's top face, and
-    such pairs bias the fit by degrees."""
+    Views overlap only partly, and two kinds of pair bias the fit there, so both are
+    dropped: pairs whose normals differ by more than 30° (a wall point matched to the
+    other view's top face), and pairs whose offset along the surface exceeds the target's
+    point spacing (a point beyond the edge of the other view, pulled towards that edge)."""
     tree = cKDTree(target)
     current = init.copy()
     for cutoff in distances:
@@ -102,6 +103,8 @@ def icp(source, source_normals, target, target_normals, init, distances, iterati
             hit = np.flatnonzero(np.isfinite(dist))
             turned = source_normals[hit] @ current[:3, :3].T
             hit = hit[np.abs(np.einsum("ij,ij->i", turned, target_normals[idx[hit]])) > COMPATIBLE]
+            along = np.einsum("ij,ij->i", target[idx[hit]] - moved[hit], target_normals[idx[hit]])
+            hit = hit[dist[hit] ** 2 - along**2 < spacing**2]
             if len(hit) < 6:
                 break
             p, q, n = moved[hit], target[idx[hit]], target_normals[idx[hit]]
@@ -260,7 +263,7 @@ def register_to_reference(views: dict[str, View], active: list[str], reference: 
         camera = pending.pop(int(np.argmax(overlap)))
         view = views[camera]
         corrections[camera] = icp(
-            view.points, view.normals, points, point_normals, np.eye(4), params.max_distances, params.iterations
+            view.points, view.normals, points, point_normals, np.eye(4), params.max_distances, params.iterations, params.voxel
         ).transform
         placed.append(camera)
     moving = [c for c in active if c != reference]
@@ -270,7 +273,7 @@ def register_to_reference(views: dict[str, View], active: list[str], reference: 
             view = views[camera]
             corrections[camera] = icp(
                 view.points, view.normals, points, point_normals, corrections[camera],
-                params.max_distances[-1:], params.iterations,
+                params.max_distances[-1:], params.iterations, params.voxel,
             ).transform
     # Score every camera, the reference included, against all the others.
     cutoff = params.max_distances[-1]
@@ -294,6 +297,7 @@ def sample_block_mesh(path: str, count: int, rng: np.random.Generator) -> tuple[
 def register_to_mesh(views: dict[str, View], active: list[str], mesh_path: str, params: CalibrateParams, rng):
     """Per-camera fits against the placed block mesh, and the block's pose (block frame -> base)."""
     mesh_points, mesh_normals = sample_block_mesh(mesh_path, params.mesh_points, rng)
+    mesh_spacing = 2 * spacing(mesh_points)  # random samples: allow for their uneven gaps
     corrections = {c: np.eye(4) for c in active}
 
     def merged() -> tuple[np.ndarray, np.ndarray]:
@@ -306,12 +310,14 @@ def register_to_mesh(views: dict[str, View], active: list[str], mesh_path: str, 
     fits = {}
     for round_index in range(params.joint_rounds + 1):
         distances = params.max_distances if round_index == 0 else params.max_distances[-1:]
-        to_mesh = icp(*merged(), mesh_points, mesh_normals, to_mesh, distances, params.iterations).transform
+        to_mesh = icp(*merged(), mesh_points, mesh_normals, to_mesh, distances, params.iterations, mesh_spacing).transform
         block_pose = np.linalg.inv(to_mesh)
         placed = transform(block_pose, mesh_points), mesh_normals @ block_pose[:3, :3].T
         for camera in active:
             view = views[camera]
-            fits[camera] = icp(view.points, view.normals, *placed, corrections[camera], distances, params.iterations)
+            fits[camera] = icp(
+                view.points, view.normals, *placed, corrections[camera], distances, params.iterations, mesh_spacing
+            )
             corrections[camera] = fits[camera].transform
     return fits, block_pose
 

@@ -386,8 +386,9 @@ def test_compressed_colour_and_compressed_depth():
     np.testing.assert_array_equal(decode_color(m.compressed(0, png_bgr, "png"), "t"), rgb)
     png_rgb = cv2.imencode(".png", rgb)[1].tobytes()
     np.testing.assert_array_equal(decode_color(m.compressed(0, png_rgb, "rgb8; png compressed rgb8"), "t"), rgb)
-    jpeg = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 100])[1].tobytes()
-    assert np.abs(decode_color(m.compressed(0, jpeg, "bgr8; jpeg compressed bgr8"), "t").astype(int) - rgb).mean() < 8
+    red = np.broadcast_to(np.array([200, 30, 10], np.uint8), (16, 16, 3))   # JPEG is lossy: a flat colour shows the order
+    jpeg = cv2.imencode(".jpg", red[..., ::-1].copy())[1].tobytes()
+    np.testing.assert_allclose(decode_color(m.compressed(0, jpeg, "bgr8; jpeg compressed bgr8"), "t"), red, atol=3)
 
     mm = np.array([[0, 450, 1200], [65535, 7, 0]], np.uint16)
     header = np.array([0], "<i4").tobytes() + np.array([0, 0], "<f4").tobytes()

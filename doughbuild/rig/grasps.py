@@ -92,25 +92,37 @@ def tcp_rotation(yaw: float, tilt: np.ndarray) -> np.ndarray:
     return rotvec(tilt) @ rot_z(yaw) @ R_HAND_READY
 
 
-def sample_grasp(dough_points: np.ndarray, rng: np.random.Generator, attempts: int = 2000) -> Grasp:
-    """A random grasp on the dough whose voxel centres are ``dough_points`` (N, 3)."""
+def sample_grasp(dough_points: np.ndarray, rng: np.random.Generator, attempts: int = 500) -> Grasp:
+    """A random grasp on the dough whose voxel centres are ``dough_points`` (N, 3).
+
+    Proposal: a yaw, a tilt and a target on the dough (half the time near the
+    dough's centre, where grasps reshape the most); the open width is the narrowest
+    one whose fingers clear the dough plus up to 1 cm; the minimum width is uniform
+    below it.  Proposals failing the checks in the module docstring are redrawn."""
     rod = rod_points()
     platform_top = PLATFORM["top_z"]
+    centre = dough_points.mean(0)
+    near_centre = dough_points[np.linalg.norm(dough_points[:, :2] - centre[:2], axis=1) < 0.015]
     for _ in range(attempts):
         # Yaw in [-90, 90) deg covers every grasp: the gripper is symmetric under 180 deg.
         yaw = rng.uniform(-np.pi / 2, np.pi / 2)
         heading = rng.uniform(0, 2 * np.pi)
         tilt = rng.uniform(0, MAX_TILT) * np.array([np.cos(heading), np.sin(heading), 0.0])
-        R = tcp_rotation(yaw, tilt)
-        width_open = rng.uniform(*WIDTH_OPEN)
+        pool = near_centre if len(near_centre) and rng.random() < 0.5 else dough_points
+        target = pool[rng.integers(len(pool))]
+        T = make_T(tcp_rotation(yaw, tilt), [target[0], target[1], platform_top + 0.05])
+        T[2, 3] += platform_top + rng.uniform(*TIP_HEIGHT) - finger_tip_lowest_z(T, MAX_FINGER_WIDTH)
+        q = transform_points(inv_T(T), dough_points)
+        narrowest = _straddle_width(q)
+        if narrowest is None:
+            continue
+        width_open = min(narrowest + rng.uniform(0, 0.01), MAX_FINGER_WIDTH)
         width_min = rng.uniform(MIN_WIDTH, width_open - MIN_CLOSING)
-        target = dough_points[rng.integers(len(dough_points))]
-        T = make_T(R, [target[0], target[1], platform_top + 0.05])
-        lowest = min(finger_tip_lowest_z(T, w) for w in (width_open, width_min))
-        T[2, 3] += platform_top + rng.uniform(*TIP_HEIGHT) - lowest
         grasp = Grasp(T, width_open, width_min)
-
-        q = grasp.to_tcp(dough_points)
+        # finger_tip_lowest_z is lowest at the widest opening for tilts this small;
+        # re-check the real widths so no fingertip ever touches the platform.
+        if min(finger_tip_lowest_z(T, w) for w in (width_open, width_min)) < platform_top + TIP_HEIGHT[0] - 1e-6:
+            continue
         if finger_region(q, width_open, width_open, clearance=CLEARANCE, up=0.3).any():
             continue
         swept = finger_region(q, width_open, width_min)
@@ -122,3 +134,25 @@ def sample_grasp(dough_points: np.ndarray, rng: np.random.Generator, attempts: i
             continue
         return grasp
     raise RuntimeError(f"no valid grasp found in {attempts} attempts; the dough may be too wide for the gripper")
+
+
+def _straddle_width(q: np.ndarray) -> float | None:
+    """Narrowest open width (>= MIN_WIDTH + MIN_CLOSING) at which both open fingers,
+    and the column above them, clear the dough points ``q`` (TCP frame); None if
+    the gripper cannot open that wide."""
+    reach = FINGER_RADIUS + CLEARANCE
+    slab = q[(np.abs(q[:, 0]) < reach) & (q[:, 2] <= TIP_Z + CLEARANCE), 1]
+    # A finger axis at offset a (either sign) is blocked by a point at y if
+    # |a - y| < reach or |a + y| < reach: blocked intervals centred on +-y.
+    a0 = (MIN_WIDTH + MIN_CLOSING) / 2 + FINGER_RADIUS
+    c = np.sort(np.concatenate([slab, -slab]))
+    c = c[c + reach > a0]
+    if len(c) == 0:
+        a = a0
+    else:
+        # Sweep the intervals by start: the first start beyond everything before it is a gap.
+        prev_end = np.maximum(a0, np.concatenate([[a0], np.maximum.accumulate(c + reach)[:-1]]))
+        gap = np.flatnonzero(c - reach >= prev_end)
+        a = prev_end[gap[0]] if len(gap) else (c + reach).max()
+    width = 2 * (a - FINGER_RADIUS) + 1e-4
+    return width if width <= MAX_FINGER_WIDTH else None

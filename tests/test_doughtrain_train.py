@@ -1,0 +1,102 @@
+"""doughtrain.train: learning happens, runs are deterministic and resumable, strategies behave."""
+
+import numpy as np
+import pytest
+import torch
+
+from doughtrain.checkpoint import load_checkpoint, load_model, read_json
+from doughtrain.data import TrainingData, load_dataset
+from doughtrain.errors import RunError
+from doughtrain.models import (AutoEncoderConfig, DynamicsConfig, DynamicsModelConfig, MLPDecoderConfig,
+                               PointNetConfig)
+from doughtrain.synthetic import write_synthetic
+from doughtrain.train import AutoEncoderObjective, TrainConfig, fit_autoencoder, fit_dynamics
+
+N = 64
+
+
+def _ae_cfg(latent=32):
+    return AutoEncoderConfig("pointnet", "mlp", PointNetConfig(latent, (32, 64)), MLPDecoderConfig(latent, N, (64,)))
+
+
+def _cfg(**kw):
+    base = dict(steps=6, batch_size=8, lr=1e-3, eval_every=3, device="cpu")
+    return TrainConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_synthetic(tmp_path_factory.mktemp("pub"), episodes=5, states_per_episode=4, n_points=N,
+                           n_dense=300, test_episodes=1)
+
+
+@pytest.fixture(scope="module")
+def ae_run(dataset, tmp_path_factory):
+    return fit_autoencoder(dataset, tmp_path_factory.mktemp("runs") / "ae", _ae_cfg(),
+                           _cfg(steps=60, eval_every=30, lr=2e-3), progress=False)
+
+
+def _early_late(run):
+    y = np.array(read_json(run / "history.json")["train"])[:, 1]
+    return y[:10].mean(), y[-10:].mean()
+
+
+def test_autoencoder_loss_falls(ae_run):
+    early, late = _early_late(ae_run)
+    assert late < 0.6 * early
+
+
+def test_dynamics_loss_falls(dataset, tmp_path):
+    run = fit_dynamics(dataset, tmp_path / "dynA", "A", "cd", model_cfg=DynamicsModelConfig(_ae_cfg()),
+                       cfg=_cfg(steps=60, eval_every=30, lr=2e-3), progress=False)
+    early, late = _early_late(run)
+    assert late < 0.6 * early
+
+
+def test_checkpoint_reloads_and_reproduces_its_test_loss(ae_run, dataset):
+    ckpt = load_checkpoint(ae_run, "last")
+    a, b = load_model(ae_run, "last"), load_model(ae_run / "checkpoints" / "last.pt")
+    ds = load_dataset(dataset)
+    pts = ds.volumetric[:3]
+    assert np.array_equal(a.reconstruct(pts), b.reconstruct(pts))
+    data = TrainingData.build(ds, a.cloud, a.normaliser, torch.device("cpu"))
+    data.cache_neighbourhoods(a.model.encoder)
+    assert AutoEncoderObjective(a.model, data, TrainConfig(**ckpt["train_config"])).test_loss() == ckpt["test_loss"]
+
+
+def test_resume_equals_uninterrupted_run(dataset, tmp_path):
+    straight = fit_autoencoder(dataset, tmp_path / "straight", _ae_cfg(), _cfg(), progress=False)
+    part = fit_autoencoder(dataset, tmp_path / "part", _ae_cfg(), _cfg(steps=3), progress=False)
+    fit_autoencoder(dataset, part, _ae_cfg(), _cfg(), resume=True, progress=False)
+    s1, s2 = load_checkpoint(straight, "last")["model"], load_checkpoint(part, "last")["model"]
+    assert all(torch.equal(s1[k], s2[k]) for k in s1)
+    again = fit_autoencoder(dataset, tmp_path / "again", _ae_cfg(), _cfg(), progress=False)
+    assert all(torch.equal(s1[k], load_checkpoint(again, "last")["model"][k]) for k in s1)  # seeded
+
+
+def test_existing_run_needs_resume_and_same_settings(dataset, ae_run):
+    with pytest.raises(RunError, match="--resume"):
+        fit_autoencoder(dataset, ae_run, _ae_cfg(), _cfg(), progress=False)
+    with pytest.raises(RunError, match="train.lr"):
+        fit_autoencoder(dataset, ae_run, _ae_cfg(), _cfg(steps=60, lr=1e-4), resume=True, progress=False)
+
+
+def test_strategy_b_freezes_the_autoencoder_and_c_tunes_it(dataset, ae_run, tmp_path):
+    ae = load_checkpoint(ae_run)["model"]
+    for strategy, frozen in (("B", True), ("C", False)):
+        run = fit_dynamics(dataset, tmp_path / strategy, strategy, "cd", autoencoder=ae_run,
+                           model_cfg=DynamicsModelConfig(_ae_cfg(), DynamicsConfig()), cfg=_cfg(steps=3), progress=False)
+        ck = load_checkpoint(run, "last")
+        same = all(torch.equal(ck["model"][f"autoencoder.{k}"], v) for k, v in ae.items())
+        assert same == frozen
+        assert ck["normaliser"] == load_checkpoint(ae_run)["normaliser"]
+    run = fit_dynamics(dataset, tmp_path / "latent", "B", "latent", autoencoder=ae_run, cfg=_cfg(steps=3), progress=False)
+    assert load_checkpoint(run, "last")["loss"] == "latent"
+
+
+@pytest.mark.parametrize("strategy,loss,ae,words", [("A", "latent", None, "needs --strategy B"),
+                                                     ("C", "latent", "x", "needs --strategy B"),
+                                                     ("B", "cd", None, "needs a pre-trained autoencoder")])
+def test_bad_strategy_combinations(dataset, tmp_path, strategy, loss, ae, words):
+    with pytest.raises(RunError, match=words):
+        fit_dynamics(dataset, tmp_path / "x", strategy, loss, autoencoder=ae, cfg=_cfg(), progress=False)
