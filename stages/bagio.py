@@ -29,10 +29,11 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from stages.errors import StageError
 
-# Types for bags that carry no (or unparsable) message definitions. ROS1 Noetic lacks the
-# pre-tf2 `tf/tfMessage`; it has the same layout as tf2_msgs/TFMessage.
+# Types for bags that carry no (or unparsable) message definitions. rosbags' Noetic store
+# has neither tf message; both are a list of TransformStamped.
 ROS1_STORE = get_typestore(Stores.ROS1_NOETIC)
-ROS1_STORE.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf/msg/tfMessage"))
+for _tf_type in ("tf/msg/tfMessage", "tf2_msgs/msg/TFMessage"):
+    ROS1_STORE.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", _tf_type))
 ROS2_STORE = get_typestore(Stores.ROS2_HUMBLE)
 
 # tf2 refuses to extrapolate; we allow this much past the first/last sample, which covers

@@ -16,6 +16,7 @@ ICP is a point-to-plane Gauss-Newton in numpy on scipy's kd-tree rather than Ope
 Open3D sums its normal equations across OpenMP threads in completion order, so its
 results can differ in the last bits from run to run, and outputs must be bit-identical."""
 
+import itertools
 from typing import Literal, NamedTuple
 
 import numpy as np
@@ -23,6 +24,7 @@ import open3d as o3d
 import trimesh
 from pydantic import Field
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from stages.cloud import StageParams, o3d_cloud, spacing
 from stages.crop import Box
@@ -50,8 +52,8 @@ class CalibrateParams(StageParams):
     )
     iterations: int = Field(30, ge=1, description="ICP iterations per cut-off")
     joint_rounds: int = Field(3, ge=0, description="rounds of joint refinement at the finest cut-off")
-    feature_voxel: float = Field(0.005, gt=0, description="block_mesh: voxel for FPFH global registration, m")
-    ransac_trials: int = Field(20000, ge=1, description="block_mesh: RANSAC hypotheses for global registration")
+    coarse_voxel: float = Field(0.005, gt=0, description="block_mesh: voxel for the coarse placement of the mesh, m")
+    coarse_rotations: int = Field(16, ge=0, description="block_mesh: random orientations tried besides the 24 principal-axis ones")
     mesh_points: int = Field(20000, ge=100, description="block_mesh: points sampled on the block mesh")
     skip: list[str] = Field([], description="cameras left at their hand-eye pose (identity correction)")
     min_points: int = Field(200, ge=3, description="fail when a calibrated camera sees fewer block points")
@@ -137,59 +139,39 @@ def normals(points: np.ndarray, radius: float) -> np.ndarray:
     return np.asarray(pcd.normals)
 
 
-def kabsch(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Batched least-squares rigid transforms (B,4,4) taking point sets p (B,k,3) onto q."""
-    cp, cq = p.mean(axis=1, keepdims=True), q.mean(axis=1, keepdims=True)
-    u, _, vt = np.linalg.svd(np.swapaxes(p - cp, 1, 2) @ (q - cq))
-    d = np.sign(np.linalg.det(np.swapaxes(vt, 1, 2) @ np.swapaxes(u, 1, 2)))
-    fix = np.tile(np.eye(3), (len(p), 1, 1))
-    fix[:, 2, 2] = d
-    r = np.swapaxes(vt, 1, 2) @ fix @ np.swapaxes(u, 1, 2)
-    out = np.tile(np.eye(4), (len(p), 1, 1))
-    out[:, :3, :3] = r
-    out[:, :3, 3] = cq[:, 0] - np.einsum("bij,bj->bi", r, cp[:, 0])
-    return out
+def principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    center = points.mean(axis=0)
+    return center, np.linalg.eigh(np.cov((points - center).T))[1]
 
 
-def fpfh(points: np.ndarray, point_normals: np.ndarray, voxel: float) -> np.ndarray:
-    pcd = o3d_cloud(points)
-    pcd.normals = o3d.utility.Vector3dVector(point_normals)
-    search = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)
-    return np.asarray(o3d.pipelines.registration.compute_fpfh_feature(pcd, search).data).T
+def coarse_placement(source, source_normals, target, target_normals, params: CalibrateParams, rng) -> np.ndarray:
+    """The transform taking the observed block cloud onto the block mesh, from no prior.
 
-
-def global_registration(source, source_normals, target, target_normals, voxel, trials, rng) -> np.ndarray:
-    """RANSAC over mutual FPFH matches, our own so that `rng` makes it reproducible.
-
-    Both normal sets must face outward (towards the viewer): FPFH depends on their sign."""
-    s_keep, t_keep = first_per_voxel(source, voxel), first_per_voxel(target, voxel)
-    s, t = source[s_keep], target[t_keep]
-    fs = fpfh(s, source_normals[s_keep], voxel)
-    ft = fpfh(t, target_normals[t_keep], voxel)
-    _, s2t = cKDTree(ft).query(fs)
-    _, t2s = cKDTree(fs).query(ft)
-    mutual = np.flatnonzero(t2s[s2t] == np.arange(len(s)))
-    if len(mutual) < 3:
-        raise StageError(f"calibrate: only {len(mutual)} feature matches between block cloud and mesh, need ≥ 3")
-    src, dst = s[mutual], t[s2t[mutual]]
-    picks = rng.integers(0, len(src), size=(trials, 3))
-    p, q = src[picks], dst[picks]
-    # Rigid motions preserve edge lengths: discard samples whose triangles disagree.
-    lp = np.linalg.norm(p - np.roll(p, 1, axis=1), axis=2)
-    lq = np.linalg.norm(q - np.roll(q, 1, axis=1), axis=2)
-    similar = np.all(np.minimum(lp, lq) > 0.9 * np.maximum(lp, lq), axis=1)
-    if not similar.any():
-        raise StageError("calibrate: no consistent feature triple between block cloud and mesh; check region and mesh scale")
-    hypotheses = kabsch(p[similar], q[similar])
-    votes = np.concatenate([
-        (np.linalg.norm(np.einsum("bij,nj->bni", h[:, :3, :3], src) + h[:, None, :3, 3] - dst, axis=2) < 2 * voxel).sum(axis=1)
-        for h in np.array_split(hypotheses, max(1, len(hypotheses) // 1000))
-    ])
-    # Rank by matches, then judge the best few by overlap of the whole cloud.
-    tree = cKDTree(t)
-    ranked = np.argsort(-votes, kind="stable")[:10]
-    fitness = [score(tree, s, hypotheses[b], 2 * voxel).fitness for b in ranked]
-    return hypotheses[ranked[int(np.argmax(fitness))]]
+    Candidates: the 24 proper rotations matching the cloud's principal axes to the mesh's
+    (the hidden bottom shifts those axes a little, not a lot), plus random rotations for
+    blocks whose axes are ambiguous. Each gets a short ICP; the best fit wins. Feature
+    matching (FPFH + RANSAC) was tried first and found almost no true matches between a
+    partial-view cloud and random mesh samples of a block this small."""
+    keep_s, keep_t = first_per_voxel(source, params.coarse_voxel), first_per_voxel(target, params.coarse_voxel)
+    s, sn, t, tn = source[keep_s], source_normals[keep_s], target[keep_t], target_normals[keep_t]
+    (cs, axes_s), (ct, axes_t) = principal_axes(s), principal_axes(t)
+    rotations = []
+    for order in itertools.permutations(range(3)):
+        for signs in itertools.product((1, -1), repeat=3):
+            r = axes_t @ (axes_s[:, order] * signs).T
+            if np.linalg.det(r) > 0:
+                rotations.append(r)
+    rotations += list(Rotation.random(params.coarse_rotations, rng=rng).as_matrix()) if params.coarse_rotations else []
+    spacing_t = 2 * spacing(t)
+    best, best_key = None, None
+    for r in rotations:
+        init = np.eye(4)
+        init[:3, :3], init[:3, 3] = r, ct - r @ cs
+        fit = icp(s, sn, t, tn, init, params.max_distances, 10, spacing_t)
+        key = (fit.fitness, -(fit.rmse or np.inf))
+        if best_key is None or key > best_key:
+            best, best_key = fit.transform, key
+    return best
 
 
 class View(NamedTuple):
@@ -294,11 +276,15 @@ def sample_block_mesh(path: str, count: int, rng: np.random.Generator) -> tuple[
     return np.asarray(points, dtype=np.float64), np.asarray(mesh.face_normals[faces], dtype=np.float64)
 
 
-def register_to_mesh(views: dict[str, View], active: list[str], mesh_path: str, params: CalibrateParams, rng):
-    """Per-camera fits against the placed block mesh, and the block's pose (block frame -> base)."""
+def register_to_mesh(views: dict[str, View], active: list[str], first: dict, mesh_path: str, params: CalibrateParams, rng):
+    """Per-camera fits against the placed block mesh, and the block's pose (block frame -> base).
+
+    `first` (the reference-camera fits) makes the views agree before the mesh is placed
+    on them, so the placement inherits the reference camera's frame rather than a blur
+    of every camera's error."""
     mesh_points, mesh_normals = sample_block_mesh(mesh_path, params.mesh_points, rng)
     mesh_spacing = 2 * spacing(mesh_points)  # random samples: allow for their uneven gaps
-    corrections = {c: np.eye(4) for c in active}
+    corrections = {c: first[c].transform for c in active}
 
     def merged() -> tuple[np.ndarray, np.ndarray]:
         parts = [views[c].moved(corrections[c]) for c in active]
@@ -306,7 +292,7 @@ def register_to_mesh(views: dict[str, View], active: list[str], mesh_path: str, 
 
     # to_mesh maps the base frame onto the block's: registering the observed cloud onto
     # the complete mesh gives every observed point a true counterpart.
-    to_mesh = global_registration(*merged(), mesh_points, mesh_normals, params.feature_voxel, params.ransac_trials, rng)
+    to_mesh = coarse_placement(*merged(), mesh_points, mesh_normals, params, rng)
     fits = {}
     for round_index in range(params.joint_rounds + 1):
         distances = params.max_distances if round_index == 0 else params.max_distances[-1:]
@@ -330,13 +316,12 @@ def calibrate(block: dict, block_mesh: list[str], params: CalibrateParams, seed:
     views = block_views(block, params)
     active = [c for c in views if c not in params.skip]
     attrs = {"method": params.method, "cameras": list(views)}
-    if params.method == "reference_camera":
-        attrs["reference"] = pick_reference(views, camera_kinds(block, "calibrate"), active, params)
-        fits = register_to_reference(views, active, attrs["reference"], params)
-    else:
-        if not block_mesh:
-            raise StageError("calibrate: method block_mesh needs the block's mesh as source block_mesh[0]")
-        fits, block_pose = register_to_mesh(views, active, block_mesh[0], params, np.random.default_rng(seed))
+    if params.method == "block_mesh" and not block_mesh:
+        raise StageError("calibrate: method block_mesh needs the block's mesh as source block_mesh[0]")
+    attrs["reference"] = pick_reference(views, camera_kinds(block, "calibrate"), active, params)
+    fits = register_to_reference(views, active, attrs["reference"], params)
+    if params.method == "block_mesh":
+        fits, block_pose = register_to_mesh(views, active, fits, block_mesh[0], params, np.random.default_rng(seed))
         attrs["block_pose"] = block_pose.tolist()
     # Corrections are reported at the platform centre: a rotation about the far-away base
     # origin would otherwise read as a large translation.

@@ -155,7 +155,8 @@ def _hover_mask(t: np.ndarray, speed: np.ndarray, p: KeyframeParams) -> np.ndarr
     still = speed < p.hover_speed
     mask = np.zeros(len(t), dtype=bool)
     half = p.hover_still_time / 2
-    for sign, first, last in _runs(np.where(still, 1, 0)):
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], still.astype(np.int8), [0]])))
+    for first, last in zip(edges[::2], edges[1::2] - 1):   # contiguous still intervals
         inside = (t >= t[first] + half) & (t <= t[last] - half)
         mask[first:last + 1] |= inside[first:last + 1]
     return mask

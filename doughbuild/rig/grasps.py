@@ -18,7 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import rot_z, rotvec, transform_points, inv_T, make_T
+from .dough import Grid
+from .geometry import inv_T, make_T, rot_z, rotvec, transform_points
 from .kinematics import HAND_TCP_OFFSET, R_HAND_READY
 from .scene import FINGER_JOINT_Z, FINGER_RADIUS, FINGER_TIP_Z, MAX_FINGER_WIDTH
 from .spec import PLATFORM, ROD
@@ -92,37 +93,39 @@ def tcp_rotation(yaw: float, tilt: np.ndarray) -> np.ndarray:
     return rotvec(tilt) @ rot_z(yaw) @ R_HAND_READY
 
 
-def sample_grasp(dough_points: np.ndarray, rng: np.random.Generator, attempts: int = 500) -> Grasp:
-    """A random grasp on the dough whose voxel centres are ``dough_points`` (N, 3).
+def sample_grasp(grid: Grid, occupancy: np.ndarray, rng: np.random.Generator, attempts: int = 1000) -> Grasp:
+    """A random grasp on the dough ``occupancy``.
 
     Proposal: a yaw, a tilt and a target on the dough (half the time near the
     dough's centre, where grasps reshape the most); the open width is the narrowest
     one whose fingers clear the dough plus up to 1 cm; the minimum width is uniform
     below it.  Proposals failing the checks in the module docstring are redrawn."""
+    points = grid.points(np.argwhere(occupancy))
+    # The top voxel of each dough column decides whether a descending finger hits it.
+    heights = np.where(occupancy.any(2), occupancy.shape[2] - 1 - np.argmax(occupancy[:, :, ::-1], axis=2), -1)
+    columns = np.argwhere(heights >= 0)
+    tops = grid.points(np.column_stack([columns, heights[tuple(columns.T)]]))
     rod = rod_points()
     platform_top = PLATFORM["top_z"]
-    centre = dough_points.mean(0)
-    near_centre = dough_points[np.linalg.norm(dough_points[:, :2] - centre[:2], axis=1) < 0.015]
+    centre = points.mean(0)
+    near_centre = tops[np.linalg.norm(tops[:, :2] - centre[:2], axis=1) < 0.015]
     for _ in range(attempts):
         # Yaw in [-90, 90) deg covers every grasp: the gripper is symmetric under 180 deg.
         yaw = rng.uniform(-np.pi / 2, np.pi / 2)
         heading = rng.uniform(0, 2 * np.pi)
         tilt = rng.uniform(0, MAX_TILT) * np.array([np.cos(heading), np.sin(heading), 0.0])
-        pool = near_centre if len(near_centre) and rng.random() < 0.5 else dough_points
+        pool = near_centre if len(near_centre) and rng.random() < 0.5 else tops
         target = pool[rng.integers(len(pool))]
         T = make_T(tcp_rotation(yaw, tilt), [target[0], target[1], platform_top + 0.05])
+        # The lower fingertip is lowest at the widest opening, so this bounds every width.
         T[2, 3] += platform_top + rng.uniform(*TIP_HEIGHT) - finger_tip_lowest_z(T, MAX_FINGER_WIDTH)
-        q = transform_points(inv_T(T), dough_points)
-        narrowest = _straddle_width(q)
+        narrowest = _straddle_width(transform_points(inv_T(T), tops))
         if narrowest is None:
             continue
         width_open = min(narrowest + rng.uniform(0, 0.01), MAX_FINGER_WIDTH)
         width_min = rng.uniform(MIN_WIDTH, width_open - MIN_CLOSING)
         grasp = Grasp(T, width_open, width_min)
-        # finger_tip_lowest_z is lowest at the widest opening for tilts this small;
-        # re-check the real widths so no fingertip ever touches the platform.
-        if min(finger_tip_lowest_z(T, w) for w in (width_open, width_min)) < platform_top + TIP_HEIGHT[0] - 1e-6:
-            continue
+        q = grasp.to_tcp(points)
         if finger_region(q, width_open, width_open, clearance=CLEARANCE, up=0.3).any():
             continue
         swept = finger_region(q, width_open, width_min)
@@ -136,12 +139,12 @@ def sample_grasp(dough_points: np.ndarray, rng: np.random.Generator, attempts: i
     raise RuntimeError(f"no valid grasp found in {attempts} attempts; the dough may be too wide for the gripper")
 
 
-def _straddle_width(q: np.ndarray) -> float | None:
+def _straddle_width(tops: np.ndarray) -> float | None:
     """Narrowest open width (>= MIN_WIDTH + MIN_CLOSING) at which both open fingers,
-    and the column above them, clear the dough points ``q`` (TCP frame); None if
-    the gripper cannot open that wide."""
+    and the column above them, clear the dough column tops ``tops`` (TCP frame);
+    None if the gripper cannot open that wide."""
     reach = FINGER_RADIUS + CLEARANCE
-    slab = q[(np.abs(q[:, 0]) < reach) & (q[:, 2] <= TIP_Z + CLEARANCE), 1]
+    slab = tops[(np.abs(tops[:, 0]) < reach) & (tops[:, 2] <= TIP_Z + CLEARANCE), 1]
     # A finger axis at offset a (either sign) is blocked by a point at y if
     # |a - y| < reach or |a + y| < reach: blocked intervals centred on +-y.
     a0 = (MIN_WIDTH + MIN_CLOSING) / 2 + FINGER_RADIUS

@@ -1,0 +1,74 @@
+"""doughtrain.cli: help, one-line errors, and the fit -> evaluate -> rollout pipeline."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from doughtrain.cli import main
+from doughtrain.synthetic import write_synthetic
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_synthetic(tmp_path_factory.mktemp("pub"), episodes=4, states_per_episode=3, n_points=64,
+                           n_dense=300, test_episodes=1)
+
+
+def _run(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    out = capsys.readouterr()
+    return e.value.code, out.out, out.err
+
+
+@pytest.mark.parametrize("cmd", [[], ["fit-ae"], ["fit-dynamics"], ["evaluate"], ["rollout"], ["info"]])
+def test_help(cmd, capsys):
+    code, out, _ = _run(cmd + ["--help"], capsys)
+    assert code == 0 and "Usage" in out
+    if not cmd:
+        for name in ("fit-ae", "fit-dynamics", "evaluate", "rollout"):
+            assert name in out
+
+
+def test_bad_dataset_is_one_line_without_traceback(tmp_path, capsys):
+    target = tmp_path / "missing"
+    r = subprocess.run([sys.executable, "-m", "doughtrain", "fit-ae", "--dataset", str(target)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert r.stderr.startswith("doughtrain: error: ") and "Traceback" not in r.stderr and str(target) in r.stderr
+    (tmp_path / "notzarr").mkdir()
+    code, _, err = _run(["info", "--dataset", str(tmp_path / "notzarr")], capsys)
+    assert code == 2 and "not a published dataset" in err and "Traceback" not in err
+
+
+def test_fit_evaluate_rollout(dataset, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    common = ["--dataset", str(dataset), "--steps", "2", "--eval-every", "1", "--batch-size", "4", "--device", "cpu"]
+    code, out, _ = _run(["fit-ae", *common, "--latent-size", "32"], capsys)
+    assert code in (0, None) and "resampling floor" in out
+    ae = tmp_path / "runs" / "ae-pointnet-mlp-volumetric"
+    for f in ("config.json", "checkpoints/best.pt", "checkpoints/last.pt", "history.json", "metrics.json",
+              "plots/examples.png", "plots/training.png"):
+        assert (ae / f).is_file(), f
+    code, out, _ = _run(["fit-dynamics", *common, "--strategy", "B", "--ae", str(ae), "--out", "dyn"], capsys)
+    assert "no change" in out and "baseline" in out
+    m = json.loads((tmp_path / "dyn" / "metrics.json").read_text())
+    assert {"model", "no_change", "resampling_floor", "beats_no_change", "verdict"} <= set(m)
+    assert m["model"]["cd_mm2"] == pytest.approx(m["model"]["cd"] * (m_scale(tmp_path / "dyn") * 1000) ** 2)
+    code, out, _ = _run(["fit-dynamics", *common, "--strategy", "B", "--ae", str(ae), "--out", "dyn", "--steps", "3",
+                         "--resume"], capsys)
+    assert json.loads((tmp_path / "dyn" / "history.json").read_text())["test"][-1][0] == 3
+    code, out, _ = _run(["evaluate", "dyn", "--checkpoint", "last"], capsys)
+    assert "step 3" in out
+    code, out, _ = _run(["rollout", "dyn", "--dataset", str(dataset)], capsys)
+    r = json.loads((tmp_path / "dyn" / "rollout.json").read_text())
+    assert r["split"] == "test" and len(r["per_step"]["cloud"]) == 2
+    assert (tmp_path / "dyn" / "plots" / "rollout_cd.png").is_file()
+    code, _, err = _run(["fit-dynamics", *common, "--strategy", "A", "--loss", "latent", "--out", "x"], capsys)
+    assert code == 2 and "needs --strategy B" in err
+
+
+def m_scale(run):
+    return json.loads((run / "config.json").read_text())["normaliser"]["scale"]
