@@ -123,7 +123,8 @@ def _open(source: Path, run_dir: Path, dataset: str | Path | None, which: str, d
     n_points = mc.get("autoencoder", mc)["decoder_config"]["n_points"]
     if ds.n_points != n_points:
         raise RunError(f"{ds.path} has {ds.n_points} points per cloud; the model in {run_dir} makes {n_points}")
-    data = TrainingData.build(ds, tm.cloud, tm.normaliser, tm.device, "inputs")
+    data = TrainingData.build(ds, tm.cloud, tm.normaliser, tm.device,
+                              tm.config.get("train_config", {}).get("ae_states", "inputs"))
     data.cache_neighbourhoods(tm.model.encoder)
     return tm, ds, data
 

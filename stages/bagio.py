@@ -20,9 +20,8 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
-from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.highlevel import AnyReader
 from rosbags.rosbag1 import Reader as Reader1
-from rosbags.rosbag1 import ReaderError as Reader1Error
 from rosbags.rosbag1.reader import decompressors as ROS1_DECOMPRESSORS
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from scipy.spatial.transform import Rotation, Slerp
@@ -51,7 +50,7 @@ class Message:
     offset: float   # the bag's clock offset, for stamps nested inside the message (tf)
 
 
-def where(partition: dict | None) -> str:
+def context_of(partition: dict | None) -> str:
     """How errors name the partition: the episode (and state) or the session."""
     p = partition or {}
     parts = [f"{k} {p[k]!r}" for k in ("session", "episode", "state") if p.get(k) is not None]
@@ -108,21 +107,23 @@ class BagFile:
         if not self.path.exists():
             raise StageError(f"{self.where()}: file does not exist")
         ros1 = self.path.suffix == ".bag"
+        # rosbags reports damage as its own errors but also as raw UnicodeDecodeError,
+        # AssertionError or struct.error from header parsing, hence the broad catches.
         try:
             reader = AnyReader([self.path], default_typestore=ROS1_STORE if ros1 else ROS2_STORE)
             reader.open()
             self._reader, self._deserialize = reader, reader.deserialize
             return self
-        except AnyReaderError as e:
+        except Exception as e:
             if not ros1:
-                raise StageError(f"{self.where()}: cannot open ROS2 bag: {e}") from None
-            why = str(e)
+                raise StageError(f"{self.where()}: cannot open ROS2 bag ({type(e).__name__}: {e})") from None
+            why = f"{type(e).__name__}: {e}"
         # AnyReader could not build the bag's own types (very old or damaged definitions),
         # or the file itself is bad: the plain ROS1 reader tells the two apart.
         reader = Reader1(self.path)
         try:
             reader.open()
-        except Reader1Error as e:
+        except Exception as e:
             raise StageError(f"{self.where()}: {self._diagnose(e)}") from None
         self._reader, self.fallback = reader, why
         self._deserialize = ROS1_STORE.deserialize_ros1
@@ -145,7 +146,7 @@ class BagFile:
             return (f"the bag is truncated: it is {size} bytes but its index should start at byte "
                     f"{index_pos}; copy it again or run `rosbag reindex` ({err})")
         at = f", index at byte {index_pos} of {size}" if index_pos else f", {size} bytes"
-        return f"not a readable ROS1 bag ({err}{at})"
+        return f"not a readable ROS1 bag ({type(err).__name__}: {err}{at})"
 
     @property
     def connections(self):
@@ -318,6 +319,8 @@ class TfBuffer:
             # Repeated stamps (two publishers, re-sent static) keep the last; Slerp needs strictly increasing times.
             keep = np.append(np.diff(a[:, 0]) > 0, True)
             a = a[keep]
+            if (np.linalg.norm(a[:, 4:8], axis=1) < 0.5).any():
+                raise StageError(f"{self.context}: tf {self._parent[child]} -> {child} has a zero-length quaternion")
             rot = Rotation.from_quat(a[:, 4:8])
             self._tracks[child] = (a[:, 0], a[:, 1:4], rot, Slerp(a[:, 0], rot) if len(a) > 1 else None)
         return self._tracks[child]

@@ -12,7 +12,9 @@ import numpy as np
 from pydantic import Field
 from scipy import ndimage
 
-from stages.cloud import StageParams, points_of, spacing
+from scipy.spatial import cKDTree
+
+from stages.cloud import StageParams, points_of
 
 
 class FloorParams(StageParams):
@@ -22,8 +24,17 @@ class FloorParams(StageParams):
         None, gt=0, description="closing radius that bridges gaps between projected points, m; None: the point spacing"
     )
     spacing: float | None = Field(
-        None, gt=0, description="floor point spacing, m; None: the surface's median nearest-neighbour distance"
+        None, gt=0, description="floor point spacing, m; None: matched to the surface's point density"
     )
+
+
+def surface_spacing(points: np.ndarray, k: int = 8) -> float:
+    """1/sqrt(points per area) of a surface cloud, from the radius holding k neighbours.
+
+    Unlike the nearest-neighbour distance this reads the same for random and for evenly
+    (FPS) sampled surfaces, so a lattice at this spacing matches the surface's density."""
+    distances, _ = cKDTree(points).query(points, k=k + 1)
+    return float(np.median(distances[:, k]) * np.sqrt(np.pi / k))
 
 
 def disk(radius_cells: float) -> np.ndarray:
@@ -59,7 +70,7 @@ def footprint_of(xy: np.ndarray, resolution: float, closing_radius: float) -> tu
 
 def floor(cloud: dict, params: FloorParams) -> dict:
     points = points_of(cloud, "floor")
-    step = params.spacing or spacing(points)
+    step = params.spacing or surface_spacing(points)
     footprint, origin = footprint_of(points[:, :2], params.resolution, params.closing_radius or step)
     # A lattice at the surface's spacing over the grid; its nodes in the footprint are the floor.
     extent = origin + np.asarray(footprint.shape) * params.resolution

@@ -17,7 +17,11 @@ from stages.errors import StageError
 class FpsParams(StageParams):
     n_points: int = Field(1024, ge=1, description="points in the state (thesis: 1024, as PointNet++ uses)")
     bucket_height: int = Field(7, ge=1, description="kd-tree height h of fpsample's bucket FPS (bucket 2^h points)")
-    start_index: int = Field(0, ge=0, description="index of the first sample; fixed, so the state is reproducible")
+    start_index: int = Field(
+        0, ge=0,
+        description="fpsample's start index; fixed, so the state is reproducible (fpsample 0.3.3's kd-line "
+        "variant applies it in its own point order: the input row need not be among the samples)",
+    )
 
 
 def farthest_points(points: np.ndarray, params: FpsParams, step: str) -> np.ndarray:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from stages.bagio import Message, Recording, TfBuffer, where
+from stages.bagio import Message, Recording, TfBuffer, context_of
 from stages.calibfile import HandEyeCalibration, find_calibration
 from stages.camera import decode_color, decode_depth, decode_pointcloud, intrinsics
 from stages.errors import StageError
@@ -105,10 +105,10 @@ def _rgbd(rec: Recording, cam: CameraSpec, t: float, p: IngestParams) -> tuple[d
 
 def _cloud(rec: Recording, cam: CameraSpec, t: float, p: IngestParams) -> tuple[dict, float, float]:
     m = _frame(rec, cam, cam.pointcloud, t, p)
-    where_ = f"{rec.context}: camera {cam.name}: bag {m.bag}: topic {m.topic}"
-    points, colors = decode_pointcloud(m.msg, where_)
+    at = f"{rec.context}: camera {cam.name}: bag {m.bag}: topic {m.topic}"
+    points, colors = decode_pointcloud(m.msg, at)
     if colors is None:
-        raise StageError(f"{where_}: PointCloud2 has no rgb/rgba field; the dough is found by colour")
+        raise StageError(f"{at}: PointCloud2 has no rgb/rgba field; the dough is found by colour")
     return {"points": points, "colors": colors}, m.stamp, m.stamp - t
 
 
@@ -139,13 +139,14 @@ def capture(bags: list[str], calibration: list[str], t: float | None, params: In
         tf = TfBuffer(context)
         if any(calibs[c.name].parent_frame != base for c in spec.cameras):
             # Only moving or re-parented cameras need tf, and only around their frames.
-            tf.read(rec, spec.robot.tf_static, static=True)
+            if rec.has(spec.robot.tf_static):
+                tf.read(rec, spec.robot.tf_static, static=True)
             tf.read(rec, spec.robot.tf, static=False,
                     start=min(stamps.values()) - TF_READ_MARGIN_S, stop=max(stamps.values()) + TF_READ_MARGIN_S)
     for cam in spec.cameras:
         out[f"cams/{cam.name}/pose"] = camera_pose(cam, calibs[cam.name], tf, base, stamps[cam.name])
-        out[f"cams/{cam.name}/stamp"] = np.float64(stamps[cam.name]).reshape(())
-        out[f"cams/{cam.name}/skew"] = np.float64(skews[cam.name]).reshape(())
+        out[f"cams/{cam.name}/stamp"] = np.array(stamps[cam.name], dtype=np.float64)
+        out[f"cams/{cam.name}/skew"] = np.array(skews[cam.name], dtype=np.float64)
     out["attrs"] = {
         "cameras": [c.name for c in spec.cameras],
         "kinds": [c.kind for c in spec.cameras],
@@ -158,7 +159,7 @@ def capture(bags: list[str], calibration: list[str], t: float | None, params: In
 
 def ingest(bags: list[str], calibration: list[str], keyframes: dict, partition: dict, params: IngestParams) -> dict:
     """State level: the frames, intrinsics and poses of every camera at key frame `partition['state']`."""
-    context = where(partition)
+    context = context_of(partition)
     times = np.asarray(keyframes["times"])
     try:
         k = int(partition["state"])
@@ -174,4 +175,4 @@ def ingest(bags: list[str], calibration: list[str], keyframes: dict, partition: 
 
 def ingest_block(bags: list[str], calibration: list[str], params: IngestParams, partition: dict | None = None) -> dict:
     """Session level: the calibration-block recording at its middle (the robot is still; no key frames)."""
-    return capture(bags, calibration, None, params, where(partition))
+    return capture(bags, calibration, None, params, context_of(partition))

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from stages.bagio import Recording, TfBuffer, where
+from stages.bagio import Recording, TfBuffer, context_of
 from stages.errors import StageError
 from stages.recording import RecordingSpec, RobotSpec
 
@@ -186,7 +186,7 @@ def _state_times(t, z, hover, grasps: list[Grasp], p: KeyframeParams, context: s
 
 def keyframes(bags: list[str], params: KeyframeParams, partition: dict | None = None) -> dict:
     """Episode level: key-frame (dough state) times, grasp times and 11-D actions."""
-    context = where(partition)
+    context = context_of(partition)
     robot = params.recording.robot
     with Recording(bags, params.recording.clock_offset, context) as rec:
         t, w, js_bag = read_finger_width(rec, robot)

@@ -26,6 +26,7 @@ from scipy.spatial import ConvexHull, Delaunay, QhullError, cKDTree
 
 from stages.cloud import StageParams, o3d_cloud, points_of
 from stages.errors import StageError
+from stages.floor import surface_spacing
 
 
 class MeshParams(StageParams):
@@ -43,7 +44,9 @@ class MeshParams(StageParams):
         [0.01, 0.015, 0.02, 0.03], min_length=1, description="alpha values (m) tried in order"
     )
     max_cloud_to_mesh: float = Field(0.003, gt=0, description="accept: 95th percentile cloud-to-mesh distance at most this, m")
-    max_mesh_to_cloud: float = Field(0.005, gt=0, description="accept: 95th percentile mesh-to-cloud distance at most this, m")
+    max_mesh_to_cloud: float = Field(
+        2.0, gt=0, description="accept: 95th percentile mesh-to-cloud distance at most this many cloud point spacings"
+    )
     max_boundary_edges: float = Field(
         0.02, ge=0, description="accept: at most this share of open edges (winding numbers stay right with a few % missing)"
     )
@@ -137,12 +140,16 @@ def assess(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, params: 
     }
 
 
-def rejection(metrics: dict, params: MeshParams) -> str | None:
-    """Why a mesh is not usable, or None if it is."""
+def rejection(metrics: dict, params: MeshParams, cloud_spacing: float) -> str | None:
+    """Why a mesh is not usable, or None if it is.
+
+    Mesh-to-cloud distances are judged against the cloud's spacing: even a perfect mesh's
+    surface lies up to half a spacing from the nearest of 1024 points."""
     if metrics["cloud_to_mesh_p95_mm"] > params.max_cloud_to_mesh * 1000:
         return f"cloud-to-mesh p95 {metrics['cloud_to_mesh_p95_mm']:.2f} mm > {params.max_cloud_to_mesh * 1000:g} mm"
-    if metrics["mesh_to_cloud_p95_mm"] > params.max_mesh_to_cloud * 1000:
-        return f"mesh-to-cloud p95 {metrics['mesh_to_cloud_p95_mm']:.2f} mm > {params.max_mesh_to_cloud * 1000:g} mm"
+    limit = params.max_mesh_to_cloud * cloud_spacing * 1000
+    if metrics["mesh_to_cloud_p95_mm"] > limit:
+        return f"mesh-to-cloud p95 {metrics['mesh_to_cloud_p95_mm']:.2f} mm > {limit:.2f} mm"
     if metrics["boundary_edge_fraction"] > params.max_boundary_edges:
         return f"open edges {metrics['boundary_edge_fraction']:.1%} > {params.max_boundary_edges:.1%}"
     if metrics["solidity"] < params.min_solidity:
@@ -165,6 +172,7 @@ def candidates(points: np.ndarray, params: MeshParams):
 
 def mesh(cloud: dict, params: MeshParams, seed: int = 0) -> dict:
     points = points_of(cloud, "mesh")
+    cloud_spacing = surface_spacing(points)
     attempts = []
     try:
         for method, setting, vertices, faces in candidates(points, params):
@@ -175,11 +183,11 @@ def mesh(cloud: dict, params: MeshParams, seed: int = 0) -> dict:
                 faces = faces[:, ::-1]
             # The same seed for every attempt, so an attempt's metrics don't depend on its place in the order.
             metrics = assess(points, vertices, faces, params, np.random.default_rng(seed))
-            reason = rejection(metrics, params)
+            reason = rejection(metrics, params, cloud_spacing)
             attempts.append({"method": method, "setting": setting, "rejected": reason})
             if reason is None:
-                attrs = {"points_in": len(points), "points_out": len(vertices), "method": method,
-                         "setting": setting, **metrics, "faces": len(faces), "attempts": attempts}
+                attrs = {"points_in": len(points), "points_out": len(vertices), "method": method, "setting": setting,
+                         **metrics, "faces": len(faces), "cloud_spacing_mm": cloud_spacing * 1000, "attempts": attempts}
                 return {"vertices": vertices.astype(np.float32), "faces": faces.astype(np.int32), "attrs": attrs}
     except QhullError as error:
         raise StageError(f"mesh: Delaunay of {len(points)} points failed: {error}") from error

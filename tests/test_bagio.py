@@ -5,7 +5,6 @@ The message builders and `write_bag` at the top are reused by test_keyframes and
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import cv2

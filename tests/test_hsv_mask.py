@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 
@@ -23,8 +24,6 @@ def test_default_keeps_green_only():
 def test_hue_range_wraps_through_red():
     # Hues 0–179: 178 and 3 are both red; 90 is cyan.
     hsv = np.array([[[178, 200, 200], [3, 200, 200], [90, 200, 200]]], np.uint8)
-    import cv2
-
     rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0]
     assert np.abs(hsv_of(rgb).astype(int)[:, 0] - [178, 3, 90]).max() <= 1
     out = hsv_mask(cloud_of(rgb), HsvParams(low=(170, 50, 50), high=(10, 255, 255)))

@@ -97,3 +97,16 @@ def test_build_exit_code_and_json_on_failure(engine_project):
     assert j["failed"] == 1 and j["failures"][0] == {"stage": "read", "partition": "e1",
                                                      "error": "episode e1: injected failure"}
     assert "Traceback" not in out.stderr
+
+
+def test_local_cluster_and_threads_match_the_one_process_build(tmp_path):
+    ref = write_engine_project(tmp_path / "ref")
+    run(ref)
+    want = {k: r.digest for k, r in Store(tmp_path / "ref" / "artifacts" / "store.zarr").refs.items()}
+    for name, sched in (("lc", "local-cluster:2"), ("th", "threads")):
+        p = write_engine_project(tmp_path / name)
+        out = subprocess.run([sys.executable, "-m", "doughbuild.cli", "build", "-q", "--json", "-j", "2",
+                              "--scheduler", sched, "-p", str(p)], capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        got = {k: r.digest for k, r in Store(tmp_path / name / "artifacts" / "store.zarr").refs.items()}
+        assert got == want, sched

@@ -30,9 +30,10 @@ import numpy as np
 from scipy import ndimage
 
 from .dough import Grid
-from .grasps import FINGER_RADIUS, Grasp, finger_region
+from .geometry import transform_points
+from .grasps import FINGER_RADIUS, TIP_Z, TOP_Z, Grasp, finger_region
 
-MARGIN = 0.03  # m: the search box around the removed voxels
+MARGIN = 0.025  # m: the search box around the swept volume; material never moves farther
 OUTWARD_PENALTY = 0.5
 JITTER_MM = 0.7
 
@@ -44,34 +45,49 @@ class SqueezeReport:
 
 
 def squeeze(grid: Grid, occupancy: np.ndarray, grasp: Grasp, rng: np.random.Generator) -> tuple[np.ndarray, SqueezeReport]:
+    """The dough after ``grasp``; ``occupancy`` is not modified."""
     occ = occupancy.copy()
-    index = np.argwhere(occ)
-    q = grasp.to_tcp(grid.points(index))
-    removed_idx = index[finger_region(q, grasp.width_open, grasp.width_min)]
-    n = len(removed_idx)
+    box = _search_box(grid, grasp)
+    local = occ[box]  # a view: edits write through to occ
+    q = _tcp_coordinates(grid, box, grasp)
+    swept = finger_region(q, grasp.width_open, grasp.width_min)
+    removed = local & swept
+    n = int(removed.sum())
     if n == 0:
         return occ, SqueezeReport(0, 0.0)
-
-    pad = int(np.ceil(MARGIN / grid.voxel))
-    lo = np.maximum(removed_idx.min(0) - pad, 0)
-    hi = np.minimum(removed_idx.max(0) + pad + 1, grid.shape)
-    box = tuple(slice(a, b) for a, b in zip(lo, hi))
-    local = occ[box]  # a view: edits write through to occ
-    removed = np.zeros(local.shape, bool)
-    removed[tuple((removed_idx - lo).T)] = True
     local &= ~removed
 
-    cells = np.argwhere(np.ones(local.shape, bool))
-    q_box = grasp.to_tcp(grid.points(cells + lo))
-    swept = finger_region(q_box, grasp.width_open, grasp.width_min).reshape(local.shape)
     closed_axis = grasp.width_min / 2 + FINGER_RADIUS
-    outward = np.maximum(np.abs(q_box[:, 1]) - closed_axis, 0).reshape(local.shape) * 1000
-    jitter = ndimage.gaussian_filter(rng.standard_normal(local.shape), 2.0)
+    outward_mm = np.maximum(np.abs(q[..., 1]) - closed_axis, 0) * 1000
+    jitter = ndimage.gaussian_filter(rng.standard_normal(local.shape, dtype=np.float32), 2.0)
     jitter *= JITTER_MM / (np.abs(jitter).max() + 1e-12)
-    cost = ndimage.distance_transform_edt(~removed, sampling=grid.voxel * 1000) + OUTWARD_PENALTY * outward + jitter
-    candidates = ~local & ~swept
-    reach = _fill(local, candidates, cost, n)
+    cost = ndimage.distance_transform_edt(~removed, sampling=grid.voxel * 1000) + OUTWARD_PENALTY * outward_mm + jitter
+    reach = _fill(local, ~local & ~swept & (cost < MARGIN * 1000), cost, n)
     return occ, SqueezeReport(n, reach)
+
+
+def _search_box(grid: Grid, grasp: Grasp) -> tuple[slice, slice, slice]:
+    """Grid index box around the swept finger volume, grown by MARGIN."""
+    extent_y = grasp.width_open / 2 + 2 * FINGER_RADIUS
+    corners = np.array([[x, y, z] for x in (-FINGER_RADIUS, FINGER_RADIUS) for y in (-extent_y, extent_y) for z in (TOP_Z, TIP_Z)])
+    world = transform_points(grasp.T_base_tcp, corners)
+    lo = np.floor((world.min(0) - MARGIN - grid.origin) / grid.voxel).astype(int)
+    hi = np.ceil((world.max(0) + MARGIN - grid.origin) / grid.voxel).astype(int)
+    lo, hi = np.clip(lo, 0, grid.shape), np.clip(hi, 0, grid.shape)
+    return tuple(slice(a, b) for a, b in zip(lo, hi))
+
+
+def _tcp_coordinates(grid: Grid, box: tuple[slice, slice, slice], grasp: Grasp) -> np.ndarray:
+    """TCP-frame coordinates of the voxel centres in ``box``, shape (nx, ny, nz, 3).
+    Voxel centres are affine in the index, so this is a sum of three broadcasts."""
+    R, t = grasp.T_base_tcp[:3, :3], grasp.T_base_tcp[:3, 3]
+    x, y, z = (grid.centres(a)[box[a]] for a in range(3))
+    # q = R^T (p - t), written for row vectors: p @ R - t @ R
+    q = np.broadcast_to(-t @ R, (len(x), len(y), len(z), 3)).copy()
+    q += x[:, None, None, None] * R[0]
+    q += y[None, :, None, None] * R[1]
+    q += z[None, None, :, None] * R[2]
+    return q
 
 
 def _fill(dough: np.ndarray, candidates: np.ndarray, cost: np.ndarray, n: int) -> float:

@@ -40,7 +40,8 @@ def inv_T(T: np.ndarray) -> np.ndarray:
 
 
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    return points @ T[:3, :3].T + T[:3, 3]
+    # einsum, not @: OpenBLAS threading makes (N, 3) @ (3, 3) slow on busy machines.
+    return np.einsum("ij,kj->ik", points, T[:3, :3]) + T[:3, 3]
 
 
 def quat_xyzw(R: np.ndarray) -> np.ndarray:

@@ -53,18 +53,17 @@ class Grasp:
 
 
 def finger_region(q: np.ndarray, width_a: float, width_b: float, clearance: float = 0.0, up: float = 0.0) -> np.ndarray:
-    """Which TCP-frame points ``q`` (N, 3) lie in the volume swept by the two
+    """Which TCP-frame points ``q`` (..., 3) lie in the volume swept by the two
     fingers while the width moves between ``width_a`` and ``width_b`` (equal widths:
     the fingers themselves).  ``clearance`` inflates the fingers, ``up`` extends them
     beyond their upper end (the column they descend through)."""
     lo, hi = sorted((width_a / 2 + FINGER_RADIUS, width_b / 2 + FINGER_RADIUS))
-    z_ok = (q[:, 2] <= TIP_Z + clearance) & (q[:, 2] >= TOP_Z - up)
-    inside = np.zeros(len(q), bool)
-    for sign in (1.0, -1.0):
-        along = sign * q[:, 1]
+    x, y, z = q[..., 0], q[..., 1], q[..., 2]
+    inside = np.zeros(x.shape, bool)
+    for along in (y, -y):
         dy = np.clip(along, lo, hi) - along
-        inside |= q[:, 0] ** 2 + dy**2 < (FINGER_RADIUS + clearance) ** 2
-    return inside & z_ok
+        inside |= x**2 + dy**2 < (FINGER_RADIUS + clearance) ** 2
+    return inside & (z <= TIP_Z + clearance) & (z >= TOP_Z - up)
 
 
 def finger_tip_lowest_z(T_base_tcp: np.ndarray, width: float) -> float:

@@ -44,19 +44,23 @@ T_HAND_TCP = translation((0, 0, HAND_TCP_OFFSET))
 FINGER_JOINT_Z = 0.0584  # panda_finger_joint origin on the hand z axis
 
 
+def joint_transforms(q: np.ndarray) -> np.ndarray:
+    """panda_link{i-1} <- panda_link{i} for i = 1..7, for joint vectors ``q`` (N, 7) -> (N, 7, 4, 4)."""
+    q = np.atleast_2d(q)
+    c, s = np.cos(q), np.sin(q)
+    Rz = np.zeros((*q.shape, 4, 4))
+    Rz[..., 0, 0], Rz[..., 0, 1], Rz[..., 1, 0], Rz[..., 1, 1] = c, -s, s, c
+    Rz[..., 2, 2] = Rz[..., 3, 3] = 1.0
+    return np.stack(_JOINT_ORIGINS) @ Rz
+
+
 def link_poses(q: np.ndarray) -> np.ndarray:
     """Poses of panda_link1..7 in panda_link0 for joint vectors ``q`` (N, 7) -> (N, 7, 4, 4)."""
-    q = np.atleast_2d(q)
-    n = len(q)
-    c, s = np.cos(q), np.sin(q)
-    T = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
-    out = np.empty((n, 7, 4, 4))
-    for i, origin in enumerate(_JOINT_ORIGINS):
-        Rz = np.zeros((n, 4, 4))
-        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1] = c[:, i], -s[:, i], s[:, i], c[:, i]
-        Rz[:, 2, 2] = Rz[:, 3, 3] = 1.0
-        T = T @ origin @ Rz
-        out[:, i] = T
+    local = joint_transforms(q)
+    out = np.empty_like(local)
+    out[:, 0] = local[:, 0]
+    for i in range(1, 7):
+        out[:, i] = out[:, i - 1] @ local[:, i]
     return out
 
 

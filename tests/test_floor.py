@@ -1,0 +1,65 @@
+import fpsample
+import numpy as np
+from scipy.spatial import cKDTree
+
+from stages.floor import FloorParams, floor, inside
+
+# An L-shaped footprint: a 6 x 6 cm square with a 3 x 3 cm notch, area 27 cm².
+L_AREA = 0.06 * 0.06 - 0.03 * 0.03
+
+
+def in_l(xy):
+    inside_square = np.all((xy >= 0) & (xy <= 0.06), axis=1)
+    return inside_square & ~np.all(xy > 0.03, axis=1)
+
+
+def l_shell(spacing=0.0008, height=0.015, plane_z=0.003, seed=0):
+    """Top and walls of an L-shaped dough, no bottom, as fps_shell hands it over: 1024
+    points farthest-point sampled from a dense random sampling of what cameras see."""
+    rng = np.random.default_rng(seed)
+    top = rng.uniform(0, 0.06, size=(int(0.0036 / spacing**2 * 1.3), 2))
+    top = top[in_l(top)]
+    outline = np.array([[0, 0], [0.06, 0], [0.06, 0.03], [0.03, 0.03], [0.03, 0.06], [0, 0.06], [0, 0]])
+    walls = []
+    for a, b in zip(outline[:-1], outline[1:]):
+        t = rng.uniform(0, 1, size=(int(np.linalg.norm(b - a) * height / spacing**2), 1))
+        z = rng.uniform(plane_z, plane_z + height, size=(len(t), 1))
+        walls.append(np.hstack([a + t * (b - a), z]))
+    top3 = np.column_stack([top, np.full(len(top), plane_z + height)])
+    points = np.vstack([top3, *walls]).astype(np.float32)
+    return {"points": points[fpsample.bucket_fps_kdline_sampling(points, 1024, h=7, start_idx=0)], "attrs": {}}
+
+
+def test_fills_the_l_shaped_footprint():
+    shell = l_shell()
+    out = floor(shell, FloorParams(plane_z=0.003))
+    area = out["attrs"]["footprint_area_m2"]
+    assert abs(area - L_AREA) / L_AREA < 0.06
+    grid, origin, res = out["footprint"], out["footprint_origin"], float(out["footprint_resolution"])
+    assert grid.dtype == bool and origin.shape == (2,)
+    # The notch stays empty and the inside is solid, not just the projected points.
+    probes = np.array([[0.045, 0.045], [0.015, 0.015], [0.045, 0.015], [0.015, 0.045], [0.02, 0.02]])
+    assert inside(grid, origin, res, probes).tolist() == [False, True, True, True, True]
+    floor_points = out["floor_points"]
+    assert np.all(floor_points[:, 2] == np.float32(0.003))
+    assert np.all(in_l(floor_points[:, :2].astype(np.float64)) | (cKDTree([[0.03, 0.03]]).query(floor_points[:, :2])[0] < 0.004))
+    # Density matches the surface: one floor point per spacing² of footprint.
+    spacing = out["attrs"]["spacing_mm"] / 1000
+    assert abs(len(floor_points) * spacing**2 - L_AREA) / L_AREA < 0.15
+    assert len(out["points"]) == len(shell["points"]) + len(floor_points)
+    assert out["attrs"]["points_out"] == len(out["points"])
+
+
+def test_no_gaps_in_the_floor():
+    out = floor(l_shell(), FloorParams(plane_z=0.003))
+    # Every point of the true L is within about a spacing of a floor point.
+    rng = np.random.default_rng(1)
+    probes = rng.uniform(0.002, 0.058, size=(5000, 2))
+    probes = probes[in_l(probes) & (np.min(np.abs(probes - 0.03), axis=1) > 0.002)]
+    d, _ = cKDTree(out["floor_points"][:, :2]).query(probes)
+    assert d.max() < out["attrs"]["spacing_mm"] / 1000
+
+
+def test_deterministic():
+    a, b = floor(l_shell(), FloorParams()), floor(l_shell(), FloorParams())
+    assert all(a[k].tobytes() == b[k].tobytes() for k in a if k != "attrs")

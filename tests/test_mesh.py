@@ -1,0 +1,62 @@
+import fpsample
+import numpy as np
+import point_cloud_utils as pcu
+import pytest
+import trimesh
+
+from stages.errors import StageError
+from stages.mesh import MeshParams, mesh
+
+
+def shell(shape: trimesh.Trimesh, n=1024, seed=0) -> dict:
+    """An evenly sampled closed surface, as fps_shell + floor would hand it over."""
+    dense = trimesh.sample.sample_surface(shape, 20000, seed=seed)[0].astype(np.float32)
+    return {"points": dense[fpsample.bucket_fps_kdline_sampling(dense, n, h=7, start_idx=0)], "attrs": {}}
+
+
+SPHERE = trimesh.creation.icosphere(5, radius=0.03)
+SLAB = trimesh.creation.box((0.06, 0.04, 0.02))  # dough-like proportions
+
+
+def winding_at(out, points):
+    return pcu.triangle_soup_fast_winding_number(
+        out["vertices"].astype(np.float64), out["faces"].astype(np.int64), np.asarray(points, dtype=np.float64)
+    )
+
+
+@pytest.mark.parametrize("shape", [SPHERE, SLAB], ids=["sphere", "slab"])
+def test_poisson_volume_and_agreement(shape):
+    out = mesh(shell(shape), MeshParams(methods=["poisson"]))
+    a = out["attrs"]
+    assert a["method"] == "poisson" and a["watertight"]
+    assert abs(a["volume_m3"] / shape.volume - 1) < 0.03
+    assert a["cloud_to_mesh_p95_mm"] < 1.5 and a["mesh_to_cloud_p95_mm"] < 3.0
+    assert a["points_in"] == 1024 and a["points_out"] == len(out["vertices"])
+    # Outward faces: the winding number is 1 inside, 0 outside.
+    assert winding_at(out, [[0, 0, 0], [0.1, 0, 0]]) == pytest.approx([1, 0], abs=0.02)
+    assert out["vertices"].dtype == np.float32 and out["faces"].dtype == np.int32
+
+
+def test_alpha_schedule_rejects_the_hollow_skin_then_accepts():
+    # Below half the slab's thickness the interior tetrahedra drop out: a hollow skin.
+    out = mesh(shell(SLAB), MeshParams(methods=["alpha"], alphas=[0.004, 0.015]))
+    a = out["attrs"]
+    assert [t["setting"] for t in a["attempts"]] == [0.004, 0.015]
+    assert a["attempts"][0]["rejected"] and a["attempts"][1]["rejected"] is None
+    assert a["method"] == "alpha" and a["setting"] == 0.015
+    assert abs(a["volume_m3"] / SLAB.volume - 1) < 0.03
+    assert winding_at(out, [[0, 0, 0], [0.1, 0, 0]]) == pytest.approx([1, 0], abs=0.02)
+
+
+def test_fallback_order_and_failure_lists_every_attempt():
+    params = MeshParams(methods=["alpha", "poisson"], alphas=[0.004], max_cloud_to_mesh=1e-6)
+    with pytest.raises(StageError, match=r"mesh: no reconstruction of 1024 points accepted \(alpha 0.004: .*; poisson 6: .*\)"):
+        mesh(shell(SPHERE), params)
+    out = mesh(shell(SPHERE), MeshParams(methods=["alpha", "poisson"], alphas=[0.004]))
+    assert out["attrs"]["method"] == "poisson" and len(out["attrs"]["attempts"]) == 2
+
+
+def test_deterministic():
+    a, b = mesh(shell(SLAB), MeshParams(), seed=3), mesh(shell(SLAB), MeshParams(), seed=3)
+    assert a["vertices"].tobytes() == b["vertices"].tobytes() and a["faces"].tobytes() == b["faces"].tobytes()
+    assert a["attrs"] == b["attrs"]

@@ -1,0 +1,77 @@
+"""The shell and volumetric chain on a real capture: RoboCook's merged 4-camera cloud
+of a beige dough on a grey table (alphabet_B_000, state 000), against RoboCook's own
+volumetric result for it (Poisson meshing + inside sampling, like ours).
+
+Chamfer convention here: for each point the distance to the nearest point of the other
+cloud, non-squared, averaged over each cloud, and the two means averaged; in mm."""
+
+from pathlib import Path
+
+import h5py
+import numpy as np
+from scipy.spatial import cKDTree
+
+from stages.crop import CropParams, crop
+from stages.floor import FloorParams, floor
+from stages.fps import FpsParams, fps_shell, fps_volume
+from stages.hsv_mask import HsvParams, hsv_mask
+from stages.inside_sample import InsideParams, inside_sample
+from stages.mesh import MeshParams, mesh
+from stages.outliers import OutlierParams, outliers
+from stages.pointcloud import PointcloudParams, pointcloud
+from stages.refine import RefineParams, refine
+
+CAPTURE = Path(__file__).resolve().parents[1] / ".." / "shared" / "real" / "dough" / "robocook" / "alphabet_B_000"
+PARTITION = {"session": "robocook", "episode": "alphabet_B_000", "state": "000"}
+# RoboCook's platform: their cloud is cropped to x 0.35–0.50, y -0.15–0; the table top is
+# at about 3 mm. The dough is beige to pink (hue 172–40, wrapping through red); the table
+# is violet-grey (hue 150–170). S ≥ 20 drops greys whose hue is noise, V ≥ 60 deep shadow.
+CROP = CropParams(center=(0.425, -0.075), size=(0.15, 0.15), z_min=0.0, z_max=0.1)
+BEIGE = HsvParams(low=(172, 20, 60), high=(40, 255, 255))
+
+
+def chamfer_mm(a: np.ndarray, b: np.ndarray) -> float:
+    return float((cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()) / 2 * 1000)
+
+
+def run_chain():
+    cloud = pointcloud([str(CAPTURE / "000_raw.ply")], PARTITION, PointcloudParams())
+    surface = outliers(hsv_mask(crop(cloud, CROP), BEIGE), OutlierParams())
+    shell = fps_shell(surface, FpsParams())
+    floored = floor(shell, FloorParams(plane_z=0.003))
+    surface_mesh = mesh(floored, MeshParams(), seed=11)
+    dense = refine(inside_sample(surface_mesh, InsideParams(), seed=12), floored, RefineParams())
+    return cloud, surface, shell, surface_mesh, dense, fps_volume(dense, FpsParams())
+
+
+def test_robocook_capture_matches_their_dense_cloud():
+    cloud, surface, shell, surface_mesh, dense, volume = run_chain()
+    theirs = h5py.File(CAPTURE / "000_dense.h5")["positions"][:]
+    ours = dense["points"].astype(np.float64)
+    # The colour mask drops the table: what is left sits on or above the table top.
+    assert len(cloud["points"]) == 4096 and 1500 < len(surface["points"]) < 2500
+    assert shell["points"].shape == volume["points"].shape == (1024, 3)
+    assert surface_mesh["attrs"]["method"] == "poisson" and surface_mesh["attrs"]["watertight"]
+    # The sampling floor: the same Chamfer between two disjoint random parts of our own
+    # dense cloud, one as large as theirs; no method could score below it.
+    rng = np.random.default_rng(0)
+    order = rng.permutation(len(ours))
+    floor_mm = chamfer_mm(ours[order[: len(theirs)]], ours[order[len(theirs) :]])
+    ours_to_theirs = chamfer_mm(ours, theirs)
+    print(
+        f"\nRoboCook alphabet_B_000/000: Chamfer(our dense {len(ours)} pts, their dense {len(theirs)} pts) "
+        f"= {ours_to_theirs:.2f} mm (mean NN distance each way, averaged, non-squared); sampling floor {floor_mm:.2f} mm; "
+        f"our volume {surface_mesh['attrs']['volume_m3'] * 1e6:.1f} cm³; "
+        f"1024-pt volumetric vs theirs {chamfer_mm(volume['points'].astype(np.float64), theirs):.2f} mm"
+    )
+    assert ours_to_theirs < 1.5
+    assert ours_to_theirs < floor_mm + 0.6
+    # Both clouds fill the same box to within a few millimetres.
+    assert np.allclose(np.percentile(ours, [2, 98], axis=0), np.percentile(theirs, [2, 98], axis=0), atol=0.004)
+
+
+def test_chain_is_deterministic():
+    first, second = run_chain(), run_chain()
+    for a, b in zip(first, second):
+        assert all(a[k].tobytes() == b[k].tobytes() for k in a if k != "attrs")
+        assert a["attrs"] == b["attrs"]
