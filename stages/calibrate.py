@@ -26,7 +26,7 @@ from pydantic import Field
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from stages.cloud import StageParams, o3d_cloud, spacing
+from stages.cloud import StageParams, o3d_cloud, surface_spacing
 from stages.crop import Box
 from stages.errors import StageError
 from stages.merge import DEPTH_RANGE, DEPTH_RANGE_HELP, camera_kinds, camera_points, check_kinds, first_per_voxel
@@ -41,8 +41,13 @@ class CalibrateParams(StageParams):
         None, description="reference camera for reference_camera; None: the static camera that agrees best with the others"
     )
     region: Box = Field(
-        Box(z_min=0.006, z_max=0.15),
-        description="where the block stands; z_min above the platform top so the platform does not anchor ICP",
+        Box(z_min=-0.02, z_max=0.1),
+        description="where the block stands: the platform square, from below the platform (a miscalibrated "
+        "camera sees it off its true height) to above the block but below the hovering gripper",
+    )
+    platform_z: float = Field(0.003, description="height of the platform top, m, where each camera's platform plane is sought")
+    platform_margin: float = Field(
+        0.004, gt=0, description="drop points within this height of each camera's fitted platform plane, or below it, m"
     )
     depth_range: dict[str, tuple[float, float]] = Field(DEPTH_RANGE, description=DEPTH_RANGE_HELP)
     stride: int = Field(1, ge=1, description="use every stride-th pixel in each image direction")
@@ -52,6 +57,9 @@ class CalibrateParams(StageParams):
     )
     iterations: int = Field(30, ge=1, description="ICP iterations per cut-off")
     joint_rounds: int = Field(3, ge=0, description="rounds of joint refinement at the finest cut-off")
+    anchor: Literal["reference", "mean"] = Field(
+        "reference", description="block_mesh: the frame kept fixed: the reference camera's, or the cameras' mean"
+    )
     coarse_voxel: float = Field(0.005, gt=0, description="block_mesh: voxel for the coarse placement of the mesh, m")
     coarse_rotations: int = Field(16, ge=0, description="block_mesh: random orientations tried besides the 24 principal-axis ones")
     mesh_points: int = Field(20000, ge=100, description="block_mesh: points sampled on the block mesh")
@@ -60,6 +68,7 @@ class CalibrateParams(StageParams):
 
 
 COMPATIBLE = np.cos(np.radians(30))  # |cos| of the largest angle between paired normals
+MAX_TURN = np.radians(0.5)  # largest rotation of one ICP iteration
 
 
 class Registration(NamedTuple):
@@ -95,7 +104,8 @@ def icp(source, source_normals, target, target_normals, init, distances, iterati
     Views overlap only partly, and two kinds of pair bias the fit there, so both are
     dropped: pairs whose normals differ by more than 30° (a wall point matched to the
     other view's top face), and pairs whose offset along the surface exceeds the target's
-    point spacing (a point beyond the edge of the other view, pulled towards that edge)."""
+    point spacing, or half the cut-off while that is larger (a point beyond the edge of
+    the other view, pulled towards that edge)."""
     tree = cKDTree(target)
     current = init.copy()
     for cutoff in distances:
@@ -106,7 +116,7 @@ def icp(source, source_normals, target, target_normals, init, distances, iterati
             turned = source_normals[hit] @ current[:3, :3].T
             hit = hit[np.abs(np.einsum("ij,ij->i", turned, target_normals[idx[hit]])) > COMPATIBLE]
             along = np.einsum("ij,ij->i", target[idx[hit]] - moved[hit], target_normals[idx[hit]])
-            hit = hit[dist[hit] ** 2 - along**2 < spacing**2]
+            hit = hit[dist[hit] ** 2 - along**2 < max(spacing, cutoff / 2) ** 2]
             if len(hit) < 6:
                 break
             p, q, n = moved[hit], target[idx[hit]], target_normals[idx[hit]]
@@ -116,6 +126,9 @@ def icp(source, source_normals, target, target_normals, init, distances, iterati
             a = np.hstack([np.cross(p - center, n), n])
             b = np.einsum("ij,ij->i", q - p, n)
             x = np.linalg.solve(damped(np.einsum("ni,nj->ij", a, a)), np.einsum("ni,n->i", a, b))
+            # A trust region: wrong pairs early on can ask for a big turn that no later
+            # iteration undoes; small steps let the pairs improve first.
+            x *= min(1.0, MAX_TURN / max(np.linalg.norm(x[:3]), 1e-15), cutoff / 2 / max(np.linalg.norm(x[3:]), 1e-15))
             step = np.eye(4)
             step[:3, :3] = rotation(x[:3])
             step[:3, 3] = center + x[3:] - step[:3, :3] @ center
@@ -162,7 +175,7 @@ def coarse_placement(source, source_normals, target, target_normals, params: Cal
             if np.linalg.det(r) > 0:
                 rotations.append(r)
     rotations += list(Rotation.random(params.coarse_rotations, rng=rng).as_matrix()) if params.coarse_rotations else []
-    spacing_t = 2 * spacing(t)
+    spacing_t = surface_spacing(t)
     best, best_key = None, None
     for r in rotations:
         init = np.eye(4)
@@ -185,6 +198,25 @@ class View(NamedTuple):
         return transform(t, self.points), self.normals @ t[:3, :3].T
 
 
+def above_platform(points: np.ndarray, platform_z: float, margin: float) -> np.ndarray:
+    """The points clear of the platform, judged against the platform as this camera sees it.
+
+    The platform is the one big plane in view; left in, it would dominate ICP, and a fixed
+    height cut cannot remove it because each camera's error tilts and lifts it by several
+    millimetres. So each camera's platform plane z = a·x + b·y + c is fitted by trimmed
+    least squares to its points near platform_z, and points near or below it are dropped."""
+    near = np.abs(points[:, 2] - platform_z) < 4 * margin
+    if near.sum() < 50:
+        return points[points[:, 2] > platform_z + margin]
+    design = np.column_stack([points[:, :2], np.ones(len(points))])
+    fit = near
+    for _ in range(3):
+        plane = np.linalg.lstsq(design[fit], points[fit, 2], rcond=None)[0]
+        height = points[:, 2] - design @ plane
+        fit = near & (np.abs(height) < margin / 2)
+    return points[height > margin]
+
+
 def block_views(block: dict, params: CalibrateParams) -> dict[str, View]:
     """Per camera: its block points (hand-eye pose, cropped to the region, voxelised)."""
     kinds = camera_kinds(block, "calibrate")
@@ -198,6 +230,7 @@ def block_views(block: dict, params: CalibrateParams) -> dict[str, View]:
         pose = np.asarray(block[f"cams/{camera}/pose"], dtype=np.float64)
         base = transform(pose, points[in_range(points, params.depth_range[kind])])
         base = base[params.region.contains(base)]
+        base = above_platform(base, params.platform_z, params.platform_margin)
         base = base[first_per_voxel(base, params.voxel)]
         if camera not in params.skip and len(base) < params.min_points:
             raise StageError(
@@ -276,35 +309,49 @@ def sample_block_mesh(path: str, count: int, rng: np.random.Generator) -> tuple[
     return np.asarray(points, dtype=np.float64), np.asarray(mesh.face_normals[faces], dtype=np.float64)
 
 
-def register_to_mesh(views: dict[str, View], active: list[str], first: dict, mesh_path: str, params: CalibrateParams, rng):
+def mean_transform(transforms: list[np.ndarray], center: np.ndarray) -> np.ndarray:
+    """The rigid transform closest on average to `transforms` near `center`: the chordal
+    mean rotation, and the mean of where they move the centre."""
+    u, _, vt = np.linalg.svd(np.mean([t[:3, :3] for t in transforms], axis=0))
+    turn = u @ np.diag([1, 1, np.linalg.det(u @ vt)]) @ vt
+    out = np.eye(4)
+    out[:3, :3] = turn
+    out[:3, 3] = np.mean([transform(t, center[None])[0] for t in transforms], axis=0) - turn @ center
+    return out
+
+
+def register_to_mesh(views: dict[str, View], active: list[str], reference: str, mesh_path: str,
+                     params: CalibrateParams, rng) -> tuple[dict, np.ndarray]:
     """Per-camera fits against the placed block mesh, and the block's pose (block frame -> base).
 
-    `first` (the reference-camera fits) makes the views agree before the mesh is placed
-    on them, so the placement inherits the reference camera's frame rather than a blur
-    of every camera's error."""
+    The mesh is placed on the reference camera's view, then every camera is registered to
+    it on its own: against the complete shape every observed point has a counterpart,
+    which pins a small block far better than another camera's partial view does."""
     mesh_points, mesh_normals = sample_block_mesh(mesh_path, params.mesh_points, rng)
-    mesh_spacing = 2 * spacing(mesh_points)  # random samples: allow for their uneven gaps
-    corrections = {c: first[c].transform for c in active}
-
-    def merged() -> tuple[np.ndarray, np.ndarray]:
-        parts = [views[c].moved(corrections[c]) for c in active]
-        return np.concatenate([p for p, _ in parts]), np.concatenate([n for _, n in parts])
-
-    # to_mesh maps the base frame onto the block's: registering the observed cloud onto
-    # the complete mesh gives every observed point a true counterpart.
-    to_mesh = coarse_placement(*merged(), mesh_points, mesh_normals, params, rng)
-    fits = {}
+    mesh_spacing = surface_spacing(mesh_points)
+    ref = views[reference]
+    # to_mesh maps the base frame onto the block's frame.
+    to_mesh = coarse_placement(ref.points, ref.normals, mesh_points, mesh_normals, params, rng)
+    to_mesh = icp(ref.points, ref.normals, mesh_points, mesh_normals, to_mesh, params.max_distances,
+                  params.iterations, mesh_spacing).transform
+    block_pose = np.linalg.inv(to_mesh)
+    center = np.array([*params.region.center, params.platform_z])
+    corrections, fits = {c: np.eye(4) for c in active}, {}
     for round_index in range(params.joint_rounds + 1):
         distances = params.max_distances if round_index == 0 else params.max_distances[-1:]
-        to_mesh = icp(*merged(), mesh_points, mesh_normals, to_mesh, distances, params.iterations, mesh_spacing).transform
-        block_pose = np.linalg.inv(to_mesh)
         placed = transform(block_pose, mesh_points), mesh_normals @ block_pose[:3, :3].T
         for camera in active:
             view = views[camera]
             fits[camera] = icp(
                 view.points, view.normals, *placed, corrections[camera], distances, params.iterations, mesh_spacing
             )
-            corrections[camera] = fits[camera].transform
+        if params.anchor == "mean":
+            # Move block and cameras together so the corrections average to none: the
+            # cameras' hand-eye calibrations are then right on average, not the reference's.
+            shift = np.linalg.inv(mean_transform([fits[c].transform for c in active], center))
+            block_pose = shift @ block_pose
+            fits = {c: fit._replace(transform=shift @ fit.transform) for c, fit in fits.items()}
+        corrections = {c: fits[c].transform for c in active}
     return fits, block_pose
 
 
@@ -319,9 +366,12 @@ def calibrate(block: dict, block_mesh: list[str], params: CalibrateParams, seed:
     if params.method == "block_mesh" and not block_mesh:
         raise StageError("calibrate: method block_mesh needs the block's mesh as source block_mesh[0]")
     attrs["reference"] = pick_reference(views, camera_kinds(block, "calibrate"), active, params)
-    fits = register_to_reference(views, active, attrs["reference"], params)
-    if params.method == "block_mesh":
-        fits, block_pose = register_to_mesh(views, active, fits, block_mesh[0], params, np.random.default_rng(seed))
+    if params.method == "reference_camera":
+        fits = register_to_reference(views, active, attrs["reference"], params)
+    else:
+        fits, block_pose = register_to_mesh(
+            views, active, attrs["reference"], block_mesh[0], params, np.random.default_rng(seed)
+        )
         attrs["block_pose"] = block_pose.tolist()
     # Corrections are reported at the platform centre: a rotation about the far-away base
     # origin would otherwise read as a large translation.

@@ -54,7 +54,32 @@ def o3d_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
 
 
-def spacing(points: np.ndarray) -> float:
-    """Median nearest-neighbour distance: the cloud's sampling density as a length."""
-    distances, _ = cKDTree(points).query(points, k=2)
-    return float(np.median(distances[:, 1]))
+def surface_spacing(points: np.ndarray, k: int = 8) -> float:
+    """1/sqrt(points per area) of a surface cloud, from the radius holding k neighbours.
+
+    Unlike the nearest-neighbour distance this reads the same for random and for evenly
+    (FPS) sampled surfaces, so a lattice at this spacing matches the surface's density."""
+    distances, _ = cKDTree(points).query(points, k=k + 1)
+    return float(np.median(distances[:, k]) * np.sqrt(np.pi / k))
+
+
+def disk(radius_cells: float) -> np.ndarray:
+    """A disk-shaped structuring element for grid morphology."""
+    r = int(np.ceil(radius_cells))
+    i, j = np.mgrid[-r : r + 1, -r : r + 1]
+    return i**2 + j**2 <= radius_cells**2
+
+
+def grid_cells(xy: np.ndarray, origin: np.ndarray, resolution: float) -> np.ndarray:
+    return np.floor((xy - origin) / resolution).astype(np.int64)
+
+
+def in_footprint(footprint: np.ndarray, origin: np.ndarray, resolution: float, xy: np.ndarray) -> np.ndarray:
+    """Whether each (x, y) falls in an occupied cell of a footprint grid (off the grid: no).
+
+    Cell (i, j) covers x in origin[0] + [i, i+1)·resolution, y in origin[1] + [j, j+1)·resolution."""
+    ij = grid_cells(xy, origin, resolution)
+    on_grid = np.all((ij >= 0) & (ij < footprint.shape), axis=1)
+    hit = np.zeros(len(xy), dtype=bool)
+    hit[on_grid] = footprint[ij[on_grid, 0], ij[on_grid, 1]]
+    return hit

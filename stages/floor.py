@@ -5,16 +5,13 @@ shell instead of a cloud with a hole where the dough meets the platform.
 
 The footprint is an occupancy grid: the projected points marked on a fine grid, then a
 morphological closing bridges the gaps between neighbouring projections. Projected points
-alone would leave a sparse, hole-riddled floor. Cell (i, j) covers
-x in origin[0] + [i, i+1)·resolution and y in origin[1] + [j, j+1)·resolution."""
+alone would leave a sparse, hole-riddled floor. The grid's layout is `in_footprint`'s."""
 
 import numpy as np
 from pydantic import Field
 from scipy import ndimage
 
-from scipy.spatial import cKDTree
-
-from stages.cloud import StageParams, points_of
+from stages.cloud import StageParams, disk, grid_cells, in_footprint, points_of, surface_spacing
 
 
 class FloorParams(StageParams):
@@ -28,34 +25,6 @@ class FloorParams(StageParams):
     )
 
 
-def surface_spacing(points: np.ndarray, k: int = 8) -> float:
-    """1/sqrt(points per area) of a surface cloud, from the radius holding k neighbours.
-
-    Unlike the nearest-neighbour distance this reads the same for random and for evenly
-    (FPS) sampled surfaces, so a lattice at this spacing matches the surface's density."""
-    distances, _ = cKDTree(points).query(points, k=k + 1)
-    return float(np.median(distances[:, k]) * np.sqrt(np.pi / k))
-
-
-def disk(radius_cells: float) -> np.ndarray:
-    r = int(np.ceil(radius_cells))
-    i, j = np.mgrid[-r : r + 1, -r : r + 1]
-    return i**2 + j**2 <= radius_cells**2
-
-
-def cells(xy: np.ndarray, origin: np.ndarray, resolution: float) -> np.ndarray:
-    return np.floor((xy - origin) / resolution).astype(np.int64)
-
-
-def inside(footprint: np.ndarray, origin: np.ndarray, resolution: float, xy: np.ndarray) -> np.ndarray:
-    """Whether each (x, y) falls in an occupied footprint cell (outside the grid: no)."""
-    ij = cells(xy, origin, resolution)
-    on_grid = np.all((ij >= 0) & (ij < footprint.shape), axis=1)
-    hit = np.zeros(len(xy), dtype=bool)
-    hit[on_grid] = footprint[ij[on_grid, 0], ij[on_grid, 1]]
-    return hit
-
-
 def footprint_of(xy: np.ndarray, resolution: float, closing_radius: float) -> tuple[np.ndarray, np.ndarray]:
     # Pad by the closing radius: scipy's erosion treats the border as empty, which would
     # otherwise eat into a footprint that touches the grid edge.
@@ -63,7 +32,7 @@ def footprint_of(xy: np.ndarray, resolution: float, closing_radius: float) -> tu
     origin = xy.min(axis=0) - pad
     shape = tuple(np.ceil((xy.max(axis=0) + pad - origin) / resolution).astype(int))
     grid = np.zeros(shape, dtype=bool)
-    ij = cells(xy, origin, resolution)
+    ij = grid_cells(xy, origin, resolution)
     grid[ij[:, 0], ij[:, 1]] = True
     return ndimage.binary_closing(grid, structure=disk(closing_radius / resolution)), origin
 
@@ -74,9 +43,9 @@ def floor(cloud: dict, params: FloorParams) -> dict:
     footprint, origin = footprint_of(points[:, :2], params.resolution, params.closing_radius or step)
     # A lattice at the surface's spacing over the grid; its nodes in the footprint are the floor.
     extent = origin + np.asarray(footprint.shape) * params.resolution
-    gx, gy = np.meshgrid(np.arange(origin[0] + step / 2, extent[0], step), np.arange(origin[1] + step / 2, extent[1], step), indexing="ij")
-    lattice = np.stack([gx.ravel(), gy.ravel()], axis=1)
-    lattice = lattice[inside(footprint, origin, params.resolution, lattice)]
+    gx, gy = (np.arange(origin[k] + step / 2, extent[k], step) for k in range(2))
+    lattice = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
+    lattice = lattice[in_footprint(footprint, origin, params.resolution, lattice)]
     floor_points = np.column_stack([lattice, np.full(len(lattice), params.plane_z)]).astype(np.float32)
     attrs = {
         "points_in": len(points),

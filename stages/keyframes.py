@@ -5,13 +5,15 @@ image. The finger width w(t) is the sum of the finger joints.
 
 - Grasp start: the last sample before the fingers start closing. The thesis rule is
   "velocity zero, acceleration non-zero"; on the smoothed width we find closing phases
-  (dw/dt < -velocity_eps), keep those whose onset accelerates by at least accel_eps and
-  that close by at least min_close, then step back to the last raw sample still on the
-  rest plateau (within the measured width noise), because smoothing blurs the onset
-  earlier, when the arm may still be descending.
+  (dw/dt < -velocity_eps), keep those whose onset accelerates by at least accel_eps,
+  that close by at least min_close and during which the hand is still (the arm is
+  locked while squeezing; a gripper re-opening adjusted in transit is no grasp), then
+  step back to the last raw sample still on the rest plateau (within the measured
+  width noise), because smoothing blurs the onset earlier, when the arm may still be
+  descending.
 - Grasp end: the last sample at the minimum width (fingers closest, about to reopen).
 - Dough states: a hover frame is a sample at the centre of a hover_still_time window in
-  which the hand moves slower than hover_speed, with the hand at least hover_min_lift
+  which the hand moves slower than still_speed, with the hand at least hover_min_lift
   above its height at the grasp. P_0 is the last hover frame before the first grasp;
   P_{i+1} the first hover frame after grasp i ends (and before grasp i+1).
 - Action per grasp: TCP position in the base frame, the first and second column of the
@@ -24,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial.transform import Rotation
 
 from stages.bagio import Recording, TfBuffer, context_of
 from stages.errors import StageError
@@ -45,7 +48,9 @@ class KeyframeParams(BaseModel):
     velocity_eps: float = Field(0.005, gt=0, description="finger-width speed (m/s) below which the fingers are at rest")
     accel_eps: float = Field(0.05, ge=0, description="width acceleration (m/s^2) a grasp onset must reach; slower creeping is not a grasp")
     min_close: float = Field(0.005, gt=0, description="minimum width decrease (m) for a closing to count as a grasp")
-    hover_speed: float = Field(0.005, gt=0, description="hand speed (m/s) below which the arm is still")
+    still_speed: float = Field(0.005, gt=0, description="hand speed (m/s) below which the arm is still, "
+                                                      "as it must be while squeezing and at a hover frame")
+    still_angular_speed: float = Field(0.05, gt=0, description="hand angular speed (rad/s) below which the arm is still")
     hover_still_time: float = Field(0.2, gt=0, description="length (s) of the still window centred on a hover frame")
     hover_min_lift: float = Field(0.02, description="height (m) of the hand above its grasp height for a hover frame")
 
@@ -98,28 +103,30 @@ def window_samples(t: np.ndarray, seconds: float) -> int:
     return max(1, int(round(seconds / dt))) | 1
 
 
-def _runs(labels: np.ndarray) -> list[tuple[int, int, int]]:
-    """(sign, first, last) of the motion phases, with rests between same-sign runs merged."""
+def _runs(labels: np.ndarray, max_gap: int) -> list[tuple[int, int, int]]:
+    """(sign, first, last) of the motion phases. Same-sign runs split by at most `max_gap`
+    rest samples are one phase: noise flickers the velocity around its threshold."""
     runs = []
     for i in np.flatnonzero(labels):
         s = int(labels[i])
-        if runs and runs[-1][0] == s:
+        if runs and runs[-1][0] == s and i - runs[-1][2] <= max_gap + 1:
             runs[-1][2] = int(i)
         else:
             runs.append([s, int(i), int(i)])
     return [tuple(r) for r in runs]
 
 
-def detect_grasps(t: np.ndarray, w: np.ndarray, p: KeyframeParams) -> tuple[list[Grasp], dict]:
-    """Grasps in a finger-width trace, and counts of the closing phases rejected and why."""
+def detect_grasps(t: np.ndarray, w: np.ndarray, still: np.ndarray, p: KeyframeParams) -> tuple[list[Grasp], dict]:
+    """Grasps in a finger-width trace (`still`: where the hand is still), and counts of the
+    closing phases rejected and why."""
     n = window_samples(t, p.smooth_window)
     ws = smooth(w, n)
     v = np.gradient(ws, t)
     a = np.gradient(v, t)
     labels = np.where(v < -p.velocity_eps, -1, np.where(v > p.velocity_eps, 1, 0))
     rest_tol = max(REST_SIGMAS * MAD_TO_SIGMA * float(np.median(np.abs(w - ws))), WIDTH_RESOLUTION_M)
-    runs = _runs(labels)
-    grasps, rejected = [], {"starts_closing": 0, "gradual": 0, "small": 0}
+    runs = _runs(labels, n)
+    grasps, rejected = [], {"starts_closing": 0, "gradual": 0, "small": 0, "hand_moving": 0}
     for k, (sign, first, last) in enumerate(runs):
         if sign > 0:
             continue
@@ -130,8 +137,11 @@ def detect_grasps(t: np.ndarray, w: np.ndarray, p: KeyframeParams) -> tuple[list
         if a[i0:first + n].min() > -p.accel_eps:
             rejected["gradual"] += 1
             continue
-        # The minimum lies before the fingers reopen; without a reopening, before the trace ends.
-        stop = next((f for s, f, _ in runs[k + 1:] if s > 0), len(w) - 1)
+        # The minimum lies before the fingers have reopened (the smoothed opening starts
+        # early, so search to its end) and before any later closing; else before the trace ends.
+        later = runs[k + 1:]
+        stop = min(next((last for s, _, last in later if s > 0), len(w) - 1),
+                   next((f - 1 for s, f, _ in later if s < 0), len(w) - 1))
         seg = w[i0:stop + 1]
         bottom = int(np.argmin(seg))
         rest = w[max(0, i0 - n):i0 + 1][labels[max(0, i0 - n):i0 + 1] == 0]
@@ -146,40 +156,60 @@ def detect_grasps(t: np.ndarray, w: np.ndarray, p: KeyframeParams) -> tuple[list
         if w0 - w_min < p.min_close:
             rejected["small"] += 1
             continue
+        # Smoothing may blur a descent's end into the first samples, so "still" is a majority.
+        if still[start:end + 1].mean() < 0.5:
+            rejected["hand_moving"] += 1
+            continue
         grasps.append(Grasp(start, end, w0, w_min))
     return grasps, rejected
 
 
-def _hover_mask(t: np.ndarray, speed: np.ndarray, p: KeyframeParams) -> np.ndarray:
+def hand_still(t: np.ndarray, hand: np.ndarray, p: KeyframeParams) -> np.ndarray:
+    """Where the hand (N, 4, 4 poses) neither translates nor rotates, after smoothing."""
+    n = window_samples(t, p.smooth_window)
+    speed = np.linalg.norm(np.gradient(smooth(hand[:, :3, 3], n), t, axis=0), axis=1)
+    turn = Rotation.from_matrix(hand[1:, :3, :3] @ np.swapaxes(hand[:-1, :3, :3], 1, 2)).magnitude() / np.diff(t)
+    angular = smooth(np.concatenate([turn[:1], (turn[1:] + turn[:-1]) / 2, turn[-1:]]), n)
+    return (speed < p.still_speed) & (angular < p.still_angular_speed)
+
+
+def _hover_mask(t: np.ndarray, still: np.ndarray, p: KeyframeParams) -> np.ndarray:
     """Samples at the centre of a hover_still_time window in which the hand stays still."""
-    still = speed < p.hover_speed
     mask = np.zeros(len(t), dtype=bool)
     half = p.hover_still_time / 2
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], still.astype(np.int8), [0]])))
-    for first, last in zip(edges[::2], edges[1::2] - 1):   # contiguous still intervals
-        inside = (t >= t[first] + half) & (t <= t[last] - half)
-        mask[first:last + 1] |= inside[first:last + 1]
+    for first, last in _intervals(still):
+        mask[first:last + 1] = (t[first:last + 1] >= t[first] + half) & (t[first:last + 1] <= t[last] - half)
     return mask
 
 
-def _state_times(t, z, hover, grasps: list[Grasp], p: KeyframeParams, context: str) -> np.ndarray:
+def _intervals(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(first, last) index of each run of True."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    return list(zip(edges[::2], edges[1::2] - 1))
+
+
+def _state_times(t, z, still, grasps: list[Grasp], p: KeyframeParams, context: str) -> np.ndarray:
     idx = np.arange(len(t))
+    hover = _hover_mask(t, still, p)
     states = []
     for i, g in enumerate([grasps[0]] + grasps):
-        lifted = hover & (z >= z[g.start] + p.hover_min_lift)
+        lifted = z >= z[g.start] + p.hover_min_lift
         if i == 0:
-            cand = idx[lifted & (idx < g.start)]
+            span = idx < g.start
+            cand = idx[hover & lifted & span]
             pick, what = (cand[-1] if cand.size else None), "before grasp 1"
         else:
             nxt = grasps[i].start if i < len(grasps) else len(t)
-            cand = idx[lifted & (idx > g.end) & (idx < nxt)]
-            pick, what = (cand[0] if cand.size else None), f"after grasp {i} (between t={t[g.end]:.3f} and {t[min(nxt, len(t) - 1)]:.3f})"
+            span = (idx > g.end) & (idx < nxt)
+            cand = idx[hover & lifted & span]
+            pick, what = (cand[0] if cand.size else None), f"after grasp {i} (t={t[g.end]:.3f}..{t[min(nxt, len(t) - 1)]:.3f})"
         if pick is None:
-            lift = float(z.max() - z[g.start])
+            lift = float(z[span].max() - z[g.start]) if span.any() else 0.0
+            longest = max((t[b] - t[a] for a, b in _intervals(still & lifted & span)), default=0.0)
             raise StageError(
-                f"{context}: no hover frame {what}: need the hand still (< {p.hover_speed} m/s) for "
-                f"{p.hover_still_time} s at >= {p.hover_min_lift} m above its grasp height; the hand rises at most "
-                f"{lift:.3f} m above it in this episode")
+                f"{context}: no hover frame {what}: need the hand still (< {p.still_speed} m/s) for "
+                f"{p.hover_still_time} s at >= {p.hover_min_lift} m above its grasp height; there it rises at most "
+                f"{lift:.3f} m above it and stays still up there for at most {longest:.2f} s")
         states.append(t[pick])
     return np.asarray(states, dtype=np.float64)
 
@@ -195,7 +225,9 @@ def keyframes(bags: list[str], params: KeyframeParams, partition: dict | None = 
         if rec.has(robot.tf_static):
             tf.read(rec, robot.tf_static, static=True)
 
-    grasps, rejected = detect_grasps(t, w, params)
+    hand = tf.lookup(robot.base_frame, robot.hand_frame, t)
+    still = hand_still(t, hand, params)
+    grasps, rejected = detect_grasps(t, w, still, params)
     stats = {"min": float(w.min()), "max": float(w.max()), "median": float(np.median(w)),
              "samples": int(len(w)), "rate_hz": float((len(t) - 1) / (t[-1] - t[0])) if len(t) > 1 else 0.0}
     if not grasps:
@@ -203,12 +235,9 @@ def keyframes(bags: list[str], params: KeyframeParams, partition: dict | None = 
             f"{context}: no grasp found in {robot.joint_states} of {js_bag}: width "
             f"{'+'.join(robot.finger_joints)} ranges {stats['min']:.4f}..{stats['max']:.4f} m "
             f"(median {stats['median']:.4f}) over {stats['samples']} samples, {t[-1] - t[0]:.1f} s; a grasp "
-            f"closes by >= {params.min_close} m at > {params.velocity_eps} m/s (rejected closings: {rejected})")
-
-    hand = tf.lookup(robot.base_frame, robot.hand_frame, t)[:, :3, 3]
-    n = window_samples(t, params.smooth_window)
-    speed = np.linalg.norm(np.gradient(smooth(hand, n), t, axis=0), axis=1)
-    times = _state_times(t, hand[:, 2], _hover_mask(t, speed, params), grasps, params, context)
+            f"closes by >= {params.min_close} m at > {params.velocity_eps} m/s with the hand still "
+            f"(rejected closings: {rejected})")
+    times = _state_times(t, hand[:, 2, 3], still, grasps, params, context)
 
     starts = np.array([t[g.start] for g in grasps])
     tcp = tf.lookup(robot.base_frame, robot.tcp_frame, starts)

@@ -1,7 +1,8 @@
 """Merge all cameras into one coloured cloud in the robot base frame (thesis 4.1.3,
-fig. 4.1a/b): deproject each depth image with its intrinsics (or take the camera's
-PointCloud2 points), drop readings outside the camera model's valid depth range, and
-move the points by the camera's pose, refined by `calibrate`'s corrections when given.
+fig. 4.1a/b): deproject each depth image with its intrinsics (`stages.camera.deproject`)
+or take the camera's PointCloud2 points, drop readings outside the camera model's valid
+depth range, and move the points by the camera's pose, refined by `calibrate`'s
+corrections when given.
 
 Colour is assumed registered to depth (same H×W), as the RealSense driver publishes
 with `align_depth`; `camera` records which camera saw each point."""
@@ -9,6 +10,7 @@ with `align_depth`; `camera` records which camera saw each point."""
 import numpy as np
 from pydantic import Field
 
+from stages.camera import deproject
 from stages.cloud import StageParams, cloud_arrays, require
 from stages.errors import StageError
 
@@ -26,32 +28,12 @@ class MergeParams(StageParams):
 
 
 def camera_kinds(artifact: dict, step: str) -> dict[str, str]:
-    """Camera name -> kind; the ingest attrs give kinds as a mapping or a list parallel to cameras."""
+    """Camera name -> kind, from the ingest attrs' parallel lists."""
     attrs = artifact.get("attrs", {})
     cameras, kinds = attrs.get("cameras"), attrs.get("kinds")
-    if not cameras or kinds is None:
-        raise StageError(f"{step}: input attrs need 'cameras' and 'kinds', got keys {sorted(attrs)}")
-    if isinstance(kinds, dict):
-        missing = [c for c in cameras if c not in kinds]
-        if missing:
-            raise StageError(f"{step}: attrs 'kinds' has no entry for cameras {missing}")
-        return {c: kinds[c] for c in cameras}
-    if len(kinds) != len(cameras):
-        raise StageError(f"{step}: {len(kinds)} kinds for {len(cameras)} cameras in attrs")
+    if not cameras or kinds is None or len(kinds) != len(cameras):
+        raise StageError(f"{step}: input attrs need parallel lists 'cameras' and 'kinds', got {attrs.get('cameras')}, {kinds}")
     return dict(zip(cameras, kinds))
-
-
-def deproject(depth_m: np.ndarray, K: np.ndarray, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """Pinhole back-projection of a depth image (optical frame: x right, y down, z forward).
-
-    Returns (N,3) float64 points of the pixels with a reading, and their flat pixel indices."""
-    v, u = np.mgrid[0 : depth_m.shape[0] : stride, 0 : depth_m.shape[1] : stride]
-    z = depth_m[v, u].astype(np.float64)
-    has_reading = np.isfinite(z) & (z > 0)
-    z, u, v = z[has_reading], u[has_reading], v[has_reading]
-    x = (u - K[0, 2] - K[0, 1] * (v - K[1, 2]) / K[1, 1]) * z / K[0, 0]
-    y = (v - K[1, 2]) * z / K[1, 1]
-    return np.stack([x, y, z], axis=1), v * depth_m.shape[1] + u
 
 
 def camera_points(artifact: dict, camera: str, stride: int, step: str) -> tuple[np.ndarray, np.ndarray, int]:
@@ -64,14 +46,16 @@ def camera_points(artifact: dict, camera: str, stride: int, step: str) -> tuple[
         return points[finite], colors[finite], len(points)
     if prefix + "depth" not in artifact:
         raise StageError(f"{step}: camera {camera!r} has neither {prefix}depth nor {prefix}points")
-    depth, color = artifact[prefix + "depth"], artifact[prefix + "color"]
+    depth, color = artifact[prefix + "depth"][::stride, ::stride], artifact[prefix + "color"][::stride, ::stride]
     if color.shape[:2] != depth.shape:
         raise StageError(
             f"{step}: camera {camera!r} colour {color.shape[:2]} and depth {depth.shape} differ; "
             "colour must be registered to depth"
         )
-    points, flat = deproject(depth, np.asarray(artifact[prefix + "K"], dtype=np.float64), stride)
-    return points, color.reshape(-1, 3)[flat], depth[::stride, ::stride].size
+    # Every stride-th pixel is the image of a camera with focal length and centre / stride.
+    K = np.diag([1 / stride, 1 / stride, 1.0]) @ np.asarray(artifact[prefix + "K"], dtype=np.float64)
+    points, colors = deproject(depth, K, color)
+    return points.astype(np.float64), colors, depth.size
 
 
 def in_range(points_cam: np.ndarray, depth_range: tuple[float, float]) -> np.ndarray:
@@ -110,7 +94,7 @@ def check_kinds(kinds: dict[str, str], depth_range: dict, step: str) -> None:
         raise StageError(f"{step}: no depth_range for camera kinds {unknown} (configured: {sorted(depth_range)})")
 
 
-def merge(ingest: dict, calibrate: dict | None, params: MergeParams) -> dict:
+def merge(ingest: dict, params: MergeParams, calibrate: dict | None = None) -> dict:
     kinds = camera_kinds(ingest, "merge")
     check_kinds(kinds, params.depth_range, "merge")
     parts, per_camera, offered = [], {}, 0

@@ -24,9 +24,8 @@ import trimesh
 from pydantic import Field
 from scipy.spatial import ConvexHull, Delaunay, QhullError, cKDTree
 
-from stages.cloud import StageParams, o3d_cloud, points_of
+from stages.cloud import StageParams, o3d_cloud, points_of, surface_spacing
 from stages.errors import StageError
-from stages.floor import surface_spacing
 
 
 class MeshParams(StageParams):

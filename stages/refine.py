@@ -7,8 +7,7 @@ import numpy as np
 from pydantic import Field
 from scipy import ndimage
 
-from stages.cloud import StageParams, points_of, require
-from stages.floor import disk, inside
+from stages.cloud import StageParams, disk, in_footprint, points_of, require
 
 
 class RefineParams(StageParams):
@@ -30,7 +29,7 @@ def refine(cloud: dict, floor: dict, params: RefineParams) -> dict:
         origin = np.asarray(floor["footprint_origin"]) - pad * resolution
     else:
         origin = np.asarray(floor["footprint_origin"])
-    keep = inside(footprint, origin, resolution, points[:, :2])
+    keep = in_footprint(footprint, origin, resolution, points[:, :2])
     require("refine", int(keep.sum()), len(points), params.min_points)
     attrs = {"points_in": len(points), "points_out": int(keep.sum())}
     return {"points": np.ascontiguousarray(cloud["points"][keep]), "attrs": attrs}

@@ -90,7 +90,7 @@ def scene(tmp_path_factory):
         for a in np.radians([45, 135, 225, 315])
     ]
     cameras = [f"cam{i}" for i in range(4)]
-    block = {"attrs": {"cameras": cameras, "kinds": {c: "static" for c in cameras}}}
+    block = {"attrs": {"cameras": cameras, "kinds": ["static"] * len(cameras)}}
     for i, (camera, pose) in enumerate(zip(cameras, true_poses)):
         block[f"cams/{camera}/depth"] = render([placed, platform, table], pose, rng)
         block[f"cams/{camera}/color"] = np.zeros((*SHAPE, 3), np.uint8)

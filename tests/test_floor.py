@@ -2,7 +2,8 @@ import fpsample
 import numpy as np
 from scipy.spatial import cKDTree
 
-from stages.floor import FloorParams, floor, inside
+from stages.cloud import in_footprint
+from stages.floor import FloorParams, floor
 
 # An L-shaped footprint: a 6 x 6 cm square with a 3 x 3 cm notch, area 27 cm².
 L_AREA = 0.06 * 0.06 - 0.03 * 0.03
@@ -39,7 +40,7 @@ def test_fills_the_l_shaped_footprint():
     assert grid.dtype == bool and origin.shape == (2,)
     # The notch stays empty and the inside is solid, not just the projected points.
     probes = np.array([[0.045, 0.045], [0.015, 0.015], [0.045, 0.015], [0.015, 0.045], [0.02, 0.02]])
-    assert inside(grid, origin, res, probes).tolist() == [False, True, True, True, True]
+    assert in_footprint(grid, origin, res, probes).tolist() == [False, True, True, True, True]
     floor_points = out["floor_points"]
     assert np.all(floor_points[:, 2] == np.float32(0.003))
     assert np.all(in_l(floor_points[:, :2].astype(np.float64)) | (cKDTree([[0.03, 0.03]]).query(floor_points[:, :2])[0] < 0.004))

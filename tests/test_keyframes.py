@@ -79,12 +79,13 @@ def robot_trace(plans, rate=100.0, hover_z=0.30, w_open=0.08, close_speed=0.04, 
     return ts, pose, width, np.array(starts), hovers
 
 
-def write_robot_bag(path, plans, t0=1000.0, noise=0.0, tf_phase=0.0, seed=0, **trace_kw):
-    """pc1-style bag: /joint_states and /tf (panda_link0 -> panda_hand) at the trace rate, /tf_static hand -> tcp."""
+def write_robot_bag(path, plans, t0=1000.0, finger_noise=0.0, hand_noise=0.0, tf_phase=0.0, seed=0, **trace_kw):
+    """pc1-style bag: /joint_states and /tf (panda_link0 -> panda_hand) at the trace rate, /tf_static hand -> tcp.
+    Gaussian noise (m) on each finger joint and each hand coordinate."""
     m, rng = Msgs(), np.random.default_rng(seed)
     ts, pose, width, starts, hovers = robot_trace(plans, **trace_kw)
-    fingers = width[:, None] / 2 + rng.normal(0, noise, (len(ts), 2))
-    hand_xyz = pose[:, :3] + rng.normal(0, noise, (len(ts), 3))
+    fingers = width[:, None] / 2 + rng.normal(0, finger_noise, (len(ts), 2))
+    hand_xyz = pose[:, :3] + rng.normal(0, hand_noise, (len(ts), 3))
     tcp = np.eye(4)
     tcp[2, 3] = TCP_OFFSET
     entries = [("/tf_static", t0, m.tf([m.transform(t0, "panda_hand", "panda_hand_tcp", tcp)]))]
@@ -148,7 +149,7 @@ def test_noise_free_grasps_are_exact(tmp_path):
 
 def test_noisy_robot_state_within_tolerance(tmp_path):
     # 0.1 mm per finger joint and per hand coordinate, tf sampled between the joint states
-    truth, _, _ = write_robot_bag(tmp_path / "pc1.bag", PLANS, noise=1e-4, tf_phase=0.004, seed=3)
+    truth, _, _ = write_robot_bag(tmp_path / "pc1.bag", PLANS, finger_noise=1e-4, hand_noise=1e-4, tf_phase=0.004, seed=3)
     out = keyframes([str(tmp_path / "pc1.bag")], KeyframeParams(), {"episode": "e1"})
     assert out["attrs"]["n_grasps"] == len(PLANS) and out["attrs"]["n_states"] == len(PLANS) + 1
     assert_actions_match(out["actions"], truth)
@@ -173,7 +174,8 @@ def test_no_grasp_gives_width_statistics(tmp_path):
 
 def test_recording_that_ends_before_the_hover(tmp_path):
     write_robot_bag(tmp_path / "pc1.bag", PLANS[:1], end_hover=0.05)
-    with pytest.raises(StageError, match=r"no hover frame after grasp 1 .*still \(< 0.005 m/s\) for 0.2 s"):
+    with pytest.raises(StageError, match=r"no hover frame after grasp 1 \(t=.*\): need the hand still \(< 0.005 m/s\) "
+                                         r"for 0.2 s at >= 0.02 m above its grasp height; there it rises at most 0.18"):
         keyframes([str(tmp_path / "pc1.bag")], KeyframeParams(), {"episode": "e1"})
 
 
@@ -191,7 +193,11 @@ def test_missing_finger_joints_and_empty_bag(tmp_path):
 def test_detect_grasps_rejects_slow_creep():
     t = np.arange(0, 20, 0.01)
     w = np.where(t < 5, 0.08, np.maximum(0.08 - 0.002 * (t - 5) ** 2, 0.05))   # drift accelerating at 0.004 m/s^2
-    grasps, rejected = detect_grasps(t, w, KeyframeParams(accel_eps=0.01))
+    still = np.ones(len(t), bool)
+    grasps, rejected = detect_grasps(t, w, still, KeyframeParams(accel_eps=0.01))
     assert grasps == [] and rejected["gradual"] == 1
-    grasps, _ = detect_grasps(t, w, KeyframeParams(accel_eps=0.0))
+    grasps, _ = detect_grasps(t, w, still, KeyframeParams(accel_eps=0.0))
     assert len(grasps) == 1
+    # the same closing while the hand moves (a width change in transit) is no grasp
+    grasps, rejected = detect_grasps(t, w, t < 6, KeyframeParams(accel_eps=0.0))
+    assert grasps == [] and rejected["hand_moving"] == 1

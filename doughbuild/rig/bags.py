@@ -52,12 +52,14 @@ def joint_state(seq: int, stamp_ns: int, names: list[str], position, velocity):
                           velocity=np.asarray(velocity, float), effort=np.zeros(len(names)))
 
 
-def tf_message(seq: int, stamp_ns: int, transforms: list[tuple[str, str, np.ndarray]]):
-    """``transforms``: (parent, child, parent <- child 4x4)."""
+def tf_message(seq: int, stamp_ns: int, frames: list[tuple[str, str]], transforms: np.ndarray, quats: np.ndarray | None = None):
+    """``frames``: (parent, child) pairs; ``transforms`` (K, 4, 4) parent <- child;
+    ``quats`` (K, 4) their rotations (pass them when they are computed in bulk)."""
+    quats = quat_xyzw(transforms[:, :3, :3]) if quats is None else quats
     out = []
-    for parent, child, M in transforms:
+    for (parent, child), M, q in zip(frames, transforms, quats):
         x, y, z = (float(v) for v in M[:3, 3])
-        qx, qy, qz, qw = (float(v) for v in quat_xyzw(M[:3, :3]))
+        qx, qy, qz, qw = (float(v) for v in q)
         out.append(T["geometry_msgs/msg/TransformStamped"](
             header=_header(seq, stamp_ns, parent), child_frame_id=child,
             transform=T["geometry_msgs/msg/Transform"](translation=T["geometry_msgs/msg/Vector3"](x=x, y=y, z=z),

@@ -45,9 +45,10 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def quat_xyzw(R: np.ndarray) -> np.ndarray:
-    q = Rotation.from_matrix(R).as_quat()
-    # A canonical sign (w >= 0) keeps the serialised bags bit-stable.
-    return -q if q[3] < 0 else q
+    """Quaternion(s) (..., 4) of rotation matrices (..., 3, 3), with w >= 0."""
+    q = Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat().reshape(*R.shape[:-2], 4)
+    # A canonical sign keeps the serialised bags bit-stable.
+    return np.where(q[..., 3:] < 0, -q, q)
 
 
 def matrix_from_xyz_quat(xyz, quat_xyzw_) -> np.ndarray:

@@ -44,6 +44,14 @@ class Mesh:
     def transformed(self, T: np.ndarray) -> "Mesh":
         return Mesh(transform_points(T, self.vertices), self.faces)
 
+    def write_ply(self, path) -> None:
+        """ASCII PLY (byte-stable, readable by Open3D and trimesh)."""
+        header = (f"ply\nformat ascii 1.0\nelement vertex {len(self.vertices)}\nproperty float x\nproperty float y\n"
+                  f"property float z\nelement face {len(self.faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+        verts = "".join(f"{x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in self.vertices)
+        faces = "".join(f"3 {a} {b} {c}\n" for a, b, c in self.faces)
+        path.write_text(header + verts + faces)
+
 
 def box(lo, hi) -> Mesh:
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)

@@ -1,0 +1,69 @@
+"""The code digest rule: a stage's module plus the local modules it imports, transitively."""
+
+import sys
+import textwrap
+
+import pytest
+
+from doughbuild import stageapi
+
+
+@pytest.fixture
+def pkg(tmp_path, monkeypatch):
+    root = tmp_path / "mypkg"
+    root.mkdir()
+    (root / "__init__.py").write_text("")
+    (root / "helpers.py").write_text("def h():\n    return 1\n")
+    (root / "deep.py").write_text("X = 1\n")
+    (root / "other.py").write_text("Y = 1\n")
+    (root / "stage.py").write_text(textwrap.dedent("""
+        import numpy as np
+        from . import helpers
+        from mypkg.deep import X
+
+        def run(x: dict) -> dict:
+            return {"y": np.asarray(helpers.h() + X)}
+    """))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield root
+    for m in [m for m in sys.modules if m.startswith("mypkg")]:
+        del sys.modules[m]
+    stageapi.code_digest.cache_clear()
+
+
+def digest():
+    stageapi.code_digest.cache_clear()
+    return stageapi.code_digest("mypkg.stage:run")
+
+
+def test_digest_covers_local_imports_only(pkg):
+    d0, files = digest()
+    mods = {m for m, _ in files}
+    assert {"mypkg.stage", "mypkg.helpers", "mypkg.deep"} <= mods
+    assert "mypkg.other" not in mods and not any(m.startswith("numpy") for m in mods)
+    (pkg / "other.py").write_text("Y = 2\n")
+    assert digest()[0] == d0  # an unrelated module does not re-key the stage
+    (pkg / "deep.py").write_text("X = 2\n")
+    d1, files1 = digest()
+    assert d1 != d0 and dict(files1)["mypkg.deep"] != dict(files)["mypkg.deep"]
+
+
+def test_describe_reads_the_signature(pkg):
+    from pydantic import BaseModel
+
+    (pkg / "p.py").write_text(textwrap.dedent("""
+        from pydantic import BaseModel
+        class P(BaseModel):
+            a: int = 1
+        def f(cloud: dict, other: dict = None, *, params: P, seed: int = 0) -> dict:
+            return {}
+        def g(cloud, params):
+            return {}
+    """))
+    d = stageapi.describe("mypkg.p:f")
+    assert d.inputs == ("cloud", "other") and d.optional == {"other"} and d.wants_seed and not d.wants_partition
+    assert issubclass(d.params_model, BaseModel)
+    with pytest.raises(stageapi.StageLoadError, match="pydantic model"):
+        stageapi.describe("mypkg.p:g")
+    with pytest.raises(stageapi.StageLoadError, match="has no function 'h'"):
+        stageapi.describe("mypkg.p:h")
