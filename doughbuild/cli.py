@@ -54,8 +54,9 @@ class Project:
 
 
 def review_overrides(pipeline) -> list:
-    """Hook for review decisions (reviews.yaml); empty until a review file exists."""
-    return []
+    from .review import overrides
+
+    return overrides(pipeline)
 
 
 def _guard(fn):
@@ -513,6 +514,38 @@ def demo(dir: Path = typer.Argument(Path("demo"), help="Demo folder (default ./d
     shutil.copyfile(template, dir / "pipeline.yaml")
     publish(pipeline=dir / "pipeline.yaml", name="dough", stage="publish", out=None, jobs=jobs,
             scheduler="processes", json_out=False, quiet=False, no_wait=False)
+
+
+@app.command()
+@_guard
+def review(target: str = typer.Argument(..., help="EPISODE or EPISODE/STATE"),
+           decision: Optional[str] = typer.Argument(None, help="accept | reject"),
+           reason: Optional[str] = typer.Option(None, "--reason"),
+           set_: list[str] = typer.Option([], "--set", help="STAGE.PARAM=VALUE for this target only."),
+           pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json")):
+    """Record a review decision in reviews.yaml; the next build and publish honour it."""
+    from . import review as rv
+    from .plan import _parse_sets
+
+    if decision not in (None, "accept", "reject"):
+        err(f"error: decision '{decision}': expected accept or reject")
+        raise typer.Exit(EXIT_SPEC)
+    if decision is None and not set_:
+        err("error: give accept, reject or at least one --set")
+        raise typer.Exit(EXIT_SPEC)
+    proj = Project(pipeline)
+    ep = target.split("/")[0]
+    if ep not in proj.parts.episodes:
+        err(f"error: no episode '{ep}' in {proj.pipeline.path}")
+        raise typer.Exit(EXIT_SPEC)
+    patch = {k: v for d in _parse_sets(set_, proj.pipeline) for k, v in d.items()}
+    if patch:  # validate before writing, so reviews.yaml never holds a patch the build rejects
+        Planner(proj.pipeline, proj.store, proj.parts, [], proj.extra + [(target, patch, f"review --set ({target})")])
+    entry = rv.record(proj.pipeline, target, decision, reason, patch)
+    if json_out:
+        typer.echo(json.dumps(entry))
+    else:
+        typer.echo(f"recorded in {rv.path_for(proj.pipeline)}: {entry}")
 
 
 @app.command()

@@ -153,6 +153,10 @@ class Planner:
 
         info = _StageInfo(name, st.partition, st.function, wired, st.params, code, files, patches, validate)
         validate(st.params)  # fail at load time, with the line, not at run time
+        for _, path, value, label in patches:  # each override alone must fit the model too
+            raw = _deepcopy(st.params)
+            _set_path(raw, path, value)
+            validate(raw, label=label)
         return info
 
     # --- partitions ---------------------------------------------------------------------

@@ -58,7 +58,7 @@ class CalibrateParams(StageParams):
     iterations: int = Field(30, ge=1, description="ICP iterations per cut-off")
     joint_rounds: int = Field(3, ge=0, description="rounds of joint refinement at the finest cut-off")
     anchor: Literal["reference", "mean"] = Field(
-        "reference", description="block_mesh: the frame kept fixed: the reference camera's, or the cameras' mean"
+        "reference", description="block_mesh: what keeps its hand-eye pose: the reference camera, or the cameras on average"
     )
     coarse_voxel: float = Field(0.005, gt=0, description="block_mesh: voxel for the coarse placement of the mesh, m")
     coarse_rotations: int = Field(16, ge=0, description="block_mesh: random orientations tried besides the 24 principal-axis ones")
@@ -324,33 +324,39 @@ def register_to_mesh(views: dict[str, View], active: list[str], reference: str, 
                      params: CalibrateParams, rng) -> tuple[dict, np.ndarray]:
     """Per-camera fits against the placed block mesh, and the block's pose (block frame -> base).
 
-    The mesh is placed on the reference camera's view, then every camera is registered to
-    it on its own: against the complete shape every observed point has a counterpart,
-    which pins a small block far better than another camera's partial view does."""
+    The mesh is placed on the merged cloud of all views (blurred by the calibration
+    errors, but complete enough to leave one placement); every camera is then registered
+    to the mesh on its own, where each observed point has a counterpart, which pins a
+    small block far better than another camera's partial view does. Each round re-places
+    the mesh on the now sharper merged cloud and moves block and cameras together so that
+    the anchor (the reference camera, or the cameras' mean) keeps its hand-eye pose."""
     mesh_points, mesh_normals = sample_block_mesh(mesh_path, params.mesh_points, rng)
     mesh_spacing = surface_spacing(mesh_points)
-    ref = views[reference]
-    # to_mesh maps the base frame onto the block's frame.
-    to_mesh = coarse_placement(ref.points, ref.normals, mesh_points, mesh_normals, params, rng)
-    to_mesh = icp(ref.points, ref.normals, mesh_points, mesh_normals, to_mesh, params.max_distances,
-                  params.iterations, mesh_spacing).transform
-    block_pose = np.linalg.inv(to_mesh)
     center = np.array([*params.region.center, params.platform_z])
-    corrections, fits = {c: np.eye(4) for c in active}, {}
+    corrections = {c: np.eye(4) for c in active}
+
+    def merged() -> tuple[np.ndarray, np.ndarray]:
+        parts = [views[c].moved(corrections[c]) for c in active]
+        return np.concatenate([p for p, _ in parts]), np.concatenate([n for _, n in parts])
+
+    # to_mesh maps the base frame onto the block's frame.
+    to_mesh = coarse_placement(*merged(), mesh_points, mesh_normals, params, rng)
+    fits = {}
     for round_index in range(params.joint_rounds + 1):
         distances = params.max_distances if round_index == 0 else params.max_distances[-1:]
+        to_mesh = icp(*merged(), mesh_points, mesh_normals, to_mesh, distances, params.iterations, mesh_spacing).transform
+        block_pose = np.linalg.inv(to_mesh)
         placed = transform(block_pose, mesh_points), mesh_normals @ block_pose[:3, :3].T
         for camera in active:
             view = views[camera]
             fits[camera] = icp(
                 view.points, view.normals, *placed, corrections[camera], distances, params.iterations, mesh_spacing
             )
-        if params.anchor == "mean":
-            # Move block and cameras together so the corrections average to none: the
-            # cameras' hand-eye calibrations are then right on average, not the reference's.
-            shift = np.linalg.inv(mean_transform([fits[c].transform for c in active], center))
-            block_pose = shift @ block_pose
-            fits = {c: fit._replace(transform=shift @ fit.transform) for c, fit in fits.items()}
+        anchor = fits[reference].transform if params.anchor == "reference" else mean_transform(
+            [fits[c].transform for c in active], center)
+        shift = np.linalg.inv(anchor)
+        block_pose, to_mesh = shift @ block_pose, to_mesh @ anchor
+        fits = {c: fit._replace(transform=shift @ fit.transform) for c, fit in fits.items()}
         corrections = {c: fits[c].transform for c in active}
     return fits, block_pose
 

@@ -33,6 +33,8 @@ class PublishParams(BaseModel):
                                          description="Rotation centre for augmentation, base frame, metres.")
     frame: str = Field("panda_link0", description="The base frame all points and actions are in.")
     min_states: int = Field(1, ge=1, description="Episodes with fewer included states are left out.")
+    rejected: dict[str, str] = Field({}, description="EPISODE or EPISODE/STATE -> reason; filled from "
+                                     "reviews.yaml by `doughbuild review ... reject`.")
 
 
 def _unit(name: str, seed: int) -> float:
@@ -62,6 +64,13 @@ def publish(keyframes: dict, shell: dict, volumetric: dict, dense: dict, exclude
         if len(have) < params.min_states:
             left_out[ep] = f"only {len(have)} usable states (min_states {params.min_states})"
             continue
+        if ep in params.rejected:
+            left_out[ep] = f"rejected: {params.rejected[ep]}"
+            continue
+        for s in list(have):
+            if f"{ep}/{s}" in params.rejected:
+                left_out[f"{ep}/{s}"] = f"rejected: {params.rejected[f'{ep}/{s}']}"
+                have.remove(s)
         ep_rows = []
         for s in have:
             k = int(s)

@@ -34,6 +34,7 @@ class Camera:
     K: np.ndarray
     T_parent_cam: np.ndarray  # true pose: parent is panda_link0 (static) or panda_hand (wrist)
     _rays: np.ndarray = field(init=False, repr=False, compare=False)
+    _lengths: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         # Ray direction through each pixel centre (u, v integer), scaled to z = 1 so
@@ -41,6 +42,7 @@ class Camera:
         u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
         rays = np.stack([(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1], np.ones(u.shape)], -1)
         object.__setattr__(self, "_rays", rays.reshape(-1, 3).astype(np.float32))
+        object.__setattr__(self, "_lengths", np.linalg.norm(self._rays, axis=1))
 
     @property
     def kind(self) -> str:
@@ -58,6 +60,11 @@ class Camera:
     def ray_directions(self) -> np.ndarray:
         """(H*W, 3) camera-frame directions with z = 1, row-major pixels."""
         return self._rays
+
+    @property
+    def ray_lengths(self) -> np.ndarray:
+        """Lengths of ``ray_directions`` (rotations keep them)."""
+        return self._lengths
 
 
 def intrinsics(kind: str, width: int, height: int, rng: np.random.Generator) -> np.ndarray:

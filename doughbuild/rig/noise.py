@@ -63,35 +63,42 @@ def noisy_depth(model: NoiseModel, kind: str, depth_range, z: np.ndarray, cos_vi
     """Ideal z-depth (H, W) metres (0 = no hit) -> 16UC1 millimetres."""
     h, w = z.shape
     hit = z > 0
-    z = _flying_pixels(model, z, hit, rng)
-    white = rng.standard_normal((h, w))
-    coarse = rng.standard_normal((max(1, h // model.smooth_px), max(1, w // model.smooth_px)))
+    z = _flying_pixels(model, z.astype(np.float32), hit, rng)
+    white = rng.standard_normal((h, w), dtype=np.float32)
+    coarse = rng.standard_normal((max(1, h // model.smooth_px), max(1, w // model.smooth_px)), dtype=np.float32)
     smooth = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_LINEAR)
     a = model.smooth_fraction
-    z = z + model.depth_sigma(kind, z) * (np.sqrt(1 - a * a) * white + a * smooth)
+    z = z + model.depth_sigma(kind, z) * (np.float32(np.sqrt(1 - a * a)) * white + np.float32(a) * smooth)
 
     lo, hi = model.grazing_cos
     p_hole = np.clip((hi - cos_view) / (hi - lo), 0, 1)
-    keep = hit & (rng.random((h, w)) >= p_hole) & (rng.random((h, w)) >= model.dropout)
-    keep &= (z >= depth_range[0]) & (z <= depth_range[1])
+    p_zero = 1 - (1 - p_hole) * (1 - model.dropout)  # grazing holes or random dropout
+    keep = hit & (rng.random((h, w), dtype=np.float32) >= p_zero) & (z >= depth_range[0]) & (z <= depth_range[1])
     return np.where(keep, np.round(z * 1000), 0).astype(np.uint16)
 
 
 def _flying_pixels(model: NoiseModel, z: np.ndarray, hit: np.ndarray, rng) -> np.ndarray:
-    """Mix edge pixels with their farthest-differing 4-neighbour."""
-    padded = np.pad(np.where(hit, z, np.nan), 1, mode="edge")
-    neighbours = np.stack([padded[:-2, 1:-1], padded[2:, 1:-1], padded[1:-1, :-2], padded[1:-1, 2:]])
-    diff = np.nan_to_num(np.abs(neighbours - z), nan=0.0)
-    k = diff.argmax(0)
-    other = np.take_along_axis(neighbours, k[None], 0)[0]
-    edge = hit & (diff.max(0) > model.flying_edge_m) & np.isfinite(other) & (rng.random(z.shape) < model.flying_prob)
-    t = rng.random(z.shape)
-    return np.where(edge, z + t * (np.nan_to_num(other) - z), z)
+    """Mix edge pixels with their most different valid 4-neighbour."""
+    gap = np.zeros_like(z)
+    other = z.copy()
+    # (this pixel, its neighbour) slice pairs for the up, down, left and right neighbours
+    for here, there in [((slice(1, None), slice(None)), (slice(None, -1), slice(None))),
+                        ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
+                        ((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
+                        ((slice(None), slice(None, -1)), (slice(None), slice(1, None)))]:
+        d = np.where(hit[here] & hit[there], np.abs(z[here] - z[there]), 0)
+        wider = d > gap[here]
+        gap[here] = np.where(wider, d, gap[here])
+        other[here] = np.where(wider, z[there], other[here])
+    edge = (gap > model.flying_edge_m) & (rng.random(z.shape, dtype=np.float32) < model.flying_prob)
+    mix = rng.random(z.shape, dtype=np.float32)
+    return np.where(edge, z + mix * (other - z), z)
 
 
 def noisy_colour(model: NoiseModel, cam: CameraNoise, rgb: np.ndarray, rng) -> np.ndarray:
     """Ideal linear colour (H, W, 3) in 0..1 -> rgb8."""
     dx, dy = cam.shift
     shifted = np.roll(rgb, (dy, dx), axis=(0, 1))
-    value = shifted * cam.gains * 255 + model.colour_sigma * rng.standard_normal(rgb.shape)
-    return np.clip(np.round(value), 0, 255).astype(np.uint8)
+    value = shifted * (cam.gains * 255).astype(np.float32)
+    value += np.float32(model.colour_sigma) * rng.standard_normal(rgb.shape, dtype=np.float32)
+    return np.clip(value + 0.5, 0, 255).astype(np.uint8)

@@ -102,7 +102,7 @@ def image(camera: Camera, rays: np.ndarray, hits: Hits, model: NoiseModel, cam_n
     """Shade and add sensor noise: (rgb8 (H, W, 3), depth 16UC1 mm (H, W))."""
     dirs = rays[:, 3:]
     hit = hits.material >= 0
-    cos_view = np.abs(np.einsum("ij,ij->i", hits.normal, dirs)) / np.linalg.norm(dirs, axis=1)
+    cos_view = np.abs(np.einsum("ij,ij->i", hits.normal, dirs)) / camera.ray_lengths
     shade = AMBIENT + DIFFUSE * np.abs(np.einsum("ij,j->i", hits.normal, LIGHT))
     colour = np.where(hit[:, None], ALBEDO[hits.material] * shade[:, None], BACKGROUND)
     dough = np.flatnonzero(hits.material == DOUGH)
