@@ -44,7 +44,7 @@ stages:
     function: stages.ingest:ingest_block
     partition: session
     inputs: {bags: session.block, calibration: session.calibration}
-    params: {recording: *recording}
+    params: {recording: *recording, max_skew: 0.17}
   calibrate:
     function: stages.calibrate:calibrate
     partition: session
@@ -55,7 +55,9 @@ stages:
     partition: state
     states_from: keyframes
     inputs: {bags: source.recordings, calibration: session.calibration, keyframes: keyframes}
-    params: {recording: *recording}
+    # The demo rig streams images at 3 Hz, so the nearest frame may be half a period
+    # (0.167 s) away; the robot is still for over a second at every hover, so that is safe.
+    params: {recording: *recording, max_skew: 0.17}
   merge:
     function: stages.merge:merge
     partition: state

@@ -304,6 +304,8 @@ class Planner:
         if d is not None and d.status != "fresh":
             if d.status in ("stale", "pending"):
                 return Reason("upstream", f"'{up}' for {part} rebuilds first")
+            if d.status == "blocked" and d.reason is not None:
+                return Reason("blocked", d.reason.detail)  # name the root cause, not the messenger
             return Reason("blocked", f"'{up}' failed for {part}")
         ref = self.store.refs.get((up, part))
         if ref is None or ref.status != "ok":
