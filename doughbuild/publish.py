@@ -4,7 +4,7 @@
     artifacts/published/NAME/latest    text file "vN", replaced atomically after vN is complete
 
 zarr_format=2 so zarr-python 2.18 readers (diffusion_policy pins zarr 2) open it too.
-Chunks split the first axis only, at about 1.5 MB, Blosc-compressed; every array carries
+Chunks split the first axis only, at about 1.5 MB, Blosc-lz4 compressed (loads fast: training reads it all); every array carries
 `_ARRAY_DIMENSIONS` so `xarray.open_zarr` works. Re-publishing an unchanged artifact
 creates no version: each version records the key of the artifact it came from.
 """
@@ -58,7 +58,7 @@ def export(store: Store, stage: str, key: str, dest: Path, lineage: dict) -> tup
     n = (versions(dest) or [0])[-1] + 1
     tmp = dest / f".v{n}.zarr.tmp-{uuid.uuid4().hex[:8]}"
     root = zarr.open_group(store=LocalStore(str(tmp)), mode="w", zarr_format=2)
-    blosc = numcodecs.Blosc(cname="zstd", clevel=5, shuffle=numcodecs.Blosc.SHUFFLE)
+    blosc = numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.SHUFFLE)  # lz4: fast to load
     for name in sorted(art):
         a = np.ascontiguousarray(art[name])
         rows = max(1, CHUNK_BYTES // max(1, a[0].nbytes if a.ndim and len(a) else 1)) if a.ndim else None
