@@ -1,6 +1,7 @@
 """doughtrain benchmark.
 
-Speed (always): per encoder, with the thesis sizes (1024 points, latent 256, MLP decoder):
+Speed (always): per encoder, with the thesis sizes (1024 points, latent 256, MLP decoder;
+the folding decoder with the first encoder):
   - neighbourhood precompute per cloud (FPS + ball query / kNN), done once per state
   - autoencoder training step (forward, Chamfer, backward, Adam) at --batch-size (32)
   - evaluation throughput (clouds/s, no grad) with cached and with on-the-fly neighbourhoods
@@ -54,9 +55,9 @@ def _time(fn, repeats: int, device) -> float:
     return (time.perf_counter() - t) / repeats
 
 
-def speed(encoder: str, batch: int, n_points: int, repeats: int, device) -> dict:
+def speed(encoder: str, decoder: str, batch: int, n_points: int, repeats: int, device) -> dict:
     torch.manual_seed(0)
-    model = AutoEncoder(autoencoder_config(encoder, "mlp", 256, n_points)).to(device)
+    model = AutoEncoder(autoencoder_config(encoder, decoder, 256, n_points)).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     pts = blobs(batch, n_points).to(device)
     nbrs = model.neighbourhoods(pts)
@@ -75,7 +76,7 @@ def speed(encoder: str, batch: int, n_points: int, repeats: int, device) -> dict
     t_step = _time(step, repeats, device)
     t_eval = _time(lambda: evaluate(True), repeats, device)
     t_eval_fly = _time(lambda: evaluate(False), repeats, device)
-    return {"encoder": encoder, "parameters": count_parameters(model), "batch": batch, "points": n_points,
+    return {"encoder": encoder, "decoder": decoder, "parameters": count_parameters(model), "batch": batch, "points": n_points,
             "neighbourhoods_ms_per_cloud": pre * 1000, "train_step_s": t_step,
             "eval_clouds_per_s_cached": batch / t_eval, "eval_clouds_per_s_on_the_fly": batch / t_eval_fly}
 
@@ -90,10 +91,11 @@ def chamfer_speed(batch: int, n_points: int, device) -> dict:
 
 
 def learning(dataset: str, out: Path, encoder: str, ae_steps: int, dyn_steps: int, batch: int,
-             cloud: str, device: str) -> dict:
-    from doughtrain.evaluate import evaluate_run
+             cloud: str, device: str, strategies: list[str]) -> dict:
+    from doughtrain.evaluate import evaluate_run, rollout_run
     from doughtrain.train import TrainConfig, fit_autoencoder, fit_dynamics
     from doughtrain.data import load_dataset
+    from doughtrain.models import DynamicsModelConfig
 
     ds = load_dataset(dataset)
     result = {"dataset": ds.summary(), "decoders": {}, "dynamics": {}}
@@ -106,20 +108,26 @@ def learning(dataset: str, out: Path, encoder: str, ae_steps: int, dyn_steps: in
         m = evaluate_run(run, ds.path, device=device)
         result["decoders"][decoder] = {"train_s": time.perf_counter() - t, "reconstruction": m["reconstruction"],
                                        "resampling_floor": m["resampling_floor"]}
-        for strategy in ("B", "C"):
+        for strategy in strategies:
             drun = out / f"dyn-{strategy}-{encoder}-{decoder}"
             dcfg = TrainConfig(steps=dyn_steps, batch_size=batch, eval_every=max(dyn_steps // 10, 1), device=device)
-            fit_dynamics(ds.path, drun, strategy, "cd", autoencoder=run, cfg=dcfg,
+            scratch = DynamicsModelConfig(autoencoder_config(encoder, decoder, 256, ds.n_points, cloud))
+            fit_dynamics(ds.path, drun, strategy, "cd", autoencoder=None if strategy == "A" else run,
+                         model_cfg=scratch, cloud=cloud if strategy == "A" else None, cfg=dcfg,
                          resume=(drun / "checkpoints" / "last.pt").exists())
             dm = evaluate_run(drun, ds.path, device=device)
-            result["dynamics"][f"{strategy}-{decoder}"] = {k: dm[k] for k in
-                                                           ("model", "no_change", "resampling_floor", "beats_no_change", "verdict")}
+            ro = rollout_run(drun, ds.path, device=device)
+            result["dynamics"][f"{strategy}-{decoder}"] = {
+                **{k: dm[k] for k in ("model", "no_change", "resampling_floor", "beats_no_change", "verdict")},
+                "rollout_cd_mm2": {m: [s["cd_mm2"] for s in ro["per_step"][m]] for m in ro["per_step"]}}
     return result
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--encoders", nargs="+", default=list(ENCODERS), choices=ENCODERS)
+    ap.add_argument("--decoders", nargs="+", default=["mlp", "folding"], choices=("mlp", "folding"),
+                    help="decoders other than mlp are timed with the first encoder")
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--points", type=int, default=1024)
     ap.add_argument("--repeats", type=int, default=3)
@@ -127,6 +135,7 @@ def main() -> None:
     ap.add_argument("--dataset", help="published dataset: also run the decoder and dynamics comparison")
     ap.add_argument("--encoder", default="pointnet", choices=ENCODERS, help="encoder for the learning part")
     ap.add_argument("--cloud", default="volumetric", choices=("volumetric", "shell"))
+    ap.add_argument("--strategies", nargs="+", default=["B", "C"], choices=("A", "B", "C"))
     ap.add_argument("--ae-steps", type=int, default=2000)
     ap.add_argument("--dyn-steps", type=int, default=1000)
     ap.add_argument("--out", type=Path, default=Path("runs/benchmark"))
@@ -139,10 +148,11 @@ def main() -> None:
         report["gpu"] = torch.cuda.get_device_name()
     if not args.skip_speed:
         report["speed"] = []
-        for enc in args.encoders:
-            r = speed(enc, args.batch_size, args.points, args.repeats, device)
+        pairs = [(e, "mlp") for e in args.encoders] + [(args.encoders[0], d) for d in args.decoders if d != "mlp"]
+        for enc, dec in pairs:
+            r = speed(enc, dec, args.batch_size, args.points, args.repeats, device)
             report["speed"].append(r)
-            print(f"{enc:>18}: step {r['train_step_s']:.3f} s at batch {r['batch']}, eval "
+            print(f"{enc + '+' + dec:>22}: step {r['train_step_s']:.3f} s at batch {r['batch']}, eval "
                   f"{r['eval_clouds_per_s_cached']:.0f} clouds/s cached / {r['eval_clouds_per_s_on_the_fly']:.0f} "
                   f"on the fly, neighbourhoods {r['neighbourhoods_ms_per_cloud']:.1f} ms/cloud, "
                   f"{r['parameters'] / 1e6:.2f} M params", flush=True)
@@ -150,7 +160,7 @@ def main() -> None:
         print(f"chamfer fwd+bwd at batch {args.batch_size}: {report['chamfer']}", flush=True)
     if args.dataset:
         report["learning"] = learning(args.dataset, args.out, args.encoder, args.ae_steps, args.dyn_steps,
-                                      args.batch_size, args.cloud, str(device))
+                                      args.batch_size, args.cloud, str(device), args.strategies)
         for name, r in report["learning"]["decoders"].items():
             print(f"AE {args.encoder}+{name}: test CD {r['reconstruction']['cd']:.5g} "
                   f"({r['reconstruction']['cd_mm2']:.4g} mm²), floor {r['resampling_floor'].get('cd', 'n/a')}")

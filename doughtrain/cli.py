@@ -128,15 +128,15 @@ def fit_dynamics_cmd(
     cloud: Optional[Cloud] = typer.Option(None, help="strategy A: default volumetric; B/C: the AE's"),
     latent_size: int = typer.Option(256, help="strategy A only"),
     residual: bool = typer.Option(False, help="predict z_t+1 = z_t + Global-MLP(z_t, z_A) (beyond the thesis)"),
-    steps: int = typer.Option(2000),
+    steps: int = typer.Option(2000, help="Adam steps in total (a resumed run continues to this)"),
     batch_size: int = typer.Option(32),
-    lr: float = typer.Option(1e-4),
-    eval_every: int = typer.Option(100),
+    lr: float = typer.Option(1e-4, help="Adam learning rate"),
+    eval_every: int = typer.Option(100, help="test loss and checkpoint cadence, in steps"),
     seed: int = typer.Option(0),
-    device: str = typer.Option("auto"),
-    augment: bool = typer.Option(True),
+    device: str = typer.Option("auto", help="auto, cpu, cuda"),
+    augment: bool = typer.Option(True, help="random 6-degree z-rotations and YZ mirroring"),
     out: Optional[Path] = OUT,
-    resume: bool = typer.Option(False, "--resume"),
+    resume: bool = typer.Option(False, "--resume", help="continue the run in --out from checkpoints/last.pt"),
 ):
     """Train the dynamics model (Action-MLP, Global-MLP, decoder) with strategy A, B or C."""
     from .data import load_dataset
@@ -189,6 +189,8 @@ def rollout(
     typer.echo("  step  re-encoded   latent  no-change")
     for k, (c, l, b) in enumerate(zip(*(result["per_step"][m] for m in ("cloud", "latent", "no_change"))), 1):
         typer.echo(f"  {k:>4}  {c['cd_mm2']:>10.4g} {l['cd_mm2']:>8.4g} {b['cd_mm2']:>10.4g}")
+    if "warning" in result:
+        typer.echo(f"  warning: {result['warning']}")
     typer.echo(f"written: {Path(result['run']) / 'rollout.json'}")
 
 

@@ -29,6 +29,7 @@ ACTION_SIZE = 11
 POS, COL1, COL2 = slice(0, 3), slice(3, 6), slice(6, 9)
 WIDTH_BEFORE, WIDTH_MIN = 9, 10
 ROTATION_STEPS = 60  # 6 degree steps, as in the thesis (5.3)
+SCHEMA_VERSION = 1   # the published format this loader reads
 
 
 # ----------------------------------------------------------------------------- loading
@@ -47,7 +48,12 @@ def resolve_store(path: str | Path) -> Path:
     if not latest.is_file():
         raise DatasetError(f"{p} is not a published dataset: expected a vN.zarr directory "
                            "(zarr format 2, with .zgroup) or a NAME folder with a 'latest' file")
-    version = latest.read_text().strip()
+    try:
+        version = latest.read_text().strip()
+    except (OSError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{latest} should be a small text file naming the version (e.g. 'v3'): {e}") from None
+    if not version or "/" in version or "\n" in version:
+        raise DatasetError(f"{latest} should contain one version name such as 'v3', not {version[:40]!r}")
     store = latest.parent / (version if version.endswith(".zarr") else f"{version}.zarr")
     if not (store / ".zgroup").exists():
         raise DatasetError(f"{latest} names version {version!r}, but {store} is not a zarr "
@@ -66,12 +72,13 @@ class PublishedDataset:
     has_action: np.ndarray     # (S,) bool
     episode_ends: np.ndarray   # (E,) int64, cumulative
     episode_name: np.ndarray   # (E,) str
-    split: np.ndarray          # (E,) str: "train" / "test"
+    split: np.ndarray          # (E,) str: "train" / "test" ("mixed" under a per-sample split)
     session: np.ndarray        # (E,) str
     state_index: np.ndarray    # (S,) int
     platform_centre: np.ndarray  # (3,) float64
     attrs: dict = field(default_factory=dict)
     dense_offsets: np.ndarray | None = None  # (S+1,) int64
+    row_split: np.ndarray | None = None      # (S,) str, meta/state_split; else each episode's split
 
     @property
     def n_states(self) -> int:
@@ -98,7 +105,12 @@ class PublishedDataset:
                 if split is None or s == split]
 
     def state_split(self) -> np.ndarray:
-        return self.split[self.episode_of_state]
+        """Split of every state: meta/state_split if published, else its episode's split."""
+        return self.row_split if self.row_split is not None else self.split[self.episode_of_state]
+
+    @property
+    def split_mode(self) -> str:
+        return "sample" if "mixed" in set(self.split) else "episode"
 
     def transitions(self, split: str) -> np.ndarray:
         """Row indices i of transitions (state i, action i, state i+1) in a split."""
@@ -126,6 +138,7 @@ class PublishedDataset:
             "states": self.n_states,
             "points": self.n_points,
             "episodes": len(self.episode_ends),
+            "split_mode": self.split_mode,
             "train_episodes": int((self.split == "train").sum()),
             "test_episodes": int((self.split == "test").sum()),
             "train_transitions": len(self.transitions("train")),
@@ -157,6 +170,7 @@ def load_dataset(path: str | Path) -> PublishedDataset:
     ends = _read(g, "meta/episode_ends", store).astype(np.int64)
     names = _read(g, "meta/episode_name", store).astype(str)
     split = _read(g, "meta/split", store).astype(str)
+    row_split = _read(g, "meta/state_split", store).astype(str) if "state_split" in g["meta"] else None
     session = _read(g, "meta/session", store).astype(str) if "session" in g["meta"] else np.array([""] * len(ends))
     state_index = (_read(g, "meta/state_index", store).astype(np.int64) if "state_index" in g["meta"]
                    else np.zeros(len(has_action), np.int64))
@@ -175,9 +189,18 @@ def load_dataset(path: str | Path) -> PublishedDataset:
         raise DatasetError(f"{store}: meta/episode_ends must be increasing and end at S={S}, got {ends[-3:]}")
     if len(names) != len(ends) or len(split) != len(ends):
         raise DatasetError(f"{store}: meta/episode_name and meta/split need one entry per episode ({len(ends)})")
-    bad = sorted(set(split) - {"train", "test"})
+    bad = sorted(set(split) - {"train", "test", "mixed"})
     if bad:
-        raise DatasetError(f"{store}: meta/split has values {bad}; only 'train' and 'test' are allowed")
+        raise DatasetError(f"{store}: meta/split has values {bad}; only 'train', 'test' (and 'mixed' with "
+                           "meta/state_split) are allowed")
+    if row_split is None and "mixed" in set(split):
+        raise DatasetError(f"{store}: meta/split has 'mixed' episodes but there is no meta/state_split")
+    if row_split is not None and (len(row_split) != S or set(row_split) - {"train", "test"}):
+        raise DatasetError(f"{store}: meta/state_split needs S={S} entries of 'train' or 'test'")
+    version = attrs.get("schema_version")
+    if isinstance(version, int) and version > SCHEMA_VERSION:
+        raise DatasetError(f"{store} has schema_version {version}; this doughtrain reads version "
+                           f"{SCHEMA_VERSION}; update doughtrain")
     last = np.zeros(S, bool)
     last[ends - 1] = True
     if np.any(has_action & last):
@@ -193,7 +216,8 @@ def load_dataset(path: str | Path) -> PublishedDataset:
     return PublishedDataset(
         path=store, shell=shell, volumetric=vol, action=action, has_action=has_action,
         episode_ends=ends, episode_name=names, split=split, session=session, state_index=state_index,
-        platform_centre=np.asarray(attrs["platform_centre"], np.float64), attrs=attrs, dense_offsets=offsets)
+        platform_centre=np.asarray(attrs["platform_centre"], np.float64), attrs=attrs, dense_offsets=offsets,
+        row_split=row_split)
 
 
 # ----------------------------------------------------------------------- normalisation
@@ -256,7 +280,7 @@ def fit_normaliser(ds: PublishedDataset, cloud: str) -> Normaliser:
     centre = ds.platform_centre
     train = ds.states("train")
     if len(train) == 0:
-        raise DatasetError(f"{ds.path}: no episode has split 'train'")
+        raise DatasetError(f"{ds.path}: no state has split 'train'; republish with training episodes")
     pts = ds.clouds(cloud)[train].reshape(-1, 3).astype(np.float64)
     scale = float(np.sqrt(((pts - centre) ** 2).sum(-1).max()))
     return Normaliser(tuple(float(c) for c in centre), scale)

@@ -214,8 +214,11 @@ def rollout_run(run_dir: str | Path, dataset: str | Path | None = None, which: s
                 device: str = "auto", split: str = "test", n_plot: int = 3) -> dict:
     source, run_dir = Path(run_dir), _run_folder(run_dir)
     tm, ds, data = _open(source, run_dir, dataset, which, device)
-    if split == "test" and not len(ds.episode_ranges("test")):
-        split = "train"
+    warning = None
+    if split == "test" and not ds.episode_ranges("test"):
+        split = "mixed" if ds.split_mode == "sample" else "train"
+        warning = ("per-sample split: every episode mixes train and test states, so these rollouts include "
+                   "training transitions" if split == "mixed" else "no test episodes; rollouts are on training data")
     episodes = rollout(tm, ds, data, split)
     norm = tm.normaliser
     horizon = max((e["steps"] for e in episodes), default=0)
@@ -228,13 +231,16 @@ def rollout_run(run_dir: str | Path, dataset: str | Path | None = None, which: s
               "per_step": per_step,
               "note": "step k compares the k-th fed-back prediction with the true state k; "
                       "no_change is CD(P_0, P_k)"}
+    if warning:
+        result["warning"] = warning
     write_json(run_dir / "rollout.json", result)
     for e in episodes[:n_plot]:
         a = e["first_state"]
         truth = [norm.points_to_metres(data.points[a + k].cpu().numpy()) for k in range(e["steps"] + 1)]
         pred = [norm.points_to_metres(p) for p in e["predictions"]]
         plots.plot_rollout(run_dir / "plots" / f"rollout_{e['episode']}.png", truth, pred,
-                           [norm.chamfer_to_mm2(c) for c in e["cd"]["cloud"]], e["episode"])
+                           [norm.chamfer_to_mm2(c) for c in e["cd"]["cloud"]], e["episode"],
+                           [ds.action[a + k] for k in range(e["steps"])])
     if horizon:
         plots.plot_rollout_curve(run_dir / "plots" / "rollout_cd.png", per_step)
     return result

@@ -10,6 +10,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .data import gripper_points  # noqa: E402
@@ -48,28 +49,36 @@ def plot_examples(path: Path, samples: list[dict]) -> None:
                              squeeze=False)
     for r, s in enumerate(samples):
         centre, half = _limits([s[k] for k in labels])
-        fingers = gripper_points(s["_action"], FINGER_LENGTH) if "_action" in s else None
         for c, label in enumerate(labels):
             for v, view in enumerate(VIEWS):
                 ax = axes[r, 2 * c + v]
                 _draw(ax, s[label], COLOURS.get(label, "tab:green"), view, centre, half,
                       f"{label} ({view[0]}, mm)" if r == 0 else None)
-                if fingers is not None:
-                    n = len(fingers) // 4
-                    closed = fingers[2 * n:] * 1000
-                    for finger in (closed[:n], closed[n:]):
-                        ax.plot(finger[:, view[1]], finger[:, view[2]], "k-o", lw=1.5, ms=2)
+                if "_action" in s:
+                    _fingers(ax, s["_action"], view)
     fig.tight_layout()
     _save(fig, path)
 
 
-def plot_rollout(path: Path, truth: list[np.ndarray], pred: list[np.ndarray], cd_mm2: list[float], name: str) -> None:
-    """Top-down strip: truth (top row) and fed-back prediction (bottom row) per step."""
+def _fingers(ax, action, view):
+    f = gripper_points(action, FINGER_LENGTH)
+    n = len(f) // 4
+    closed = f[2 * n:] * 1000
+    for finger in (closed[:n], closed[n:]):
+        ax.plot(finger[:, view[1]], finger[:, view[2]], "k-o", lw=1.5, ms=2)
+
+
+def plot_rollout(path: Path, truth: list[np.ndarray], pred: list[np.ndarray], cd_mm2: list[float], name: str,
+                 actions: list[np.ndarray] | None = None) -> None:
+    """Top-down strip: truth (top row) and fed-back prediction (bottom row) per step; the
+    closed fingers of the action applied next are drawn on the truth panels."""
     n = len(truth)
     fig, axes = plt.subplots(2, n, figsize=(2.0 * n, 4.2), squeeze=False)
     centre, half = _limits(truth + pred)
     for k in range(n):
         _draw(axes[0, k], truth[k], "tab:blue", VIEWS[0], centre, half, f"truth step {k}")
+        if actions is not None and k < len(actions):
+            _fingers(axes[0, k], actions[k], VIEWS[0])
         title = "start (given)" if k == 0 else f"pred step {k}: CD {cd_mm2[k - 1]:.3g} mm²"
         _draw(axes[1, k], pred[k], "tab:red", VIEWS[0], centre, half, title)
     fig.suptitle(f"rollout {name} (top-down, mm)", fontsize=8)
@@ -83,6 +92,7 @@ def plot_rollout_curve(path: Path, per_step: dict) -> None:
         ys = [s["cd_mm2"] for s in per_step[mode]]
         ax.plot(range(1, len(ys) + 1), ys, style, ms=4, label={"cloud": "rollout (re-encoded)",
                 "latent": "rollout (latent)", "no_change": "no change CD(P0, Pk)"}[mode])
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     ax.set_xlabel("step k")
     ax.set_ylabel("Chamfer (sum convention), mm²")
     ax.legend(fontsize=7)

@@ -94,8 +94,12 @@ def _action(rng: np.random.Generator, dense: np.ndarray, centre: np.ndarray) -> 
 
 def write_synthetic(root: str | Path, name: str = "synthetic", episodes: int = 6, states_per_episode: int = 4,
                     n_points: int = 128, n_dense: int = 1500, test_episodes: int = 2, seed: int = 0,
-                    version: str = "v1") -> Path:
-    """Write root/name/version.zarr and root/name/latest; return the name folder."""
+                    version: str = "v1", sample_split: bool = False) -> Path:
+    """Write root/name/version.zarr and root/name/latest; return the name folder.
+
+    The last `test_episodes` episodes are "test". With sample_split, as doughbuild's
+    publish(split="sample"), every episode is "mixed" and meta/state_split marks every
+    other state of those episodes "test"."""
     import zarr
 
     rng = np.random.default_rng(seed)
@@ -139,7 +143,12 @@ def write_synthetic(root: str | Path, name: str = "synthetic", episodes: int = 6
         "meta/session": np.array(["synthetic"] * episodes),
         "meta/state_index": np.array(state_index, np.int64),
         "meta/split": np.array(split),
+        "meta/state_split": np.repeat(np.array(split), np.diff(np.r_[0, ends])),
     }
+    if sample_split:
+        row = arrays["meta/state_split"]
+        arrays["meta/state_split"] = np.where((row == "test") & (np.arange(len(row)) % 2 == 0), "test", "train")
+        arrays["meta/split"] = np.array(["mixed"] * episodes)
     for key, value in arrays.items():
         g.create_array(key, data=value)
     g.attrs.update({"schema_version": 1, "units": "m", "frame": "panda_link0",

@@ -28,7 +28,7 @@ from .checkpoint import load_checkpoint, save_checkpoint, write_json, read_json
 from .data import (Normaliser, TrainingData, fit_normaliser, load_dataset, random_transforms,
                    transform_action, transform_points)
 from .errors import RunError
-from .models import (AutoEncoder, AutoEncoderConfig, DynamicsConfig, DynamicsModel, DynamicsModelConfig,
+from .models import (AutoEncoder, AutoEncoderConfig, DynamicsModel, DynamicsModelConfig,
                      count_parameters)
 
 STRATEGIES = {
@@ -202,8 +202,8 @@ def run_loop(run_dir: Path, model: torch.nn.Module, objective, cfg: TrainConfig,
 def _prepare_run(out: Path, resume: bool, config: dict) -> None:
     cfg_file = out / "config.json"
     if resume:
-        if not (out / "checkpoints" / "last.pt").is_file():
-            raise RunError(f"--resume: {out} has no checkpoints/last.pt to resume from")
+        if not (out / "checkpoints" / "last.pt").is_file() or not cfg_file.is_file():
+            raise RunError(f"--resume: {out} has no checkpoints/last.pt and config.json to resume from")
         old, new = read_json(cfg_file), json.loads(json.dumps(config))   # tuples -> lists, as stored
         changed = sorted(k for k in new if k not in ("train", "dataset") and old.get(k) != new[k])
         changed += sorted(f"train.{k}" for k in new["train"]

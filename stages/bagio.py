@@ -12,6 +12,7 @@ message) becomes a `StageError` that names the context (episode), the file and t
 from __future__ import annotations
 
 import difflib
+import functools
 import heapq
 import struct
 from collections import defaultdict
@@ -24,7 +25,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag1 import Reader as Reader1
 from rosbags.rosbag1.reader import decompressors as ROS1_DECOMPRESSORS
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from stages.errors import StageError
 
@@ -34,6 +35,15 @@ ROS1_STORE = get_typestore(Stores.ROS1_NOETIC)
 for _tf_type in ("tf/msg/tfMessage", "tf2_msgs/msg/TFMessage"):
     ROS1_STORE.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", _tf_type))
 ROS2_STORE = get_typestore(Stores.ROS2_HUMBLE)
+
+TF_TYPES = ("tf/msg/tfMessage", "tf2_msgs/msg/TFMessage")
+JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
+# The key-frame pass reads robot-state messages by the thousand; rosbags' generic
+# deserializer builds ~10 objects per transform and costs several times the read itself.
+# So ROS1 tf and JointState messages are parsed directly from their wire format, a whole
+# batch at a time (messages from one publisher share one byte layout).
+_U32 = struct.Struct("<I")
+_POSE = struct.Struct("<7d")      # geometry_msgs/Transform: translation xyz, rotation xyzw
 
 # tf2 refuses to extrapolate; we allow this much past the first/last sample, which covers
 # a robot-state stream starting a few samples before /tf does.
@@ -47,7 +57,6 @@ class Message:
     msg: object
     topic: str
     bag: str
-    offset: float   # the bag's clock offset, for stamps nested inside the message (tf)
 
 
 def context_of(partition: dict | None) -> str:
@@ -84,6 +93,105 @@ def _ros1_index_pos(path: Path) -> int | None:
     return None
 
 
+def _ros1_string(buf, o: int) -> tuple[str, int]:
+    (n,) = _U32.unpack_from(buf, o)
+    end = o + 4 + n
+    if end > len(buf):
+        raise ValueError(f"a string at byte {o} runs past the end of the {len(buf)}-byte message")
+    return bytes(buf[o + 4:end]).decode(), end
+
+
+def _ros1_array(buf, o: int, itemsize: int) -> tuple[int, int]:
+    """(count, end) of a length-prefixed array starting at byte o."""
+    (n,) = _U32.unpack_from(buf, o)
+    if o + 4 + n * itemsize > len(buf):
+        raise ValueError(f"an array at byte {o} runs past the end of the {len(buf)}-byte message")
+    return n, o + 4 + n * itemsize
+
+
+def _tf_layout(raw) -> tuple[list, list]:
+    """Frame pairs with the byte offsets of their stamp and pose in a ROS1 tf/tfMessage or
+    tf2_msgs/TFMessage (one layout for both), and the byte ranges that vary between messages."""
+    n, o = _U32.unpack_from(raw, 0)[0], 4
+    fields, variable = [], []
+    for _ in range(n):
+        parent, end = _ros1_string(raw, o + 12)
+        child, pose = _ros1_string(raw, end)
+        fields.append((parent, child, o + 4, pose))
+        variable += [(o, o + 12), (pose, pose + _POSE.size)]
+        o = pose + _POSE.size
+    if o > len(raw):
+        raise ValueError(f"the last transform runs past the end of the {len(raw)}-byte message")
+    return fields, variable
+
+
+def _joint_state_layout(raw) -> tuple[tuple, list]:
+    """(names, position offset, position count) of a ROS1 sensor_msgs/JointState, and its
+    varying byte ranges."""
+    _, o = _ros1_string(raw, 12)          # frame_id
+    (n,), o = _U32.unpack_from(raw, o), o + 4
+    names = []
+    for _ in range(n):
+        name, o = _ros1_string(raw, o)
+        names.append(name)
+    variable, position = [(0, 12)], o + 4
+    count, _ = _ros1_array(raw, o, 8)
+    for _ in range(3):                     # position, velocity, effort
+        _, end = _ros1_array(raw, o, 8)
+        variable.append((o + 4, end))
+        o = end
+    return (tuple(names), position, count), variable
+
+
+def _uniform_groups(raws: list, layout):
+    """Split messages into groups that share one layout: same length and same bytes outside
+    the varying ranges (stamps, values). Yields (layout, (M, L) uint8 rows, indices)."""
+    by_length = defaultdict(list)
+    for i, r in enumerate(raws):
+        by_length[len(r)].append(i)
+    todo = list(by_length.values())
+    while todo:
+        idx = np.asarray(todo.pop())
+        info, variable = layout(raws[idx[0]])
+        rows = np.frombuffer(b"".join(raws[i] for i in idx), np.uint8).reshape(len(idx), -1)
+        fixed = np.ones(rows.shape[1], bool)
+        for a, b in variable:
+            fixed[a:b] = False
+        same = (rows[:, fixed] == rows[0, fixed]).all(axis=1)
+        yield info, rows[same], idx[same]
+        if not same.all():
+            todo.append(list(idx[~same]))
+
+
+def _column(rows: np.ndarray, at: int, dtype: str, count: int) -> np.ndarray:
+    return np.ascontiguousarray(rows[:, at:at + np.dtype(dtype).itemsize * count]).view(dtype)
+
+
+def _stamps(rows: np.ndarray, at: int, record: np.ndarray, offset: float) -> np.ndarray:
+    """Header stamps on the robot clock; a zero stamp means "unknown": the record time stands in."""
+    sec_nsec = _column(rows, at, "<u4", 2).astype(np.float64)
+    stamp = sec_nsec[:, 0] + sec_nsec[:, 1] * 1e-9 + offset
+    return np.where(sec_nsec.any(axis=1), stamp, record)
+
+
+def ros1_tf_samples(raws: list, record: np.ndarray, offset: float) -> list[tuple]:
+    """(parent, child, stamps (M,), poses (M, 7): x y z qx qy qz qw) per frame pair in ROS1 tf messages."""
+    out = []
+    for fields, rows, idx in _uniform_groups(raws, _tf_layout):
+        for parent, child, stamp, pose in fields:
+            out.append((parent, child, _stamps(rows, stamp, record[idx], offset), _column(rows, pose, "<f8", 7)))
+    return out
+
+
+def ros1_joint_samples(raws: list, record: np.ndarray, offset: float) -> list[tuple]:
+    """(names, stamps (M,), positions (M, P)) per layout in ROS1 JointState messages (P is
+    normally the number of names, but publishers may leave positions empty)."""
+    out = []
+    for (names, position, count), rows, idx in _uniform_groups(raws, _joint_state_layout):
+        out.append((names, _stamps(rows, 4, record[idx], offset), _column(rows, position, "<f8", count)))
+    return out
+
+
 def _normal_topic(topic: str) -> str:
     # Bags may record relative names; 'cam1/x' and '/cam1/x' are the same topic to us.
     return topic.strip("/")
@@ -94,6 +202,7 @@ class BagFile:
 
     def __init__(self, path: str | Path, offset: float = 0.0, context: str = ""):
         self.path = bag_path(path)
+        self.ros1 = self.path.suffix == ".bag"
         self.offset = float(offset)
         self.context = context
         self.fallback: str | None = None   # why the Noetic typestore replaced the bag's own types
@@ -106,27 +215,31 @@ class BagFile:
     def __enter__(self) -> BagFile:
         if not self.path.exists():
             raise StageError(f"{self.where()}: file does not exist")
-        ros1 = self.path.suffix == ".bag"
-        # rosbags reports damage as its own errors but also as raw UnicodeDecodeError,
-        # AssertionError or struct.error from header parsing, hence the broad catches.
-        try:
-            reader = AnyReader([self.path], default_typestore=ROS1_STORE if ros1 else ROS2_STORE)
-            reader.open()
+        if not self.ros1:
+            try:
+                reader = AnyReader([self.path], default_typestore=ROS2_STORE)
+                reader.open()
+            except Exception as e:
+                raise StageError(f"{self.where()}: cannot open ROS2 bag ({type(e).__name__}: {e})") from None
             self._reader, self._deserialize = reader, reader.deserialize
             return self
-        except Exception as e:
-            if not ros1:
-                raise StageError(f"{self.where()}: cannot open ROS2 bag ({type(e).__name__}: {e})") from None
-            why = f"{type(e).__name__}: {e}"
-        # AnyReader could not build the bag's own types (very old or damaged definitions),
-        # or the file itself is bad: the plain ROS1 reader tells the two apart.
+        # ROS1: what AnyReader does, with the parsed types cached, because every state of an
+        # episode reopens its bags and parsing the definitions is most of an open's cost.
+        # rosbags reports damage as its own errors but also as raw UnicodeDecodeError,
+        # AssertionError or struct.error from header parsing, hence the broad catches.
         reader = Reader1(self.path)
         try:
             reader.open()
         except Exception as e:
             raise StageError(f"{self.where()}: {self._diagnose(e)}") from None
-        self._reader, self.fallback = reader, why
-        self._deserialize = ROS1_STORE.deserialize_ros1
+        definitions = tuple(sorted({(c.msgtype, c.msgdef.data, c.digest) for c in reader.connections if c.msgdef.data}))
+        store = ROS1_STORE
+        if definitions:
+            try:
+                store = _ros1_typestore(definitions)
+            except Exception as e:   # very old or damaged definitions: the Noetic types decode the same bytes
+                self.fallback = f"{type(e).__name__}: {e}"
+        self._reader, self._deserialize = reader, store.deserialize_ros1
         return self
 
     def __exit__(self, *exc) -> None:
@@ -161,12 +274,11 @@ class BagFile:
         return r.start_time * 1e-9 + self.offset, (r.end_time - 1) * 1e-9 + self.offset
 
     def compression(self) -> list[str]:
-        if self.path.suffix != ".bag":
+        if not self.ros1:
             sub = self._reader.readers[0]
             return [f"{sub.compression_mode}:{sub.compression_format}"] if sub.compression_mode else ["none"]
-        readers = [self._reader] if self.fallback else self._reader.readers
         names = {id(f): n for n, f in ROS1_DECOMPRESSORS.items()}
-        return sorted({names.get(id(c.decompressor), "?") for r in readers for c in r.chunks.values()})
+        return sorted({names.get(id(c.decompressor), "?") for c in self._reader.chunks.values()})
 
     def deserialize(self, raw, conn) -> object:
         try:
@@ -174,6 +286,41 @@ class BagFile:
         except Exception as e:  # rosbags raises several types for bad bytes or unknown types
             raise StageError(f"{self.where()}: topic {conn.topic}: cannot decode a {conn.msgtype} "
                              f"message ({type(e).__name__}: {e})") from None
+
+    def _check_type(self, conn, expected: tuple[str, ...]) -> None:
+        if conn.msgtype not in expected:
+            raise StageError(f"{self.where()}: topic {conn.topic} has type {conn.msgtype}; expected {' or '.join(expected)}")
+
+    def _fast(self, parse, raws, record, conn):
+        try:
+            return parse(raws, record, self.offset)
+        except (struct.error, ValueError, UnicodeDecodeError) as e:
+            raise StageError(f"{self.where()}: topic {conn.topic}: cannot decode a {conn.msgtype} message "
+                             f"({type(e).__name__}: {e})") from None
+
+    def tf_samples(self, conn, raws: list, record: np.ndarray) -> list[tuple]:
+        """`ros1_tf_samples` of a batch of tf messages, from either bag format."""
+        self._check_type(conn, TF_TYPES)
+        if self.ros1:
+            return self._fast(ros1_tf_samples, raws, record, conn)
+        rows = defaultdict(list)
+        for raw, t in zip(raws, record):
+            for tr in self.deserialize(raw, conn).transforms:
+                tt, q = tr.transform.translation, tr.transform.rotation
+                rows[tr.header.frame_id, tr.child_frame_id].append(
+                    (stamp_of(tr, t, self.offset), tt.x, tt.y, tt.z, q.x, q.y, q.z, q.w))
+        return [(p, c, np.array(v)[:, 0], np.array(v)[:, 1:]) for (p, c), v in rows.items()]
+
+    def joint_samples(self, conn, raws: list, record: np.ndarray) -> list[tuple]:
+        """`ros1_joint_samples` of a batch of JointState messages, from either bag format."""
+        self._check_type(conn, (JOINT_STATE_TYPE,))
+        if self.ros1:
+            return self._fast(ros1_joint_samples, raws, record, conn)
+        groups = defaultdict(list)
+        for raw, t in zip(raws, record):
+            msg = self.deserialize(raw, conn)
+            groups[tuple(msg.name), len(msg.position)].append((stamp_of(msg, t, self.offset), *msg.position))
+        return [(names, np.array(v)[:, 0], np.array(v)[:, 1:]) for (names, _), v in groups.items()]
 
     def raw_messages(self, conns, start: float | None = None, stop: float | None = None):
         """(connection, record time on the robot clock, raw bytes) in [start, stop) robot-clock seconds."""
@@ -189,6 +336,20 @@ class BagFile:
                 raise StageError(f"{self.where()}: corrupt data while reading {topics} "
                                  f"({type(e).__name__}: {e})") from None
             yield conn, t * 1e-9 + self.offset, raw
+
+
+@functools.lru_cache(maxsize=32)
+def _ros1_typestore(definitions: tuple[tuple[str, str, str], ...]):
+    """A typestore of a ROS1 bag's embedded (msgtype, definition, md5sum)s, checked as AnyReader checks them."""
+    types = {}
+    for msgtype, msgdef, _ in definitions:
+        types.update(get_types_from_msg(msgdef, msgtype))
+    store = get_typestore(Stores.EMPTY)
+    store.register(types)
+    for msgtype, _, md5 in definitions:
+        if md5 and store.generate_msgdef(msgtype)[1] != md5:
+            raise ValueError(f"message type {msgtype!r} does not match its md5sum {md5}")
+    return store
 
 
 def stamp_of(msg, fallback: float, offset: float) -> float:
@@ -248,19 +409,39 @@ class Recording:
             raise StageError(f"{self.context}: topic {topic!r} not found: the bags {self.names()} hold no messages at all")
         listing = ", ".join(f"{t} [{'|'.join(sorted(ty))}]" for t, ty in sorted(types.items()))
         near = difflib.get_close_matches(topic, list(types), n=1)
-        hint = f"; did you mean {near[0]!r}?" if near else ""
+        hint = f"; did you mean {near[0]!r}?" if near else "."
         raise StageError(f"{self.context}: topic {topic!r} is in none of the bags {self.names()}{hint} "
                          f"They have: {listing}")
 
+    def raw(self, topic: str, start: float | None = None, stop: float | None = None):
+        """(bag, connection, record time, raw bytes) of `topic` in [start, stop) (robot clock), in time order."""
+        def tagged(bag, conns):
+            for c, t, raw in bag.raw_messages(conns, start, stop):
+                yield bag, c, t, raw
+        yield from heapq.merge(*(tagged(b, cs) for b, cs in self.find(topic)), key=lambda m: m[2])
+
     def read(self, topic: str, start: float | None = None, stop: float | None = None) -> Iterator[Message]:
         """Decoded messages of `topic` with record time in [start, stop) (robot clock), in time order."""
-        streams = [self._decoded(b, cs, start, stop) for b, cs in self.find(topic)]
-        yield from heapq.merge(*streams, key=lambda m: m.time)
-
-    def _decoded(self, bag: BagFile, conns, start, stop) -> Iterator[Message]:
-        for conn, t, raw in bag.raw_messages(conns, start, stop):
+        for bag, conn, t, raw in self.raw(topic, start, stop):
             msg = bag.deserialize(raw, conn)
-            yield Message(t, stamp_of(msg, t, bag.offset), msg, conn.topic, str(bag.path), bag.offset)
+            yield Message(t, stamp_of(msg, t, bag.offset), msg, conn.topic, str(bag.path))
+
+    def batches(self, topics: list[str], start: float | None = None, stop: float | None = None):
+        """(topic as asked, bag, connection, record times (M,), raw messages) per bag, topic and
+        message type, in [start, stop): for the robot-state decoders, which take whole batches.
+        One pass per bag reads all the topics, so chunks they share are decompressed once."""
+        wanted = {t: self.find(t) for t in topics}
+        for bag in self.bags:
+            asked = {id(c): t for t, found in wanted.items() for b, cs in found if b is bag for c in cs}
+            conns = [c for c in bag.connections if id(c) in asked]
+            groups = defaultdict(lambda: ([], []))
+            for conn, t, raw in bag.raw_messages(conns, start, stop) if conns else ():
+                record, raws = groups[asked[id(conn)], conn.msgtype]
+                record.append(t)
+                raws.append(raw)
+            for (topic, msgtype), (record, raws) in groups.items():
+                conn = next(c for c in conns if asked[id(c)] == topic and c.msgtype == msgtype)
+                yield topic, bag, conn, np.array(record), raws
 
     def first(self, topic: str) -> Message:
         for m in self.read(topic):
@@ -284,67 +465,66 @@ class TfBuffer:
 
     def __init__(self, context: str):
         self.context = context
-        self._samples: dict[str, list] = defaultdict(list)   # child -> [(t, x, y, z, qx, qy, qz, qw)]
+        self._samples: dict[str, list] = defaultdict(list)   # child -> [(M, 8) t, x, y, z, qx, qy, qz, qw]
         self._parent: dict[str, str] = {}
         self._static: set[str] = set()
         self._tracks: dict[str, tuple] = {}
 
-    def add(self, m: Message, static: bool = False) -> None:
-        """Add a tf/tfMessage or tf2_msgs/TFMessage."""
-        for tr in m.msg.transforms:
-            parent, child = tr.header.frame_id.lstrip("/"), tr.child_frame_id.lstrip("/")
+    def read(self, rec: Recording, topic: str, static: bool, start=None, stop=None) -> None:
+        """Add the tf messages of `topic` recorded in [start, stop)."""
+        for _, bag, conn, record, raws in rec.batches([topic], start, stop):
+            self.add(bag, conn, record, raws, static)
+
+    def add(self, bag: BagFile, conn, record: np.ndarray, raws: list, static: bool) -> None:
+        """Add a batch of tf/tfMessage or tf2_msgs/TFMessage messages (see Recording.batches)."""
+        for parent, child, stamps, poses in bag.tf_samples(conn, raws, record):
+            parent, child = parent.lstrip("/"), child.lstrip("/")
             known = self._parent.setdefault(child, parent)
             if known != parent:
-                raise StageError(f"{self.context}: bag {m.bag}: tf frame {child!r} has two parents, "
+                raise StageError(f"{self.context}: bag {bag.path}: tf frame {child!r} has two parents, "
                                  f"{known!r} and {parent!r}")
-            t, q = tr.transform.translation, tr.transform.rotation
-            self._samples[child].append((stamp_of(tr, m.time, m.offset), t.x, t.y, t.z, q.x, q.y, q.z, q.w))
+            self._samples[child].append(np.column_stack([stamps, poses]))
             if static:
                 self._static.add(child)
             self._tracks.pop(child, None)
-
-    def read(self, rec: Recording, topic: str, static: bool, start=None, stop=None) -> None:
-        for m in rec.read(topic, start, stop):
-            self.add(m, static)
 
     def frames(self) -> list[str]:
         return sorted(set(self._parent) | set(self._parent.values()))
 
     def _track(self, child: str):
+        """(times, translations, unit quaternions) of one edge, sorted, one sample per stamp."""
         if child not in self._tracks:
-            a = np.array(self._samples[child], dtype=np.float64)
+            a = np.concatenate(self._samples[child])
             a = a[np.argsort(a[:, 0], kind="stable")]
             if child in self._static:
                 a = a[-1:]   # latched static transforms: the newest publication holds
-            # Repeated stamps (two publishers, re-sent static) keep the last; Slerp needs strictly increasing times.
-            keep = np.append(np.diff(a[:, 0]) > 0, True)
-            a = a[keep]
-            if (np.linalg.norm(a[:, 4:8], axis=1) < 0.5).any():
+            a = a[np.append(np.diff(a[:, 0]) > 0, True)]   # a repeated stamp keeps its last sample
+            norm = np.linalg.norm(a[:, 4:8], axis=1, keepdims=True)
+            if (norm < 0.5).any():
                 raise StageError(f"{self.context}: tf {self._parent[child]} -> {child} has a zero-length quaternion")
-            rot = Rotation.from_quat(a[:, 4:8])
-            self._tracks[child] = (a[:, 0], a[:, 1:4], rot, Slerp(a[:, 0], rot) if len(a) > 1 else None)
+            self._tracks[child] = (a[:, 0], a[:, 1:4], a[:, 4:8] / norm)
         return self._tracks[child]
 
     def _edge(self, child: str, times: np.ndarray) -> np.ndarray:
         """(N, 4, 4) parent <- child at `times`."""
-        ts, xyz, rot, slerp = self._track(child)
+        ts, xyz, quat = self._track(child)
+        if child in self._static or len(ts) == 1:
+            q, p = np.broadcast_to(quat[0], (len(times), 4)), np.broadcast_to(xyz[0], (len(times), 3))
+        else:
+            lo, hi = ts[0] - TF_EXTRAPOLATION_S, ts[-1] + TF_EXTRAPOLATION_S
+            if len(times) and (times.min() < lo or times.max() > hi):
+                bad = times[(times < lo) | (times > hi)][0]
+                raise StageError(f"{self.context}: no tf {self._parent[child]} -> {child} at t={bad:.3f}: "
+                                 f"/tf has it only for {ts[0]:.3f}..{ts[-1]:.3f} (robot clock)")
+            t = np.clip(times, ts[0], ts[-1])
+            i = np.clip(np.searchsorted(ts, t, side="right"), 1, len(ts) - 1)
+            alpha = (t - ts[i - 1]) / (ts[i] - ts[i - 1])
+            q = slerp(quat[i - 1], quat[i], alpha)
+            p = xyz[i - 1] + alpha[:, None] * (xyz[i] - xyz[i - 1])
         out = np.zeros((len(times), 4, 4))
+        out[:, :3, :3] = Rotation.from_quat(q).as_matrix()
+        out[:, :3, 3] = p
         out[:, 3, 3] = 1.0
-        if child in self._static:
-            out[:, :3, :3], out[:, :3, 3] = rot.as_matrix()[0], xyz[0]
-            return out
-        lo, hi = ts[0] - TF_EXTRAPOLATION_S, ts[-1] + TF_EXTRAPOLATION_S
-        if len(times) and (times.min() < lo or times.max() > hi):
-            bad = times[(times < lo) | (times > hi)][0]
-            raise StageError(f"{self.context}: no tf {self._parent[child]} -> {child} at t={bad:.3f}: "
-                             f"/tf has it only for {ts[0]:.3f}..{ts[-1]:.3f} (robot clock)")
-        t = np.clip(times, ts[0], ts[-1])
-        if slerp is None:
-            out[:, :3, :3], out[:, :3, 3] = rot.as_matrix()[0], xyz[0]
-            return out
-        out[:, :3, :3] = slerp(t).as_matrix()
-        for k in range(3):
-            out[:, k, 3] = np.interp(t, ts, xyz[:, k])
         return out
 
     def _chain(self, frame: str) -> list[str]:
@@ -379,6 +559,20 @@ class TfBuffer:
         return out[0] if scalar else out
 
 
+def slerp(q0: np.ndarray, q1: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Spherical interpolation of unit quaternions (N, 4) at fractions alpha (N,), shortest arc."""
+    dot = np.sum(q0 * q1, axis=1)
+    q1 = np.where(dot[:, None] < 0, -q1, q1)
+    theta = np.arccos(np.clip(np.abs(dot), 0.0, 1.0))
+    sin = np.sin(theta)
+    near = sin < 1e-9                       # (nearly) equal rotations: lerp is exact enough
+    safe = np.where(near, 1.0, sin)
+    w0 = np.where(near, 1 - alpha, np.sin((1 - alpha) * theta) / safe)
+    w1 = np.where(near, alpha, np.sin(alpha * theta) / safe)
+    q = w0[:, None] * q0 + w1[:, None] * q1
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
 def invert(m: np.ndarray) -> np.ndarray:
     """Inverse of rigid 4x4 transforms (..., 4, 4)."""
     out = np.zeros_like(m)
@@ -401,7 +595,7 @@ def bag_summary(path: str | Path) -> dict:
         span = bag.time_range
         return {
             "path": str(bag.path),
-            "format": "rosbag1" if bag.path.suffix == ".bag" else "rosbag2",
+            "format": "rosbag1" if bag.ros1 else "rosbag2",
             "compression": bag.compression(),
             "messages": sum(t["messages"] for t in topics.values()),
             "start": span[0] if span else None,

@@ -23,6 +23,8 @@ from scipy.spatial.transform import Rotation
 from stages.errors import StageError
 
 TRANSFORM_FIELDS = ("x", "y", "z", "qx", "qy", "qz", "qw")
+# Every state re-reads the session's calibration files; libyaml parses them ~10x faster.
+SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 # A hand-edited or truncated quaternion is an error; float round-off in the file is not.
 QUATERNION_NORM_TOLERANCE = 1e-3
 
@@ -47,7 +49,7 @@ def pose_matrix(xyz, quat_xyzw) -> np.ndarray:
 def read_calibration(path: str | Path) -> HandEyeCalibration:
     path = Path(path)
     try:
-        doc = yaml.safe_load(path.read_text())
+        doc = yaml.load(path.read_text(), Loader=SAFE_LOADER)
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
         raise StageError(f"calibration file {path}: cannot be read as YAML: {e}") from None
     if not isinstance(doc, dict):

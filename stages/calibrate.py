@@ -6,11 +6,12 @@ Methods:
 - reference_camera (the thesis): the static camera that agrees best with the others stays
   fixed and defines where the block is; each other camera is registered to it, then all
   are refined jointly, each against the merged cloud of all the others.
-- block_mesh: the block's known mesh is placed on the merged block cloud (feature-based
-  global registration, then ICP); each camera is registered to the placed mesh, then
-  rounds of (re-place the mesh, re-register every camera) refine jointly. The block's true
-  shape replaces one camera's view as the reference, so no single camera's error is
-  inherited; the placement is the cameras' average, the only absolute datum there is.
+- block_mesh: the block's known mesh (z up, bottom face at z = 0: it stands on the
+  platform as modelled) is placed by a yaw search, every camera is registered to the
+  placed mesh on its own, then rounds of (re-place the mesh on the merged cloud,
+  re-register every camera) refine jointly. The block's true shape replaces a camera's
+  partial view as the target; the frame is kept by the anchor: the reference camera, or
+  the cameras' mean (their average hand-eye error is the only absolute datum there is).
 
 ICP is a point-to-plane Gauss-Newton in numpy on scipy's kd-tree rather than Open3D's:
 Open3D sums its normal equations across OpenMP threads in completion order, so its
@@ -24,13 +25,12 @@ import open3d as o3d
 import trimesh
 from pydantic import Field
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
 from stages.cloud import StageParams, o3d_cloud, surface_spacing
 from stages.crop import Box
 from stages.errors import StageError
 from stages.merge import DEPTH_RANGE, DEPTH_RANGE_HELP, camera_kinds, camera_points, check_kinds, first_per_voxel
-from stages.merge import in_range, transform
+from stages.merge import transform
 
 
 class CalibrateParams(StageParams):
@@ -38,14 +38,17 @@ class CalibrateParams(StageParams):
         "reference_camera", description="reference_camera: the thesis method; block_mesh: register to the block's mesh"
     )
     reference: str | None = Field(
-        None, description="reference camera for reference_camera; None: the static camera that agrees best with the others"
+        None,
+        description="reference camera for reference_camera; None: the static camera that agrees best with the others",
     )
     region: Box = Field(
         Box(z_min=-0.02, z_max=0.1),
         description="where the block stands: the platform square, from below the platform (a miscalibrated "
         "camera sees it off its true height) to above the block but below the hovering gripper",
     )
-    platform_z: float = Field(0.003, description="height of the platform top, m, where each camera's platform plane is sought")
+    platform_z: float = Field(
+        0.003, description="height of the platform top, m, where each camera's platform plane is sought"
+    )
     platform_margin: float = Field(
         0.004, gt=0, description="drop points within this height of each camera's fitted platform plane, or below it, m"
     )
@@ -56,19 +59,28 @@ class CalibrateParams(StageParams):
         [0.02, 0.01, 0.005], min_length=1, description="coarse-to-fine ICP correspondence cut-offs, m"
     )
     iterations: int = Field(30, ge=1, description="ICP iterations per cut-off")
+    start_offset: float = Field(
+        0.01, ge=0,
+        description="first registration: also start ICP shifted by ± this in x, y, z, m (27 starts); 0: one start",
+    )
     joint_rounds: int = Field(3, ge=0, description="rounds of joint refinement at the finest cut-off")
     anchor: Literal["reference", "mean"] = Field(
-        "reference", description="block_mesh: what keeps its hand-eye pose: the reference camera, or the cameras on average"
+        "mean", description="block_mesh: what keeps its hand-eye pose: the reference camera, or the cameras on average"
     )
-    coarse_voxel: float = Field(0.005, gt=0, description="block_mesh: voxel for the coarse placement of the mesh, m")
-    coarse_rotations: int = Field(16, ge=0, description="block_mesh: random orientations tried besides the 24 principal-axis ones")
-    mesh_points: int = Field(20000, ge=100, description="block_mesh: points sampled on the block mesh")
+    coarse_voxel: float = Field(0.005, gt=0, description="block_mesh: mesh sampling for placing the block, m")
+    yaw_step_deg: float = Field(15.0, gt=0, le=90, description="block_mesh: yaw grid for placing the block, degrees")
+    mesh_points: int = Field(5000, ge=100, description="block_mesh: points sampled on the block mesh")
     skip: list[str] = Field([], description="cameras left at their hand-eye pose (identity correction)")
+    max_correction_mm: float = Field(
+        30.0, gt=0, description="fail when a correction moves the platform centre further, mm"
+    )
+    max_correction_deg: float = Field(5.0, gt=0, description="fail when a correction turns a camera further, degrees")
     min_points: int = Field(200, ge=3, description="fail when a calibrated camera sees fewer block points")
 
 
 COMPATIBLE = np.cos(np.radians(30))  # |cos| of the largest angle between paired normals
 MAX_TURN = np.radians(0.5)  # largest rotation of one ICP iteration
+SCREEN_ITERATIONS = 10  # ICP iterations per cut-off when screening starts or placements
 
 
 class Registration(NamedTuple):
@@ -98,15 +110,21 @@ def damped(jtj: np.ndarray, damping: float = 1e-3) -> np.ndarray:
     return out
 
 
-def icp(source, source_normals, target, target_normals, init, distances, iterations, spacing) -> Registration:
+def icp(source, source_normals, target, target_normals, init, distances, iterations, spacing,
+        tree=None) -> Registration:
     """Point-to-plane ICP of source onto target, coarse to fine over the distance cut-offs.
+
+    The coarse cut-offs solve for translation only: at the block, a camera's small turn
+    error shows as a shift, and letting wrong early pairs turn the view can lock it into
+    a minimum degrees away; the finest cut-off solves for all six degrees of freedom.
 
     Views overlap only partly, and two kinds of pair bias the fit there, so both are
     dropped: pairs whose normals differ by more than 30° (a wall point matched to the
     other view's top face), and pairs whose offset along the surface exceeds the target's
     point spacing, or half the cut-off while that is larger (a point beyond the edge of
-    the other view, pulled towards that edge)."""
-    tree = cKDTree(target)
+    the other view, pulled towards that edge). `tree`, the target's kd-tree, saves
+    rebuilding it for repeated registrations to one target."""
+    tree = cKDTree(target) if tree is None else tree
     current = init.copy()
     for cutoff in distances:
         for _ in range(iterations):
@@ -125,15 +143,21 @@ def icp(source, source_normals, target, target_normals, init, distances, iterati
             center = p.mean(axis=0)
             a = np.hstack([np.cross(p - center, n), n])
             b = np.einsum("ij,ij->i", q - p, n)
-            x = np.linalg.solve(damped(np.einsum("ni,nj->ij", a, a)), np.einsum("ni,n->i", a, b))
+            jtj, jtb = damped(np.einsum("ni,nj->ij", a, a)), np.einsum("ni,n->i", a, b)
+            x = np.zeros(6)
+            if cutoff == distances[-1]:
+                x = np.linalg.solve(jtj, jtb)
+            else:
+                x[3:] = np.linalg.solve(jtj[3:, 3:], jtb[3:])
             # A trust region: wrong pairs early on can ask for a big turn that no later
             # iteration undoes; small steps let the pairs improve first.
-            x *= min(1.0, MAX_TURN / max(np.linalg.norm(x[:3]), 1e-15), cutoff / 2 / max(np.linalg.norm(x[3:]), 1e-15))
+            turn, shift = np.linalg.norm(x[:3]), np.linalg.norm(x[3:])
+            x *= min(1.0, MAX_TURN / max(turn, 1e-15), cutoff / 2 / max(shift, 1e-15))
             step = np.eye(4)
             step[:3, :3] = rotation(x[:3])
             step[:3, 3] = center + x[3:] - step[:3, :3] @ center
             current = step @ current
-            if np.linalg.norm(x) < 1e-9:
+            if np.linalg.norm(x) < 1e-7:  # 0.1 µm, 0.1 µrad
                 break
     return score(tree, source, current, distances[-1])
 
@@ -152,39 +176,28 @@ def normals(points: np.ndarray, radius: float) -> np.ndarray:
     return np.asarray(pcd.normals)
 
 
-def principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    center = points.mean(axis=0)
-    return center, np.linalg.eigh(np.cov((points - center).T))[1]
+def register(view: "View", target, target_normals, params: "CalibrateParams", spacing: float) -> Registration:
+    """First registration of a view, from its hand-eye pose: ICP from a grid of starts.
 
-
-def coarse_placement(source, source_normals, target, target_normals, params: CalibrateParams, rng) -> np.ndarray:
-    """The transform taking the observed block cloud onto the block mesh, from no prior.
-
-    Candidates: the 24 proper rotations matching the cloud's principal axes to the mesh's
-    (the hidden bottom shifts those axes a little, not a lot), plus random rotations for
-    blocks whose axes are ambiguous. Each gets a short ICP; the best fit wins. Feature
-    matching (FPFH + RANSAC) was tried first and found almost no true matches between a
-    partial-view cloud and random mesh samples of a block this small."""
-    keep_s, keep_t = first_per_voxel(source, params.coarse_voxel), first_per_voxel(target, params.coarse_voxel)
-    s, sn, t, tn = source[keep_s], source_normals[keep_s], target[keep_t], target_normals[keep_t]
-    (cs, axes_s), (ct, axes_t) = principal_axes(s), principal_axes(t)
-    rotations = []
-    for order in itertools.permutations(range(3)):
-        for signs in itertools.product((1, -1), repeat=3):
-            r = axes_t @ (axes_s[:, order] * signs).T
-            if np.linalg.det(r) > 0:
-                rotations.append(r)
-    rotations += list(Rotation.random(params.coarse_rotations, rng=rng).as_matrix()) if params.coarse_rotations else []
-    spacing_t = surface_spacing(t)
+    A block built of centimetre steps has ICP minima a step apart, and hand-eye errors
+    reach a step, so starts shifted by ±start_offset in x, y and z are screened with the
+    coarse, translation-only cut-offs, and the one that pairs the most points at the
+    finest cut-off is refined."""
+    offsets = [0.0] if params.start_offset == 0 else [0.0, -params.start_offset, params.start_offset]
+    coarse, fine = params.max_distances[:-1] or params.max_distances, params.max_distances[-1]
+    tree = cKDTree(target)
     best, best_key = None, None
-    for r in rotations:
+    for shift in itertools.product(offsets, repeat=3):
         init = np.eye(4)
-        init[:3, :3], init[:3, 3] = r, ct - r @ cs
-        fit = icp(s, sn, t, tn, init, params.max_distances, 10, spacing_t)
+        init[:3, 3] = shift
+        moved = icp(
+            view.points, view.normals, target, target_normals, init, coarse, SCREEN_ITERATIONS, spacing, tree
+        ).transform
+        fit = score(tree, view.points, moved, fine)
         key = (fit.fitness, -(fit.rmse or np.inf))
         if best_key is None or key > best_key:
-            best, best_key = fit.transform, key
-    return best
+            best, best_key = moved, key
+    return icp(view.points, view.normals, target, target_normals, best, [fine], params.iterations, spacing, tree)
 
 
 class View(NamedTuple):
@@ -226,15 +239,16 @@ def block_views(block: dict, params: CalibrateParams) -> dict[str, View]:
         raise StageError(f"calibrate: skip names unknown cameras {unknown} (cameras: {list(kinds)})")
     views = {}
     for camera, kind in kinds.items():
-        points, _, _ = camera_points(block, camera, params.stride, "calibrate")
+        points, _, _ = camera_points(block, camera, params.depth_range[kind], params.stride, "calibrate")
         pose = np.asarray(block[f"cams/{camera}/pose"], dtype=np.float64)
-        base = transform(pose, points[in_range(points, params.depth_range[kind])])
+        base = transform(pose, points)
         base = base[params.region.contains(base)]
         base = above_platform(base, params.platform_z, params.platform_margin)
         base = base[first_per_voxel(base, params.voxel)]
         if camera not in params.skip and len(base) < params.min_points:
             raise StageError(
-                f"calibrate: camera {camera!r} sees {len(base)} block points in the region, need ≥ {params.min_points}; "
+                f"calibrate: camera {camera!r} sees {len(base)} block points in the region, "
+                f"need ≥ {params.min_points}; "
                 "check region, or list the camera under skip"
             )
         facing = normals(base, 3 * params.voxel)
@@ -277,9 +291,7 @@ def register_to_reference(views: dict[str, View], active: list[str], reference: 
         overlap = [score(tree, views[c].points, np.eye(4), params.max_distances[0]).fitness for c in pending]
         camera = pending.pop(int(np.argmax(overlap)))
         view = views[camera]
-        corrections[camera] = icp(
-            view.points, view.normals, points, point_normals, np.eye(4), params.max_distances, params.iterations, params.voxel
-        ).transform
+        corrections[camera] = register(view, points, point_normals, params, params.voxel).transform
         placed.append(camera)
     moving = [c for c in active if c != reference]
     for _ in range(params.joint_rounds):
@@ -320,16 +332,46 @@ def mean_transform(transforms: list[np.ndarray], center: np.ndarray) -> np.ndarr
     return out
 
 
+def place_block(views: dict[str, View], active: list[str], mesh_points, mesh_normals, params: CalibrateParams):
+    """The block's pose (block frame -> base) from no prior but that it stands upright on
+    the platform, as its mesh is modelled (z up, bottom face at z = 0).
+
+    Each yaw on a grid is judged by how well every camera, free to move a little, fits
+    the mesh placed so: the merged cloud is too blurred by the calibration errors to tell
+    a small block's near-symmetric placements apart, but each single view is sharp."""
+    keep = first_per_voxel(mesh_points, params.coarse_voxel)
+    coarse_points, coarse_normals = mesh_points[keep], mesh_normals[keep]
+    coarse_spacing = surface_spacing(coarse_points)
+    merged = np.concatenate([views[c].points for c in active])
+    # The bottom face is hidden, so the cloud's centre sits above the block's origin.
+    origin = np.array([*np.median(merged[:, :2], axis=0), params.platform_z])
+    tree = cKDTree(coarse_points)
+    best, best_score = None, -1.0
+    for yaw in np.radians(np.arange(0.0, 360.0, params.yaw_step_deg)):
+        pose = np.eye(4)
+        pose[:3, :3] = rotation(np.array([0.0, 0.0, yaw]))
+        pose[:3, 3] = origin
+        # Fit each view in the block's frame, so the mesh's kd-tree is built once.
+        into_block = np.linalg.inv(pose)
+        total = sum(
+            icp(*views[c].moved(into_block), coarse_points, coarse_normals, np.eye(4), params.max_distances,
+                SCREEN_ITERATIONS, coarse_spacing, tree).fitness
+            for c in active
+        )
+        if total > best_score:
+            best, best_score = pose, total
+    return best
+
+
 def register_to_mesh(views: dict[str, View], active: list[str], reference: str, mesh_path: str,
                      params: CalibrateParams, rng) -> tuple[dict, np.ndarray]:
     """Per-camera fits against the placed block mesh, and the block's pose (block frame -> base).
 
-    The mesh is placed on the merged cloud of all views (blurred by the calibration
-    errors, but complete enough to leave one placement); every camera is then registered
-    to the mesh on its own, where each observed point has a counterpart, which pins a
-    small block far better than another camera's partial view does. Each round re-places
-    the mesh on the now sharper merged cloud and moves block and cameras together so that
-    the anchor (the reference camera, or the cameras' mean) keeps its hand-eye pose."""
+    Every camera is registered to the placed mesh on its own: against the complete shape
+    each observed point has a counterpart, which pins a small block far better than
+    another camera's partial view does. Each round re-places the mesh on the now sharper
+    merged cloud and moves block and cameras together so that the anchor (the reference
+    camera, or the cameras on average) keeps its hand-eye pose."""
     mesh_points, mesh_normals = sample_block_mesh(mesh_path, params.mesh_points, rng)
     mesh_spacing = surface_spacing(mesh_points)
     center = np.array([*params.region.center, params.platform_z])
@@ -339,23 +381,24 @@ def register_to_mesh(views: dict[str, View], active: list[str], reference: str, 
         parts = [views[c].moved(corrections[c]) for c in active]
         return np.concatenate([p for p, _ in parts]), np.concatenate([n for _, n in parts])
 
-    # to_mesh maps the base frame onto the block's frame.
-    to_mesh = coarse_placement(*merged(), mesh_points, mesh_normals, params, rng)
+    block_pose = place_block(views, active, mesh_points, mesh_normals, params)
     fits = {}
     for round_index in range(params.joint_rounds + 1):
         distances = params.max_distances if round_index == 0 else params.max_distances[-1:]
-        to_mesh = icp(*merged(), mesh_points, mesh_normals, to_mesh, distances, params.iterations, mesh_spacing).transform
-        block_pose = np.linalg.inv(to_mesh)
+        if round_index > 0:
+            to_mesh = icp(*merged(), mesh_points, mesh_normals, np.linalg.inv(block_pose), distances,
+                          params.iterations, mesh_spacing).transform
+            block_pose = np.linalg.inv(to_mesh)
         placed = transform(block_pose, mesh_points), mesh_normals @ block_pose[:3, :3].T
         for camera in active:
             view = views[camera]
-            fits[camera] = icp(
+            fits[camera] = register(view, *placed, params, mesh_spacing) if round_index == 0 else icp(
                 view.points, view.normals, *placed, corrections[camera], distances, params.iterations, mesh_spacing
             )
         anchor = fits[reference].transform if params.anchor == "reference" else mean_transform(
             [fits[c].transform for c in active], center)
         shift = np.linalg.inv(anchor)
-        block_pose, to_mesh = shift @ block_pose, to_mesh @ anchor
+        block_pose = shift @ block_pose
         fits = {c: fit._replace(transform=shift @ fit.transform) for c, fit in fits.items()}
         corrections = {c: fits[c].transform for c in active}
     return fits, block_pose
@@ -396,6 +439,19 @@ def calibrate(block: dict, block_mesh: list[str], params: CalibrateParams, seed:
             "points": len(points),
             "skipped": camera in params.skip,
         }
+    # Hand-eye calibration is off by millimetres; a far larger correction is ICP locked
+    # onto something else, and merging with it would layer every state's cloud.
+    implausible = {
+        c: (round(v["correction_mm"], 1), round(v["correction_deg"], 2))
+        for c, v in per_camera.items()
+        if v["correction_mm"] > params.max_correction_mm or v["correction_deg"] > params.max_correction_deg
+    }
+    if implausible:
+        raise StageError(
+            f"calibrate: implausible corrections (mm, degrees) {implausible}, limits {params.max_correction_mm:g} mm, "
+            f"{params.max_correction_deg:g}°; check region and platform_z against the block recording, "
+            "or list the camera under skip"
+        )
     attrs.update(per_camera=per_camera, points_in=sum(len(v.points) for v in views.values()),
                  points_out=sum(len(views[c].points) for c in active))
     return {

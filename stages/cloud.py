@@ -21,13 +21,13 @@ class StageParams(BaseModel):
 
 
 def points_of(artifact: dict, step: str) -> np.ndarray:
-    """The artifact's (N,3) points, checked, as float64 for the geometry libraries."""
+    """The artifact's (N,3) points, checked, as stored (no copy)."""
     if "points" not in artifact:
         raise StageError(f"{step}: input has no 'points' array (has {sorted(k for k in artifact if k != 'attrs')})")
     points = np.asarray(artifact["points"])
     if points.ndim != 2 or points.shape[1] != 3:
         raise StageError(f"{step}: 'points' must be (N,3), got {points.shape}")
-    return points.astype(np.float64)
+    return points
 
 
 def subset(artifact: dict, keep: np.ndarray) -> dict:

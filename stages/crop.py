@@ -9,7 +9,8 @@ from stages.cloud import StageParams, points_of, require, subset
 
 class Box(StageParams):
     center: tuple[float, float] = Field(
-        (0.5, 0.0), description="platform centre (x, y) in the robot base frame, m (the simulated rig's; thesis: workspace centre)"
+        (0.5, 0.0),
+        description="platform centre (x, y) in the robot base frame, m (the simulated rig's; thesis: workspace centre)",
     )
     size: tuple[float, float] = Field((0.15, 0.15), description="platform extent (x, y), m (thesis: 15 cm square)")
     z_min: float = Field(0.0, description="lowest kept height, m (the table; the platform top is 3 mm above)")

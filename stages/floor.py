@@ -15,7 +15,9 @@ from stages.cloud import StageParams, disk, grid_cells, in_footprint, points_of,
 
 
 class FloorParams(StageParams):
-    plane_z: float = Field(0.003, description="height of the platform top, m (thesis rig: a 3 mm platform on the table)")
+    plane_z: float = Field(
+        0.003, description="height of the platform top, m (thesis rig: a 3 mm platform on the table)"
+    )
     resolution: float = Field(0.0005, gt=0, description="footprint grid cell, m")
     closing_radius: float | None = Field(
         None, gt=0, description="closing radius that bridges gaps between projected points, m; None: the point spacing"
@@ -38,7 +40,7 @@ def footprint_of(xy: np.ndarray, resolution: float, closing_radius: float) -> tu
 
 
 def floor(cloud: dict, params: FloorParams) -> dict:
-    points = points_of(cloud, "floor")
+    points = points_of(cloud, "floor").astype(np.float64)
     step = params.spacing or surface_spacing(points)
     footprint, origin = footprint_of(points[:, :2], params.resolution, params.closing_radius or step)
     # A lattice at the surface's spacing over the grid; its nodes in the footprint are the floor.

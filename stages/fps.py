@@ -29,7 +29,9 @@ def farthest_points(points: np.ndarray, params: FpsParams, step: str) -> np.ndar
         raise StageError(f"{step}: {len(points)} points, need ≥ {params.n_points}")
     if params.start_index >= len(points):
         raise StageError(f"{step}: start_index {params.start_index} beyond the {len(points)} input points")
-    index = fpsample.bucket_fps_kdline_sampling(points, params.n_points, h=params.bucket_height, start_idx=params.start_index)
+    index = fpsample.bucket_fps_kdline_sampling(
+        points, params.n_points, h=params.bucket_height, start_idx=params.start_index
+    )
     index = np.asarray(index, dtype=np.int64)
     # With fewer distinct points than asked, FPS repeats one (fpsample does not dedupe);
     # checking the 1024 picked rows is far cheaper than deduplicating the input.
@@ -40,7 +42,7 @@ def farthest_points(points: np.ndarray, params: FpsParams, step: str) -> np.ndar
 
 
 def _sample(cloud: dict, params: FpsParams, step: str) -> dict:
-    points = points_of(cloud, step).astype(np.float32)
+    points = np.asarray(points_of(cloud, step), dtype=np.float32)
     index = farthest_points(points, params, step)
     attrs = {"points_in": len(points), "points_out": len(index)}
     return {"points": np.ascontiguousarray(cloud["points"][index], dtype=np.float32), "index": index, "attrs": attrs}

@@ -38,12 +38,12 @@ def hsv_of(colors: np.ndarray) -> np.ndarray:
 
 
 def hsv_keep(hsv: np.ndarray, low: tuple[int, int, int], high: tuple[int, int, int]) -> np.ndarray:
-    hue, sat, val = hsv[:, 0], hsv[:, 1], hsv[:, 2]
+    """Inclusive bounds; a wrapping hue range is the union of [low, 179] and [0, high]."""
     if low[0] <= high[0]:
-        hue_ok = (hue >= low[0]) & (hue <= high[0])
-    else:
-        hue_ok = (hue >= low[0]) | (hue <= high[0])
-    return hue_ok & (sat >= low[1]) & (sat <= high[1]) & (val >= low[2]) & (val <= high[2])
+        return cv2.inRange(hsv[None], np.array(low), np.array(high))[0] > 0
+    upper = cv2.inRange(hsv[None], np.array(low), np.array([179, *high[1:]]))
+    lower = cv2.inRange(hsv[None], np.array([0, *low[1:]]), np.array(high))
+    return (upper | lower)[0] > 0
 
 
 def hsv_mask(cloud: dict, params: HsvParams) -> dict:

@@ -1,9 +1,9 @@
 """The image pass: for one dough state, each camera's frames nearest the key-frame time.
 
-Per camera we read only a short window of its topics around the key-frame time (record
-time is a little after the header stamp), keep the frame whose header stamp is nearest
-(thesis 4.1.1: cameras are not hardware-synchronised, so each is matched on its own),
-and fail the state if that frame is further than max_skew away. Depth is aligned to
+We read only a short window of the camera topics around the key-frame time (record time
+is a little after the header stamp), in one pass per bag, and per camera keep the frame
+whose header stamp is nearest (thesis 4.1.1: cameras are not hardware-synchronised, so
+each is matched on its own); the state fails if that frame is further than max_skew away. Depth is aligned to
 colour (realsense-ros `aligned_depth_to_color`), so the colour camera's intrinsics apply.
 
 Camera poses (base <- camera optical frame): a static camera's pose is its eye-on-base
@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from stages.bagio import Message, Recording, TfBuffer, context_of
+from stages.bagio import Message, Recording, TfBuffer, context_of, stamp_of
 from stages.calibfile import HandEyeCalibration, find_calibration
 from stages.camera import decode_color, decode_depth, decode_pointcloud, intrinsics
 from stages.errors import StageError
@@ -39,6 +39,19 @@ class IngestParams(BaseModel):
                                                       "window has no frame within max_skew, to find the gap")
 
 
+def window_frames(rec: Recording, topics: list[str], t: float, p: IngestParams) -> dict[str, Message]:
+    """Per topic, the message whose header stamp is nearest t among those recorded in the read
+    window. One pass per bag reads every topic, so chunks they share are decompressed once."""
+    best: dict[str, Message] = {}
+    for topic, bag, conn, record, raws in rec.batches(topics, t - p.max_skew, t + p.max_skew + p.stamp_latency):
+        for time, raw in zip(record, raws):
+            msg = bag.deserialize(raw, conn)
+            stamp = stamp_of(msg, time, bag.offset)
+            if topic not in best or abs(stamp - t) < abs(best[topic].stamp - t):
+                best[topic] = Message(time, stamp, msg, conn.topic, str(bag.path))
+    return best
+
+
 def _scan(rec: Recording, topic: str, t: float, start: float, stop: float) -> Message | None:
     best = None
     for m in rec.read(topic, start, stop):
@@ -49,19 +62,13 @@ def _scan(rec: Recording, topic: str, t: float, start: float, stop: float) -> Me
     return best
 
 
-def nearest_frame(rec: Recording, topic: str, t: float, p: IngestParams) -> Message | None:
-    """The message of `topic` whose header stamp is nearest t, reading as little as possible."""
-    best = _scan(rec, topic, t, t - p.max_skew, t + p.max_skew + p.stamp_latency)
-    if best is None or abs(best.stamp - t) > p.max_skew:
+def _frame(rec: Recording, cam: CameraSpec, topic: str, t: float, p: IngestParams, window: dict) -> Message:
+    m = window.get(topic)
+    if m is None or abs(m.stamp - t) > p.max_skew:
         # Rare: a long record delay, or no frame near t at all (then this finds the gap).
         wide = _scan(rec, topic, t, t - p.search_window, t + p.search_window + p.stamp_latency)
-        if wide is not None and (best is None or abs(wide.stamp - t) < abs(best.stamp - t)):
-            best = wide
-    return best
-
-
-def _frame(rec: Recording, cam: CameraSpec, topic: str, t: float, p: IngestParams) -> Message:
-    m = nearest_frame(rec, topic, t, p)
+        if wide is not None and (m is None or abs(wide.stamp - t) < abs(m.stamp - t)):
+            m = wide
     if m is None:
         raise StageError(f"{rec.context}: camera {cam.name}: no frame on {topic} within ±{p.search_window} s "
                          f"of the key frame t={t:.3f} (bags {rec.names()})")
@@ -82,11 +89,12 @@ def _depth_scale(rec: Recording, cam: CameraSpec) -> float:
     return value
 
 
-def _rgbd(rec: Recording, cam: CameraSpec, t: float, p: IngestParams) -> tuple[dict, float, float]:
+def _rgbd(rec: Recording, cam: CameraSpec, t: float, p: IngestParams, window: dict) -> tuple[dict, float, float]:
     """Arrays of an image camera, its geometry stamp (the depth frame's) and its signed skew."""
-    depth_m = _frame(rec, cam, cam.depth, t, p)
-    color_m = _frame(rec, cam, cam.color, t, p)
-    info_m = nearest_frame(rec, cam.camera_info, depth_m.stamp, p) or rec.first(cam.camera_info)
+    depth_m = _frame(rec, cam, cam.depth, t, p, window)
+    color_m = _frame(rec, cam, cam.color, t, p, window)
+    # intrinsics do not change within a recording; a latched single CameraInfo is common too
+    info_m = window.get(cam.camera_info) or rec.first(cam.camera_info)
     at = lambda m: f"{rec.context}: camera {cam.name}: bag {m.bag}: topic {m.topic}"  # noqa: E731
     K, (h, w) = intrinsics(info_m.msg, at(info_m))
     depth = decode_depth(depth_m.msg, _depth_scale(rec, cam), at(depth_m))
@@ -103,8 +111,8 @@ def _rgbd(rec: Recording, cam: CameraSpec, t: float, p: IngestParams) -> tuple[d
     return {"color": color, "depth": depth, "K": K}, depth_m.stamp, skew
 
 
-def _cloud(rec: Recording, cam: CameraSpec, t: float, p: IngestParams) -> tuple[dict, float, float]:
-    m = _frame(rec, cam, cam.pointcloud, t, p)
+def _cloud(rec: Recording, cam: CameraSpec, t: float, p: IngestParams, window: dict) -> tuple[dict, float, float]:
+    m = _frame(rec, cam, cam.pointcloud, t, p, window)
     at = f"{rec.context}: camera {cam.name}: bag {m.bag}: topic {m.topic}"
     points, colors = decode_pointcloud(m.msg, at)
     if colors is None:
@@ -133,8 +141,10 @@ def capture(bags: list[str], calibration: list[str], t: float | None, params: In
         if t is None:
             lo, hi = rec.time_range()
             t = (lo + hi) / 2
+        topics = [x for c in spec.cameras for x in ((c.pointcloud,) if c.pointcloud else (c.depth, c.color, c.camera_info))]
+        window = window_frames(rec, topics, t, params)
         for cam in spec.cameras:
-            arrays, stamps[cam.name], skews[cam.name] = (_cloud if cam.pointcloud else _rgbd)(rec, cam, t, params)
+            arrays, stamps[cam.name], skews[cam.name] = (_cloud if cam.pointcloud else _rgbd)(rec, cam, t, params, window)
             out.update({f"cams/{cam.name}/{k}": v for k, v in arrays.items()})
         tf = TfBuffer(context)
         if any(calibs[c.name].parent_frame != base for c in spec.cameras):

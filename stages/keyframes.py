@@ -6,16 +6,18 @@ image. The finger width w(t) is the sum of the finger joints.
 - Grasp start: the last sample before the fingers start closing. The thesis rule is
   "velocity zero, acceleration non-zero"; on the smoothed width we find closing phases
   (dw/dt < -velocity_eps), keep those whose onset accelerates by at least accel_eps,
-  that close by at least min_close and during which the hand is still (the arm is
-  locked while squeezing; a gripper re-opening adjusted in transit is no grasp), then
-  step back to the last raw sample still on the rest plateau (within the measured
-  width noise), because smoothing blurs the onset earlier, when the arm may still be
-  descending.
+  that close by at least min_close and during most of which the hand is still (the arm
+  is locked while squeezing; a width adjusted in transit is no grasp), then step back to
+  the last raw sample still on the rest plateau (within the measured width noise),
+  because smoothing blurs the onset earlier, when the arm may still be descending.
 - Grasp end: the last sample at the minimum width (fingers closest, about to reopen).
+- "Still": the smoothed hand moves slower than still_speed and turns slower than
+  still_angular_speed (tf base -> hand, sampled at the joint-state times).
 - Dough states: a hover frame is a sample at the centre of a hover_still_time window in
-  which the hand moves slower than still_speed, with the hand at least hover_min_lift
-  above its height at the grasp. P_0 is the last hover frame before the first grasp;
-  P_{i+1} the first hover frame after grasp i ends (and before grasp i+1).
+  which the hand is still, with the hand at least hover_min_lift above its height at the
+  grasp. P_0 is the last hover frame before the first grasp; P_{i+1} the first hover
+  frame after grasp i ends (and before grasp i+1). Ingest matches camera frames up to
+  its max_skew away, so hover_still_time >= 2 * max_skew keeps them inside the hover.
 - Action per grasp: TCP position in the base frame, the first and second column of the
   TCP rotation, the width before the grasp and the minimum width (11 floats).
 """
@@ -26,7 +28,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-from scipy.spatial.transform import Rotation
 
 from stages.bagio import Recording, TfBuffer, context_of
 from stages.errors import StageError
@@ -51,7 +52,8 @@ class KeyframeParams(BaseModel):
     still_speed: float = Field(0.005, gt=0, description="hand speed (m/s) below which the arm is still, "
                                                       "as it must be while squeezing and at a hover frame")
     still_angular_speed: float = Field(0.05, gt=0, description="hand angular speed (rad/s) below which the arm is still")
-    hover_still_time: float = Field(0.2, gt=0, description="length (s) of the still window centred on a hover frame")
+    hover_still_time: float = Field(0.4, gt=0, description="length (s) of the still window centred on a hover frame; "
+                                                         ">= 2 x ingest max_skew keeps matched frames in the hover")
     hover_min_lift: float = Field(0.02, description="height (m) of the hand above its grasp height for a hover frame")
 
 
@@ -63,28 +65,27 @@ class Grasp:
     width_min: float
 
 
-def read_finger_width(rec: Recording, robot: RobotSpec) -> tuple[np.ndarray, np.ndarray, str]:
-    """(times, width, bag file) from the joint-states topic; width = sum of the finger joints."""
-    times, widths, index, bag = [], [], {}, ""
-    for m in rec.read(robot.joint_states):
-        names = tuple(m.msg.name)
-        if names not in index:
-            index[names] = [names.index(j) for j in robot.finger_joints] if set(robot.finger_joints) <= set(names) else None
-        idx = index[names]
-        if idx is None:
-            continue
-        pos = np.asarray(m.msg.position)
-        times.append(m.stamp)
-        widths.append(float(sum(pos[i] for i in idx)))
-        bag = m.bag
+def finger_width(rec: Recording, robot: RobotSpec, batches) -> tuple[np.ndarray, np.ndarray, str]:
+    """(times, width, bag file) from joint-state batches; width = sum of the finger joints."""
+    times, widths, seen, bag = [], [], set(), ""
+    for _, bag_file, conn, record, raws in batches:
+        for names, stamps, positions in bag_file.joint_samples(conn, raws, record):
+            seen.update(names)
+            if not set(robot.finger_joints) <= set(names) or positions.shape[1] != len(names):
+                continue
+            times.append(stamps)
+            widths.append(positions[:, [names.index(j) for j in robot.finger_joints]].sum(axis=1))
+            bag = str(bag_file.path)
     if not times:
-        seen = sorted({n for names in index for n in names})
-        raise StageError(f"{rec.context}: no {robot.joint_states} message in {rec.names()} carries all of "
-                         f"{robot.finger_joints}; joint names seen: {seen or 'none (topic empty)'}")
-    t, w = np.asarray(times), np.asarray(widths)
+        raise StageError(f"{rec.context}: no {robot.joint_states} message in {rec.names()} carries positions of "
+                         f"all of {robot.finger_joints}; joint names seen: {sorted(seen) or 'none (topic empty)'}")
+    t, w = np.concatenate(times), np.concatenate(widths)
     order = np.argsort(t, kind="stable")
     t, w = t[order], w[order]
     keep = np.append(True, np.diff(t) > 0)   # repeated stamps carry no new information
+    if keep.sum() < 3:
+        raise StageError(f"{rec.context}: {robot.joint_states} in {bag} has {keep.sum()} distinct stamps; "
+                         "a width trace needs at least 3")
     return t[keep], w[keep], bag
 
 
@@ -168,7 +169,9 @@ def hand_still(t: np.ndarray, hand: np.ndarray, p: KeyframeParams) -> np.ndarray
     """Where the hand (N, 4, 4 poses) neither translates nor rotates, after smoothing."""
     n = window_samples(t, p.smooth_window)
     speed = np.linalg.norm(np.gradient(smooth(hand[:, :3, 3], n), t, axis=0), axis=1)
-    turn = Rotation.from_matrix(hand[1:, :3, :3] @ np.swapaxes(hand[:-1, :3, :3], 1, 2)).magnitude() / np.diff(t)
+    # rotation angle between successive samples: trace(R1 R0^T) = 1 + 2 cos(angle)
+    cos = (np.einsum("nij,nij->n", hand[1:, :3, :3], hand[:-1, :3, :3]) - 1) / 2
+    turn = np.arccos(np.clip(cos, -1.0, 1.0)) / np.diff(t)
     angular = smooth(np.concatenate([turn[:1], (turn[1:] + turn[:-1]) / 2, turn[-1:]]), n)
     return (speed < p.still_speed) & (angular < p.still_angular_speed)
 
@@ -219,11 +222,13 @@ def keyframes(bags: list[str], params: KeyframeParams, partition: dict | None = 
     context = context_of(partition)
     robot = params.recording.robot
     with Recording(bags, params.recording.clock_offset, context) as rec:
-        t, w, js_bag = read_finger_width(rec, robot)
+        topics = [robot.joint_states, robot.tf] + ([robot.tf_static] if rec.has(robot.tf_static) else [])
+        batches = list(rec.batches(topics))    # one pass: these topics share chunks
         tf = TfBuffer(context)
-        tf.read(rec, robot.tf, static=False)
-        if rec.has(robot.tf_static):
-            tf.read(rec, robot.tf_static, static=True)
+        for batch in batches:
+            if batch[0] != robot.joint_states:
+                tf.add(*batch[1:], static=batch[0] == robot.tf_static)
+        t, w, js_bag = finger_width(rec, robot, [b for b in batches if b[0] == robot.joint_states])
 
     hand = tf.lookup(robot.base_frame, robot.hand_frame, t)
     still = hand_still(t, hand, params)
@@ -252,6 +257,7 @@ def keyframes(bags: list[str], params: KeyframeParams, partition: dict | None = 
         "width": w.astype(np.float32),
         "attrs": {
             "partitions": [str(k) for k in range(len(times))],
+            "session": (partition or {}).get("session"),  # publish's meta/session
             "n_states": len(times),
             "n_grasps": len(grasps),
             "width": stats,

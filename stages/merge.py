@@ -32,18 +32,23 @@ def camera_kinds(artifact: dict, step: str) -> dict[str, str]:
     attrs = artifact.get("attrs", {})
     cameras, kinds = attrs.get("cameras"), attrs.get("kinds")
     if not cameras or kinds is None or len(kinds) != len(cameras):
-        raise StageError(f"{step}: input attrs need parallel lists 'cameras' and 'kinds', got {attrs.get('cameras')}, {kinds}")
+        raise StageError(
+            f"{step}: input attrs need parallel lists 'cameras' and 'kinds', got {attrs.get('cameras')}, {kinds}"
+        )
     return dict(zip(cameras, kinds))
 
 
-def camera_points(artifact: dict, camera: str, stride: int, step: str) -> tuple[np.ndarray, np.ndarray, int]:
-    """One camera's points in its optical frame, their RGB, and how many readings it offered."""
+def camera_points(artifact: dict, camera: str, depth_range: tuple[float, float], stride: int,
+                  step: str) -> tuple[np.ndarray, np.ndarray, int]:
+    """One camera's points in its optical frame within its valid depth range, their RGB,
+    and how many readings it offered."""
     prefix = f"cams/{camera}/"
+    low, high = depth_range
     if prefix + "points" in artifact:
-        points = np.asarray(artifact[prefix + "points"], dtype=np.float64)
+        points = np.asarray(artifact[prefix + "points"])
         colors = np.asarray(artifact[prefix + "colors"], dtype=np.uint8)
-        finite = np.all(np.isfinite(points), axis=1)
-        return points[finite], colors[finite], len(points)
+        keep = np.all(np.isfinite(points), axis=1) & (points[:, 2] >= low) & (points[:, 2] <= high)
+        return points[keep], colors[keep], len(points)
     if prefix + "depth" not in artifact:
         raise StageError(f"{step}: camera {camera!r} has neither {prefix}depth nor {prefix}points")
     depth, color = artifact[prefix + "depth"][::stride, ::stride], artifact[prefix + "color"][::stride, ::stride]
@@ -54,12 +59,9 @@ def camera_points(artifact: dict, camera: str, stride: int, step: str) -> tuple[
         )
     # Every stride-th pixel is the image of a camera with focal length and centre / stride.
     K = np.diag([1 / stride, 1 / stride, 1.0]) @ np.asarray(artifact[prefix + "K"], dtype=np.float64)
-    points, colors = deproject(depth, K, color)
-    return points.astype(np.float64), colors, depth.size
-
-
-def in_range(points_cam: np.ndarray, depth_range: tuple[float, float]) -> np.ndarray:
-    return (points_cam[:, 2] >= depth_range[0]) & (points_cam[:, 2] <= depth_range[1])
+    # Out-of-range readings become "no reading" (0), which deproject skips.
+    points, colors = deproject(np.where((depth >= low) & (depth <= high), depth, 0), K, color)
+    return points, colors, depth.size
 
 
 def transform(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -99,11 +101,10 @@ def merge(ingest: dict, params: MergeParams, calibrate: dict | None = None) -> d
     check_kinds(kinds, params.depth_range, "merge")
     parts, per_camera, offered = [], {}, 0
     for index, (camera, kind) in enumerate(kinds.items()):
-        points, colors, readings = camera_points(ingest, camera, params.stride, "merge")
-        keep = in_range(points, params.depth_range[kind])
-        base = transform(refined_pose(ingest, camera, calibrate, "merge"), points[keep])
-        parts.append((base, colors[keep], np.full(len(base), index, dtype=np.int16)))
-        per_camera[camera] = int(keep.sum())
+        points, colors, readings = camera_points(ingest, camera, params.depth_range[kind], params.stride, "merge")
+        base = transform(refined_pose(ingest, camera, calibrate, "merge"), points)
+        parts.append((base, colors, np.full(len(base), index, dtype=np.int16)))
+        per_camera[camera] = len(base)
         offered += readings
     points, colors, camera_index = (np.concatenate(column) for column in zip(*parts))
     if params.voxel > 0:

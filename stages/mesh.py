@@ -32,27 +32,33 @@ class MeshParams(StageParams):
     methods: list[Literal["poisson", "alpha"]] = Field(
         ["poisson", "alpha"], min_length=1, description="reconstructions to try, in order, until one is accepted"
     )
-    poisson_depth: int = Field(6, ge=1, le=12, description="Poisson octree depth (RoboCraft's value, which the thesis used)")
+    poisson_depth: int = Field(
+        6, ge=1, le=12, description="Poisson octree depth (RoboCraft's value, which the thesis used)"
+    )
     poisson_scale: float = Field(1.1, gt=1, description="Poisson bounding cube over the cloud's bounding box")
     density_quantile: float = Field(
-        0.0, ge=0, lt=1, description="drop Poisson vertices below this density quantile; 0: keep all (trimming opens the surface)"
+        0.0, ge=0, lt=1,
+        description="drop Poisson vertices below this density quantile; 0: keep all (trimming opens the surface)",
     )
     normal_neighbors: int = Field(30, ge=3, description="neighbours for normal estimation")
     orient_neighbors: int = Field(15, ge=3, description="neighbours of the graph that propagates normal orientation")
     alphas: list[float] = Field(
         [0.01, 0.015, 0.02, 0.03], min_length=1, description="alpha values (m) tried in order"
     )
-    max_cloud_to_mesh: float = Field(0.003, gt=0, description="accept: 95th percentile cloud-to-mesh distance at most this, m")
+    max_cloud_to_mesh: float = Field(
+        1.5, gt=0, description="accept: 95th percentile cloud-to-mesh distance at most this many cloud point spacings"
+    )
     max_mesh_to_cloud: float = Field(
         2.0, gt=0, description="accept: 95th percentile mesh-to-cloud distance at most this many cloud point spacings"
     )
     max_boundary_edges: float = Field(
-        0.02, ge=0, description="accept: at most this share of open edges (winding numbers stay right with a few % missing)"
+        0.02, ge=0,
+        description="accept: at most this share of open edges (winding numbers stay right with a few % missing)",
     )
     min_solidity: float = Field(
         0.2, ge=0, le=1, description="accept: volume over convex-hull volume at least this (rejects hollow skins)"
     )
-    agreement_samples: int = Field(20000, ge=100, description="mesh surface samples for the mesh-to-cloud distance")
+    agreement_samples: int = Field(5000, ge=100, description="mesh surface samples for the mesh-to-cloud distance")
 
 
 def outward_normals(points: np.ndarray, params: MeshParams) -> o3d.geometry.PointCloud:
@@ -142,10 +148,12 @@ def assess(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, params: 
 def rejection(metrics: dict, params: MeshParams, cloud_spacing: float) -> str | None:
     """Why a mesh is not usable, or None if it is.
 
-    Mesh-to-cloud distances are judged against the cloud's spacing: even a perfect mesh's
-    surface lies up to half a spacing from the nearest of 1024 points."""
-    if metrics["cloud_to_mesh_p95_mm"] > params.max_cloud_to_mesh * 1000:
-        return f"cloud-to-mesh p95 {metrics['cloud_to_mesh_p95_mm']:.2f} mm > {params.max_cloud_to_mesh * 1000:g} mm"
+    Distances are judged against the cloud's spacing: even a perfect mesh's surface lies
+    up to half a spacing from the nearest of 1024 points, and a sparser cloud of the same
+    noise is smoothed over a wider area."""
+    limit = params.max_cloud_to_mesh * cloud_spacing * 1000
+    if metrics["cloud_to_mesh_p95_mm"] > limit:
+        return f"cloud-to-mesh p95 {metrics['cloud_to_mesh_p95_mm']:.2f} mm > {limit:.2f} mm"
     limit = params.max_mesh_to_cloud * cloud_spacing * 1000
     if metrics["mesh_to_cloud_p95_mm"] > limit:
         return f"mesh-to-cloud p95 {metrics['mesh_to_cloud_p95_mm']:.2f} mm > {limit:.2f} mm"
@@ -170,7 +178,7 @@ def candidates(points: np.ndarray, params: MeshParams):
 
 
 def mesh(cloud: dict, params: MeshParams, seed: int = 0) -> dict:
-    points = points_of(cloud, "mesh")
+    points = points_of(cloud, "mesh").astype(np.float64)
     cloud_spacing = surface_spacing(points)
     attempts = []
     try:

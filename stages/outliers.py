@@ -11,7 +11,9 @@ from stages.cloud import StageParams, o3d_cloud, points_of, require, subset
 class OutlierParams(StageParams):
     nb_neighbors: int = Field(50, ge=2, description="neighbours for the mean distance (RoboCraft's value)")
     std_ratio: float = Field(1.5, gt=0, description="drop points whose mean distance exceeds mean + std_ratio·std")
-    radius: float | None = Field(None, gt=0, description="then drop points with too few neighbours within this radius, m; None: skip")
+    radius: float | None = Field(
+        None, gt=0, description="then drop points with too few neighbours within this radius, m; None: skip"
+    )
     radius_min_points: int = Field(16, ge=1, description="neighbours a point needs within `radius`")
     min_points: int = Field(200, ge=1, description="fail the state when fewer points are left")
 

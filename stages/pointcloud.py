@@ -28,7 +28,9 @@ def pick(files: list[str], partition: dict, filename: str) -> str:
     try:
         wanted = filename.format(**partition)
     except KeyError as error:
-        raise StageError(f"pointcloud: filename {filename!r} uses {error}, not in partition {sorted(partition)}") from error
+        raise StageError(
+            f"pointcloud: filename {filename!r} uses {error}, not in partition {sorted(partition)}"
+        ) from error
     matches = [f for f in files if Path(f).as_posix().endswith("/" + wanted) or Path(f).as_posix() == wanted]
     if len(matches) != 1:
         raise StageError(f"pointcloud: {len(matches)} of {len(files)} files end with {wanted!r}, need exactly 1")

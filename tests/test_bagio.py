@@ -15,7 +15,8 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import Writer as Writer2
 from scipy.spatial.transform import Rotation
 
-from stages.bagio import ROS1_STORE, ROS2_STORE, Recording, TfBuffer, bag_summary
+from stages.bagio import (ROS1_STORE, ROS2_STORE, Recording, TfBuffer, bag_summary, ros1_joint_samples,
+                          ros1_tf_samples)
 from stages.camera import decode_color, decode_depth, decode_pointcloud, intrinsics
 from stages.errors import StageError
 
@@ -217,6 +218,62 @@ def test_tf_refuses_to_extrapolate_and_names_missing_frames():
         tf.lookup("world", "panda_hand", poses[0][0])
 
 
+def _expected_tf(msgs_and_times):
+    rows = {}
+    for msg, t in msgs_and_times:
+        for tr in msg.transforms:
+            st = tr.header.stamp
+            stamp = st.sec + st.nanosec * 1e-9 if st.sec or st.nanosec else t
+            p, q = tr.transform.translation, tr.transform.rotation
+            rows.setdefault((tr.header.frame_id, tr.child_frame_id), []).append((stamp, p.x, p.y, p.z, q.x, q.y, q.z, q.w))
+    return {k: np.array(sorted(v)) for k, v in rows.items()}
+
+
+def _as_dict(samples):
+    out = {}
+    for parent, child, stamps, poses in samples:
+        out.setdefault((parent, child), []).append(np.column_stack([stamps, poses]))
+    return {k: np.array(sorted(map(tuple, np.concatenate(v)))) for k, v in out.items()}
+
+
+def test_fast_robot_state_parsers_match_rosbags():
+    with recording([TURTLES]) as rec:
+        for topic in ("/tf", "/tf_static"):
+            for _, bag, conn, record, raws in rec.batches([topic]):
+                expect = _expected_tf((bag.deserialize(r, conn), t) for r, t in zip(raws, record))
+                got = _as_dict(ros1_tf_samples(raws, record, 0.0))
+                assert got.keys() == expect.keys()
+                for k in expect:
+                    np.testing.assert_array_equal(got[k], expect[k])
+    m = Msgs()
+    # two layouts (another joint set; a zero stamp, which falls back to the record time)
+    msgs = [m.joint_state(12.5 + i, ["a", "bb", ""], [0.1 * i, -2.0, 3e-9]) for i in range(3)]
+    msgs += [m.joint_state(0.0, ["f1", "f2"], [0.04, 0.03])]
+    raws = [ROS1_STORE.serialize_ros1(x, "sensor_msgs/msg/JointState") for x in msgs]
+    got = {names: (stamps, pos) for names, stamps, pos in ros1_joint_samples(raws, np.array([1.0, 2.0, 3.0, 99.0]), 0.5)}
+    np.testing.assert_allclose(got["a", "bb", ""][0], [13.0, 14.0, 15.0])
+    np.testing.assert_array_equal(got["a", "bb", ""][1], [[0.0, -2.0, 3e-9], [0.1, -2.0, 3e-9], [0.2, -2.0, 3e-9]])
+    np.testing.assert_array_equal(got["f1", "f2"][0], [99.0])
+    with pytest.raises(ValueError, match="runs past the end"):
+        ros1_joint_samples([raws[0][:30]], np.zeros(1), 0.0)      # cut inside the second name
+
+
+def test_robot_state_topic_of_the_wrong_type_or_damaged(tmp_path):
+    m = Msgs()
+    path = write_bag(tmp_path / "w.bag", [("/tf", 1.0, m.joint_state(1.0, ["a"], [1.0]))])
+    with recording([path]) as rec:
+        with pytest.raises(StageError, match=r"w.bag: topic /tf has type sensor_msgs/msg/JointState; expected "
+                                             r"tf/msg/tfMessage or tf2_msgs/msg/TFMessage"):
+            TfBuffer("t").read(rec, "/tf", static=False)
+    good = ROS1_STORE.serialize_ros1(m.tf([m.transform(1.0, "a", "b", np.eye(4))]), "tf2_msgs/msg/TFMessage")
+    with Writer1(tmp_path / "cut.bag") as w:
+        conn = w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=ROS1_STORE)
+        w.write(conn, 10**9, bytes(good)[:-10])
+    with recording([tmp_path / "cut.bag"]) as rec:
+        with pytest.raises(StageError, match=r"cut.bag: topic /tf: cannot decode a tf2_msgs/msg/TFMessage message"):
+            TfBuffer("t").read(rec, "/tf", static=False)
+
+
 def test_compressed_jpeg_from_fiducials_bag():
     with recording([FIDUCIALS]) as rec:
         m = rec.first("raspicam_node/image/compressed")    # relative name
@@ -339,13 +396,24 @@ def test_clock_offsets_move_record_times_and_stamps(tmp_path):
     np.testing.assert_allclose([g[:2] for g in got], [[10.0, 10.0], [10.005, 10.005]], atol=1e-9)
 
 
-def test_ros2_bag_with_lowercase_camera_info(tmp_path):
+def test_ros2_bag_with_lowercase_camera_info_tf_and_joint_states(tmp_path):
     m = Msgs(ros2=True)
     K = np.array([[500.0, 0, 4], [0, 501.0, 3], [0, 0, 1]])
+    hand = np.eye(4)
+    hand[:3, 3] = [0.4, 0.1, 0.3]
     path = write_bag(tmp_path / "ros2bag", [
         ("/cam/color/camera_info", 1.0, m.camera_info(1.0, K, (6, 8))),
         ("/cam/depth", 1.0, m.image(1.0, np.full((6, 8), 700, np.uint16), "16UC1")),
+        ("/tf", 1.0, m.tf([m.transform(1.0, "panda_link0", "panda_hand", hand)])),
+        ("/joint_states", 1.0, m.joint_state(1.0, ["f1", "f2"], [0.01, 0.02])),
     ], ros2=True)
+    with recording([path]) as rec:
+        tf = TfBuffer("t")
+        tf.read(rec, "/tf", static=False)
+        (_, bag, conn, record, raws), = rec.batches(["/joint_states"])
+        (names, stamps, pos), = bag.joint_samples(conn, raws, record)
+    np.testing.assert_allclose(tf.lookup("panda_link0", "panda_hand", 1.0), hand)
+    assert names == ("f1", "f2") and list(stamps) == [1.0] and pos.tolist() == [[0.01, 0.02]]
     assert bag_summary(path)["format"] == "rosbag2"
     # the source glob may name the directory or a file inside it
     for given in (path, next(path.glob("*.db3"))):

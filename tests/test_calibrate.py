@@ -10,10 +10,9 @@ import trimesh
 from stages.calibrate import CalibrateParams, angle_deg, calibrate, rotation
 from stages.errors import StageError
 
-CENTER = np.array([0.45, 0.0, 0.02])
+CENTER = np.array([0.5, 0.0, 0.02])  # the platform centre, as CalibrateParams assumes
 K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
 SHAPE = (240, 320)
-REGION = {"center": (0.45, 0.0), "z_min": 0.006, "z_max": 0.15}
 
 
 def l_prism(outer=(0.08, 0.05), notch=(0.05, 0.025), height=0.04) -> trimesh.Trimesh:
@@ -78,15 +77,16 @@ def scene(tmp_path_factory):
     rng = np.random.default_rng(0)
     placed = block_mesh()
     yaw = trimesh.transformations.rotation_matrix(np.radians(30), [0, 0, 1])
-    yaw[:3, 3] = [0.46, 0.01, 0.003]
+    yaw[:3, 3] = [0.51, 0.01, 0.003]
     placed.apply_transform(yaw)
     platform = trimesh.creation.box((0.15, 0.15, 0.003))
-    platform.apply_translation([0.45, 0, 0.0015])
+    platform.apply_translation([0.5, 0, 0.0015])
     table = trimesh.creation.box((0.9, 0.8, 0.01))
-    table.apply_translation([0.45, 0, -0.005])
+    table.apply_translation([0.5, 0, -0.005])
     elevation = np.radians(40)
     true_poses = [
-        look_at(CENTER + 0.42 * np.array([np.cos(a) * np.cos(elevation), np.sin(a) * np.cos(elevation), np.sin(elevation)]), CENTER)
+        look_at(CENTER + 0.42 * np.array([np.cos(a) * np.cos(elevation), np.sin(a) * np.cos(elevation),
+                                          np.sin(elevation)]), CENTER)
         for a in np.radians([45, 135, 225, 315])
     ]
     cameras = [f"cam{i}" for i in range(4)]
@@ -101,15 +101,20 @@ def scene(tmp_path_factory):
     return block, true_poses, str(path), yaw
 
 
+# Camera-to-camera registration of partial views leaves more rotation than registering
+# each view to the complete mesh.
+MAX_DEG = {"reference_camera": 0.4, "block_mesh": 0.2}
+
+
 @pytest.mark.parametrize("method", ["reference_camera", "block_mesh"])
 def test_recovers_a_6_mm_08_degree_offset(scene, method):
     block, true_poses, mesh_path, block_pose = scene
-    out = calibrate(block, [mesh_path], CalibrateParams(method=method, region=REGION), seed=1)
+    out = calibrate(block, [mesh_path], CalibrateParams(method=method, anchor="reference"), seed=1)
     before = error(block["cams/cam2/pose"] @ np.linalg.inv(true_poses[2]))
     assert before == pytest.approx((6.0, 0.8), abs=0.01)
     for i, true in enumerate(true_poses):
         mm, deg = error(out["refined_poses"][i] @ np.linalg.inv(true))
-        assert mm < 0.6 and deg < 0.3, (method, i, mm, deg)
+        assert mm < 0.6 and deg < MAX_DEG[method], (method, i, mm, deg)
     per = out["attrs"]["per_camera"]
     assert per["cam2"]["correction_mm"] == pytest.approx(6.0, abs=0.6)
     assert per["cam2"]["correction_deg"] == pytest.approx(0.8, abs=0.3)
@@ -121,12 +126,25 @@ def test_recovers_a_6_mm_08_degree_offset(scene, method):
     assert np.allclose(out["refined_poses"], poses @ out["corrections_cam"])
     if method == "block_mesh":
         mm, deg = error(np.asarray(out["attrs"]["block_pose"]) @ np.linalg.inv(block_pose))
-        assert mm < 0.6 and deg < 0.3
+        assert mm < 0.6 and deg < 0.2
+
+
+def test_mean_anchor_keeps_the_cameras_right_on_average(scene):
+    block, true_poses, mesh_path, _ = scene
+    out = calibrate(block, [mesh_path], CalibrateParams(method="block_mesh", anchor="mean", joint_rounds=1), seed=1)
+    # The cameras agree with each other as well as with the reference anchor ...
+    errors = [out["refined_poses"][i] @ np.linalg.inv(true) for i, true in enumerate(true_poses)]
+    moved = np.array([e[:3, :3] @ CENTER + e[:3, 3] for e in errors])
+    assert np.linalg.norm(moved - moved.mean(axis=0), axis=1).max() < 0.0003
+    # ... and the corrections average to none: the 6 mm of camera 2 is shared by all four.
+    shifts = np.array([c[:3, :3] @ CENTER + c[:3, 3] - CENTER for c in out["corrections"]])
+    assert np.linalg.norm(shifts.mean(axis=0)) < 1e-6
+    assert np.linalg.norm(moved.mean(axis=0) - CENTER) == pytest.approx(1.5e-3, abs=0.4e-3)
 
 
 def test_deterministic_and_skip(scene):
     block, _, _, _ = scene
-    params = CalibrateParams(region=REGION, skip=["cam3"], joint_rounds=1)
+    params = CalibrateParams(skip=["cam3"], joint_rounds=1, start_offset=0)
     a, b = calibrate(block, [], params), calibrate(block, [], params)
     assert all(a[k].tobytes() == b[k].tobytes() for k in ("corrections", "corrections_cam", "refined_poses"))
     assert np.array_equal(a["corrections"][3], np.eye(4)) and a["attrs"]["per_camera"]["cam3"]["skipped"]
@@ -137,6 +155,12 @@ def test_camera_without_block_points_fails(scene):
     empty = dict(block)
     empty["cams/cam1/depth"] = np.zeros(SHAPE, np.float32)
     with pytest.raises(StageError, match=r"camera 'cam1' sees 0 block points in the region, need ≥ 200"):
-        calibrate(empty, [], CalibrateParams(region=REGION))
+        calibrate(empty, [], CalibrateParams())
     with pytest.raises(StageError, match="block_mesh needs the block's mesh"):
-        calibrate(block, [], CalibrateParams(method="block_mesh", region=REGION))
+        calibrate(block, [], CalibrateParams(method="block_mesh"))
+
+
+def test_implausible_correction_fails(scene):
+    block, _, _, _ = scene
+    with pytest.raises(StageError, match=r"implausible corrections \(mm, degrees\) \{'cam2': \(6\.\d, 0\.\d+\)\}"):
+        calibrate(block, [], CalibrateParams(max_correction_mm=3, start_offset=0, joint_rounds=0))

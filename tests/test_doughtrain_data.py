@@ -136,3 +136,24 @@ def test_augmentation_commutes_with_the_squeeze(published):
     a_moved = norm.action_to_metres(transform_action(torch.from_numpy(norm.action(a))[None], T.double(), m)[0].numpy())
     z0 = PLATFORM_CENTRE[2]
     assert np.allclose(squeeze(move(dense), a_moved, move(dense), z0), move(squeeze(dense, a, dense, z0)), atol=1e-9)
+
+
+def test_doughtrain_never_imports_the_engine():
+    """The published format is the contract: no module of doughtrain imports doughbuild or stages."""
+    import ast
+    from pathlib import Path
+
+    import doughtrain
+    for f in Path(doughtrain.__file__).parent.glob("*.py"):
+        for node in ast.walk(ast.parse(f.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else [])
+            assert not any(n.split(".")[0] in ("doughbuild", "stages") for n in names), f"{f.name} imports {names}"
+
+
+def test_per_sample_split_uses_state_split(tmp_path):
+    ds = load_dataset(write_synthetic(tmp_path, episodes=3, states_per_episode=4, n_points=32, n_dense=100,
+                                      test_episodes=1, sample_split=True))
+    assert ds.split_mode == "sample" and set(ds.split) == {"mixed"}
+    assert list(ds.state_split()) == ["train"] * 8 + ["test", "train", "test", "train"]
+    assert list(ds.transitions("test")) == [8, 10] and 9 in ds.transitions("train")

@@ -5,10 +5,10 @@ import pytest
 import torch
 
 from doughtrain.checkpoint import load_checkpoint, load_model, read_json
-from doughtrain.data import TrainingData, load_dataset
+from doughtrain.data import TrainingData, fit_normaliser, load_dataset
 from doughtrain.errors import RunError
-from doughtrain.models import (AutoEncoderConfig, DynamicsConfig, DynamicsModelConfig, MLPDecoderConfig,
-                               PointNetConfig)
+from doughtrain.models import (AutoEncoder, AutoEncoderConfig, DynamicsConfig, DynamicsModelConfig, MLPDecoderConfig,
+                               PointNet2Config, PointNetConfig, PointTransformerConfig, SetAbstraction)
 from doughtrain.synthetic import write_synthetic
 from doughtrain.train import AutoEncoderObjective, TrainConfig, fit_autoencoder, fit_dynamics
 
@@ -100,3 +100,26 @@ def test_strategy_b_freezes_the_autoencoder_and_c_tunes_it(dataset, ae_run, tmp_
 def test_bad_strategy_combinations(dataset, tmp_path, strategy, loss, ae, words):
     with pytest.raises(RunError, match=words):
         fit_dynamics(dataset, tmp_path / "x", strategy, loss, autoencoder=ae, cfg=_cfg(), progress=False)
+
+
+@pytest.mark.parametrize("encoder", ["pointnet2", "point-transformer"])
+def test_cached_neighbourhoods_match_on_the_fly(dataset, encoder):
+    tiny = {"pointnet2": PointNet2Config(16, (SetAbstraction(0.5, 0.3, (8,)), SetAbstraction(0.3, 0.6, (16,))), (16,), 8),
+            "point-transformer": PointTransformerConfig(16, (8, 16), (8, 8), 0.25, 6, 8)}[encoder]
+    ds = load_dataset(dataset)
+    model = AutoEncoder(AutoEncoderConfig(encoder, "mlp", tiny, MLPDecoderConfig(16, N, (16,))))
+    data = TrainingData.build(ds, "volumetric", fit_normaliser(ds, "volumetric"), torch.device("cpu"))
+    data.cache_neighbourhoods(model.encoder, chunk=3)
+    rows = torch.tensor([0, 5, 11, 17])
+    assert torch.equal(model.encoder(data.points[rows], data.neighbourhoods_of(rows)), model.encoder(data.points[rows]))
+
+
+def test_prediction_in_metres(dataset, ae_run, tmp_path):
+    run = fit_dynamics(dataset, tmp_path / "d", "B", "cd", autoencoder=ae_run, cfg=_cfg(steps=2), progress=False)
+    tm = load_model(run)
+    ds = load_dataset(dataset)
+    i = int(ds.transitions("test")[0])
+    pred = tm.predict(ds.volumetric[i], ds.action[i])
+    assert pred.shape == (N, 3)
+    assert np.linalg.norm(pred.mean(0) - ds.platform_centre) < 2 * tm.normaliser.scale   # metres, near the platform
+    assert tm.predict(ds.volumetric[[i, i]], ds.action[[i, i]]).shape == (2, N, 3)

@@ -43,7 +43,8 @@ def test_fills_the_l_shaped_footprint():
     assert in_footprint(grid, origin, res, probes).tolist() == [False, True, True, True, True]
     floor_points = out["floor_points"]
     assert np.all(floor_points[:, 2] == np.float32(0.003))
-    assert np.all(in_l(floor_points[:, :2].astype(np.float64)) | (cKDTree([[0.03, 0.03]]).query(floor_points[:, :2])[0] < 0.004))
+    near_notch_corner = cKDTree([[0.03, 0.03]]).query(floor_points[:, :2])[0] < 0.004
+    assert np.all(in_l(floor_points[:, :2].astype(np.float64)) | near_notch_corner)
     # Density matches the surface: one floor point per spacing² of footprint.
     spacing = out["attrs"]["spacing_mm"] / 1000
     assert abs(len(floor_points) * spacing**2 - L_AREA) / L_AREA < 0.15

@@ -9,8 +9,10 @@ from stages.fps import FpsParams, fps_shell, fps_volume
 def cloud(n=5000, seed=0):
     rng = np.random.default_rng(seed)
     # Uneven density, as the wrist cameras make it: a dense cap on a sparse block.
-    points = np.vstack([rng.uniform(0, 0.05, (n // 5, 3)), rng.uniform([0, 0, 0.045], [0.05, 0.05, 0.05], (n - n // 5, 3))])
-    return {"points": points.astype(np.float32), "colors": np.zeros((n, 3), np.uint8), "camera": np.zeros(n, np.int16), "attrs": {}}
+    sparse = rng.uniform(0, 0.05, (n // 5, 3))
+    dense = rng.uniform([0, 0, 0.045], [0.05, 0.05, 0.05], (n - n // 5, 3))
+    points = np.vstack([sparse, dense]).astype(np.float32)
+    return {"points": points, "colors": np.zeros((n, 3), np.uint8), "camera": np.zeros(n, np.int16), "attrs": {}}
 
 
 def test_samples_1024_distinct_points_evenly():

@@ -12,7 +12,8 @@ def cloud_of(colors, repeat=100):
     return {"points": np.zeros((n, 3), np.float32), "colors": colors, "camera": np.zeros(n, np.int16), "attrs": {}}
 
 
-GREEN, DARK_GREEN, GREY, WHITE, RED, BEIGE = (40, 180, 60), (20, 90, 30), (128, 128, 128), (250, 250, 250), (200, 30, 40), (250, 215, 195)
+GREEN, DARK_GREEN, GREY = (40, 180, 60), (20, 90, 30), (128, 128, 128)
+WHITE, RED, BEIGE = (250, 250, 250), (200, 30, 40), (250, 215, 195)
 
 
 def test_default_keeps_green_only():

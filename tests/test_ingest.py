@@ -3,12 +3,14 @@ on the simulated rig against its ground truth, and deprojection against Open3D."
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from stages.camera import deproject
@@ -19,6 +21,7 @@ from stages.bagio import bag_summary
 from tests.test_bagio import REAL, Msgs, write_bag
 
 TUM = REAL / "rgbd" / "tum"
+RIG_FPS = 3.0                # the rig's default image rate
 H, W = 6, 8
 K = np.array([[40.0, 0, 3.5], [0, 41.0, 2.5], [0, 0, 1]])
 FPS = 15.0
@@ -257,3 +260,112 @@ def test_tum_frame_deprojects_like_open3d():
     np.testing.assert_array_equal(cols, np.round(np.asarray(ref.colors) * 255).astype(np.uint8))
     only = o3d.geometry.PointCloud.create_from_depth_image(o3d.geometry.Image(depth_m), intr, depth_scale=1.0, depth_trunc=1e6)
     np.testing.assert_allclose(deproject(depth_m, intr.intrinsic_matrix), np.asarray(only.points), rtol=0, atol=1e-6)
+
+
+# --- the simulated rig ----------------------------------------------------------------------
+
+def rig_recording_spec() -> RecordingSpec:
+    """The rig's RECORDING_SPEC facts in this project's recording schema."""
+    from doughbuild.rig import RECORDING_SPEC as rig
+    cams = [{"name": name, "kind": c["mount"], "color": c["color_topic"], "depth": c["depth_topic"],
+             "camera_info": c["color_info_topic"], "depth_scale": c["depth_scale_m"], "depth_range": c["depth_range_m"]}
+            for name, c in rig["cameras"].items()]
+    r = rig["robot"]
+    robot = {"joint_states": r["joint_states_topic"], "tf": r["tf_topic"], "tf_static": r["tf_static_topic"],
+             "finger_joints": r["finger_joints"], "base_frame": r["base_frame"], "hand_frame": r["hand_frame"],
+             "tcp_frame": r["tcp_frame"]}
+    # the rig states how far each PC's clock runs ahead; the spec wants what to add
+    offsets = {f"{bag}.bag": -b["clock_offset_s"] for bag, b in rig["bags"].items() if b["clock_offset_s"]}
+    return RecordingSpec(cameras=cams, robot=robot, clock_offsets=offsets)
+
+
+@functools.lru_cache(maxsize=None)
+def _simulate(root: Path) -> dict:
+    from doughbuild.rig import simulate
+    return simulate(root, episodes=2, seed=1, resolution=(96, 72), fps=RIG_FPS)
+
+
+def simulated_rig(tmp_path_factory) -> tuple[Path, dict]:
+    """Two small episodes of the rig, simulated once per test session (test_keyframes shares them)."""
+    root = tmp_path_factory.getbasetemp() / "rig"
+    return root, _simulate(root)
+
+
+@pytest.fixture(scope="session")
+def rig(tmp_path_factory):
+    return simulated_rig(tmp_path_factory)
+
+
+def rig_episode(root: Path, summary: dict, i: int):
+    e = summary["episodes"][i]
+    bags = sorted(str(root / f) for f in e["files"].values())
+    session = next(s for s in summary["sessions"] if s["name"] == e["session"])
+    calibration = sorted(str(root / f) for f in session["calibration"])
+    return e["name"], bags, calibration, np.load(root / e["ground_truth"])
+
+
+def _points_in_base(out, cam, pose):
+    pts = deproject(out[f"cams/{cam}/depth"], out[f"cams/{cam}/K"])
+    return pts @ pose[:3, :3].T + pose[:3, 3]
+
+
+def test_rig_frames_deproject_onto_the_true_dough(rig):
+    """Every state and camera: decoded depth, intrinsics, the chosen frame and the pose chain
+    (static calibration; tf at the frame stamp for wrist cameras, across pc2's clock offset)
+    put the dough where the ground truth has it. The true extrinsics replace the published
+    ones (which carry injected 5-15 mm errors) so that millimetres mean something."""
+    from doughbuild.rig import PLATFORM
+    from stages.keyframes import KeyframeParams, keyframes
+    root, summary = rig
+    spec_ = rig_recording_spec()
+    name, bags, calibration, gt = rig_episode(root, summary, 0)
+    kf = keyframes(bags, KeyframeParams(recording=spec_), {"episode": name})
+    params = IngestParams(recording=spec_, max_skew=0.5 / RIG_FPS + 0.01)
+    cx, cy = PLATFORM["center_xy"]
+    hx, hy = np.array(PLATFORM["size_xy"]) / 2
+    top = PLATFORM["top_z"]
+    for k in range(len(kf["times"])):
+        out = ingest(bags, calibration, kf, {"episode": name, "state": str(k)}, params)
+        tree = cKDTree(gt["surface_points"][k])
+        kinds = dict(zip(out["attrs"]["cameras"], out["attrs"]["kinds"]))
+        for i, cam in enumerate(gt["camera_names"]):
+            published, true = gt["extrinsics_published"][i], gt["extrinsics_true"][i]
+            pose = out[f"cams/{cam}/pose"]
+            if kinds[cam] == "static":
+                np.testing.assert_allclose(pose, published, atol=1e-9)
+                pose_true = true
+            else:
+                pose_true = pose @ np.linalg.inv(published) @ true     # base <- hand at the stamp, then the truth
+            world = _points_in_base(out, cam, pose_true)
+            # dough only: inside the platform, above its top (the rod is small; fingers hover higher)
+            keep = ((np.abs(world[:, 0] - cx) < hx) & (np.abs(world[:, 1] - cy) < hy)
+                    & (world[:, 2] > top + 0.004) & (world[:, 2] < top + 0.08))
+            assert keep.sum() >= 50, (k, cam)
+            assert np.median(tree.query(world[keep])[0]) < 0.0015, (k, cam)
+
+
+def test_rig_block_take(rig):
+    root, summary = rig
+    session = summary["sessions"][0]
+    bags = sorted(str(root / f) for f in session["block_bags"].values())
+    calibration = sorted(str(root / f) for f in session["calibration"])
+    out = ingest_block(bags, calibration, IngestParams(recording=rig_recording_spec(), max_skew=0.5 / RIG_FPS + 0.01),
+                       {"session": session["name"]})
+    assert out["attrs"]["cameras"] == ["cam1", "cam2", "cam3", "cam4", "cam5", "cam6"]
+    for cam in out["attrs"]["cameras"]:
+        assert np.count_nonzero(out[f"cams/{cam}/depth"]) > 0
+        assert out[f"cams/{cam}/color"].shape == out[f"cams/{cam}/depth"].shape + (3,)
+
+
+def test_realsense_device_bag_stamps_on_another_clock_fail_clearly(tmp_path):
+    """rs-record bags stamp images with the device clock (~360 s) but record them from 0 s:
+    the frame search reports the gap instead of pairing unrelated times."""
+    from tests.test_bagio import REALSENSE
+    write_calibration(tmp_path, "d435", False, [0, 0, 0.5], Rotation.identity())
+    cam = {"name": "d435", "color": "/device_0/sensor_1/Color_0/image/data",
+           "depth": "/device_0/sensor_0/Depth_0/image/data", "camera_info": "/device_0/sensor_0/Depth_0/info/camera_info",
+           "depth_scale": "/device_0/sensor_0/option/Depth Units/value"}
+    params = IngestParams(recording=RecordingSpec(cameras=[cam]))
+    with pytest.raises(StageError, match=r"session 's1': camera d435: nearest frame on /device_0/sensor_0/Depth_0/image/data "
+                                         r"in .*librealsense_single_depth_color_640x480.bag is \+360\.\d+ s from the key frame"):
+        ingest_block([str(REALSENSE)], [str(tmp_path / "d435.yaml")], params, {"session": "s1"})

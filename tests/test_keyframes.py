@@ -13,6 +13,7 @@ from stages.errors import StageError
 from stages.keyframes import KeyframeParams, detect_grasps, keyframes
 from stages.recording import RecordingSpec
 from tests.test_bagio import EMPTY, Msgs, write_bag
+from tests.test_ingest import rig_episode, rig_recording_spec, simulated_rig
 
 TCP_OFFSET = 0.1034          # panda_hand -> panda_hand_tcp along the hand z axis (URDF)
 ARM = [f"panda_joint{i}" for i in range(1, 8)]
@@ -148,8 +149,9 @@ def test_noise_free_grasps_are_exact(tmp_path):
 
 
 def test_noisy_robot_state_within_tolerance(tmp_path):
-    # 0.1 mm per finger joint and per hand coordinate, tf sampled between the joint states
-    truth, _, _ = write_robot_bag(tmp_path / "pc1.bag", PLANS, finger_noise=1e-4, hand_noise=1e-4, tf_phase=0.004, seed=3)
+    # 0.1 mm per finger joint, 50 um per hand coordinate (tf from joint encoders is steadier
+    # still), tf sampled between the joint states
+    truth, _, _ = write_robot_bag(tmp_path / "pc1.bag", PLANS, finger_noise=1e-4, hand_noise=5e-5, tf_phase=0.004, seed=3)
     out = keyframes([str(tmp_path / "pc1.bag")], KeyframeParams(), {"episode": "e1"})
     assert out["attrs"]["n_grasps"] == len(PLANS) and out["attrs"]["n_states"] == len(PLANS) + 1
     assert_actions_match(out["actions"], truth)
@@ -175,14 +177,14 @@ def test_no_grasp_gives_width_statistics(tmp_path):
 def test_recording_that_ends_before_the_hover(tmp_path):
     write_robot_bag(tmp_path / "pc1.bag", PLANS[:1], end_hover=0.05)
     with pytest.raises(StageError, match=r"no hover frame after grasp 1 \(t=.*\): need the hand still \(< 0.005 m/s\) "
-                                         r"for 0.2 s at >= 0.02 m above its grasp height; there it rises at most 0.18"):
+                                         r"for 0.4 s at >= 0.02 m above its grasp height; there it rises at most 0.18"):
         keyframes([str(tmp_path / "pc1.bag")], KeyframeParams(), {"episode": "e1"})
 
 
 def test_missing_finger_joints_and_empty_bag(tmp_path):
     write_robot_bag(tmp_path / "pc1.bag", PLANS[:1])
     spec = RecordingSpec(robot={"finger_joints": ["gripper_left", "gripper_right"]})
-    with pytest.raises(StageError, match=r"no /joint_states message .* carries all of \['gripper_left', "
+    with pytest.raises(StageError, match=r"no /joint_states message .* carries positions of all of \['gripper_left', "
                                          r"'gripper_right'\]; joint names seen: \['panda_finger_joint1'"):
         keyframes([str(tmp_path / "pc1.bag")], KeyframeParams(recording=spec), {"episode": "e1"})
     with pytest.raises(StageError, match=r"episode 'e1': topic '/joint_states' not found: the bags "
@@ -201,3 +203,17 @@ def test_detect_grasps_rejects_slow_creep():
     # the same closing while the hand moves (a width change in transit) is no grasp
     grasps, rejected = detect_grasps(t, w, t < 6, KeyframeParams(accel_eps=0.0))
     assert grasps == [] and rejected["hand_moving"] == 1
+
+
+def test_rig_episodes_match_ground_truth(tmp_path_factory):
+    from doughbuild.rig.trajectory import HOVER_S
+    root, summary = simulated_rig(tmp_path_factory)
+    params = KeyframeParams(recording=rig_recording_spec())
+    for i in range(len(summary["episodes"])):
+        name, bags, _, gt = rig_episode(root, summary, i)
+        out = keyframes(bags, params, {"episode": name})
+        assert out["attrs"]["n_states"] == len(gt["state_times"]) == len(gt["actions"]) + 1
+        assert_actions_match(out["actions"], gt["actions"].astype(np.float64))
+        # every state time lies in its still hover (the truth marks the hover's middle)
+        assert np.all(np.abs(out["times"] - gt["state_times"]) < HOVER_S / 2)
+        assert np.all(np.abs(out["grasp_start"] - gt["grasp_start_times"]) <= 0.0051)    # 200 Hz samples

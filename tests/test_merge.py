@@ -17,7 +17,8 @@ def test_matches_open3d_on_a_real_kinect_frame():
     depth = cv2.imread(str(TUM / "TUM_depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 5000
     color = cv2.imread(str(TUM / "TUM_color.png"))[..., ::-1].copy()
     intrinsic = o3d.io.read_pinhole_camera_intrinsic(str(TUM / "camera_primesense.json"))
-    art = ingest({"kinect": ("static", {"depth": depth, "color": color, "K": intrinsic.intrinsic_matrix, "pose": np.eye(4)})})
+    arrays = {"depth": depth, "color": color, "K": intrinsic.intrinsic_matrix, "pose": np.eye(4)}
+    art = ingest({"kinect": ("static", arrays)})
     ours = merge(art, MergeParams(depth_range={"static": (0.0, 100.0)}))
     theirs = o3d.geometry.PointCloud.create_from_rgbd_image(
         o3d.geometry.RGBDImage.create_from_color_and_depth(

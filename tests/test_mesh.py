@@ -49,8 +49,9 @@ def test_alpha_schedule_rejects_the_hollow_skin_then_accepts():
 
 
 def test_fallback_order_and_failure_lists_every_attempt():
-    params = MeshParams(methods=["alpha", "poisson"], alphas=[0.004], max_cloud_to_mesh=1e-6)
-    with pytest.raises(StageError, match=r"mesh: no reconstruction of 1024 points accepted \(alpha 0.004: .*; poisson 6: .*\)"):
+    params = MeshParams(methods=["alpha", "poisson"], alphas=[0.004], max_cloud_to_mesh=1e-3)
+    expected = r"mesh: no reconstruction of 1024 points accepted \(alpha 0.004: .*; poisson 6: .*\)"
+    with pytest.raises(StageError, match=expected):
         mesh(shell(SPHERE), params)
     out = mesh(shell(SPHERE), MeshParams(methods=["alpha", "poisson"], alphas=[0.004]))
     assert out["attrs"]["method"] == "poisson" and len(out["attrs"]["attempts"]) == 2

@@ -13,7 +13,8 @@ def noisy_sphere(n=3000, n_far=30, seed=0):
     far = far[np.linalg.norm(far, axis=1) > 0.06]
     points = np.vstack([surface, far]).astype(np.float32)
     m = len(points)
-    cloud = {"points": points, "colors": np.full((m, 3), 7, np.uint8), "camera": np.arange(m, dtype=np.int16), "attrs": {}}
+    colors, camera = np.full((m, 3), 7, np.uint8), np.arange(m, dtype=np.int16)
+    cloud = {"points": points, "colors": colors, "camera": camera, "attrs": {}}
     return cloud, n
 
 

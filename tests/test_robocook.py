@@ -60,7 +60,8 @@ def test_robocook_capture_matches_their_dense_cloud():
     ours_to_theirs = chamfer_mm(ours, theirs)
     print(
         f"\nRoboCook alphabet_B_000/000: Chamfer(our dense {len(ours)} pts, their dense {len(theirs)} pts) "
-        f"= {ours_to_theirs:.2f} mm (mean NN distance each way, averaged, non-squared); sampling floor {floor_mm:.2f} mm; "
+        f"= {ours_to_theirs:.2f} mm (mean NN distance each way, averaged, non-squared); "
+        f"sampling floor {floor_mm:.2f} mm; "
         f"our volume {surface_mesh['attrs']['volume_m3'] * 1e6:.1f} cm³; "
         f"1024-pt volumetric vs theirs {chamfer_mm(volume['points'].astype(np.float64), theirs):.2f} mm"
     )

@@ -22,7 +22,7 @@ from .spec import CAMERA_KIND, CAMERAS, DEPTH_RANGE_M, PLATFORM, STATIC_CAMERAS
 HFOV_DEG = {"d435i": 69.4, "d405": 87.0}  # colour sensor horizontal field of view
 STATIC_LAYOUT = {"azimuth_deg": (45, 135, 225, 315), "horizontal_m": 0.27, "height_m": 0.26, "target_z": 0.02}
 # Wrist mounts in the panda_hand frame (hand z points along the fingers).
-WRIST_LAYOUT = {"cam5": (0.065, 0.0, 0.015), "cam6": (-0.065, 0.0, 0.015), "target": (0.0, 0.0, 0.24)}
+WRIST_LAYOUT = {"cam5": (0.07, 0.0, 0.05), "cam6": (-0.07, 0.0, 0.05), "target": (0.0, 0.0, 0.24)}
 SESSION_JITTER = {"static": (0.008, np.radians(1.5)), "wrist": (0.002, np.radians(1.0))}  # (m, rad)
 
 

@@ -3,7 +3,7 @@
 Play-Doh barely springs back, so a grasp is modelled as pure displacement:
 
 1. Every dough voxel inside the volume the fingers sweep while closing from the
-   open width to the minimum width is removed (n voxels).
+   open width to the minimum width (inflated by half a voxel) is removed (n voxels).
 2. The same n voxels are added back in the free cells "cheapest" to reach from
    where the material was: cost = distance to the removed voxels
    + 0.5 x how far the cell lies outward of the closed fingers along the closing
@@ -50,7 +50,9 @@ def squeeze(grid: Grid, occupancy: np.ndarray, grasp: Grasp, rng: np.random.Gene
     box = _search_box(grid, grasp)
     local = occ[box]  # a view: edits write through to occ
     q = _tcp_coordinates(grid, box, grasp)
-    swept = finger_region(q, grasp.width_open, grasp.width_min)
+    # Inflated by half a voxel so the surface meshed from the voxels, not just the
+    # voxel centres, stays out of the fingers.
+    swept = finger_region(q, grasp.width_open, grasp.width_min, clearance=grid.voxel / 2)
     removed = local & swept
     n = int(removed.sum())
     if n == 0:

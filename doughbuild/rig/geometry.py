@@ -51,15 +51,6 @@ def quat_xyzw(R: np.ndarray) -> np.ndarray:
     return np.where(q[..., 3:] < 0, -q, q)
 
 
-def matrix_from_xyz_quat(xyz, quat_xyzw_) -> np.ndarray:
-    return make_T(Rotation.from_quat(quat_xyzw_).as_matrix(), xyz)
-
-
-def rotation_angle(R: np.ndarray) -> float:
-    """Angle (radians) of the rotation R."""
-    return float(np.linalg.norm(Rotation.from_matrix(R).as_rotvec()))
-
-
 def look_at(eye, target, down_hint) -> np.ndarray:
     """Camera-to-parent transform of a camera at ``eye`` looking at ``target``.
 

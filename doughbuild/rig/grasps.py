@@ -29,7 +29,6 @@ TOP_Z = FINGER_JOINT_Z - HAND_TCP_OFFSET  # -0.045
 
 MAX_TILT = np.radians(10)
 TIP_HEIGHT = (0.002, 0.012)  # lowest fingertip point above the platform top, m
-WIDTH_OPEN = (0.05, MAX_FINGER_WIDTH)
 MIN_WIDTH = 0.008
 MIN_CLOSING = 0.015  # the fingers close by at least this much
 DISPLACED_FRACTION = (0.03, 0.20)

@@ -8,14 +8,9 @@ interpolates joints; ``/tf`` is then FK of the published ``/joint_states``, the 
 from __future__ import annotations
 
 import numpy as np
-
 from scipy.spatial.transform import Rotation
 
 from .geometry import make_T, rot_z, rpy, translation
-
-ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
-FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
-LINKS = tuple(f"panda_link{i}" for i in range(8))  # panda_link0 .. panda_link7
 
 # (xyz, rpy) of panda_joint1..7 relative to the parent link; every axis is +z.
 _JOINT_ORIGINS = [

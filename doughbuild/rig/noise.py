@@ -71,9 +71,11 @@ def noisy_depth(model: NoiseModel, kind: str, depth_range, z: np.ndarray, cos_vi
     z = z + model.depth_sigma(kind, z) * (np.float32(np.sqrt(1 - a * a)) * white + np.float32(a) * smooth)
 
     lo, hi = model.grazing_cos
-    p_hole = np.clip((hi - cos_view) / (hi - lo), 0, 1)
-    p_zero = 1 - (1 - p_hole) * (1 - model.dropout)  # grazing holes or random dropout
-    keep = hit & (rng.random((h, w), dtype=np.float32) >= p_zero) & (z >= depth_range[0]) & (z <= depth_range[1])
+    p_zero = np.clip((hi - cos_view) / (hi - lo), 0, 1)  # grazing holes
+    keep = hit & (z >= depth_range[0]) & (z <= depth_range[1])
+    maybe = np.flatnonzero(p_zero > 0)  # draw only where a hole is possible
+    keep.flat[maybe] &= rng.random(len(maybe), dtype=np.float32) >= p_zero.flat[maybe]
+    keep.flat[rng.integers(0, z.size, rng.binomial(z.size, model.dropout))] = False
     return np.where(keep, np.round(z * 1000), 0).astype(np.uint16)
 
 
@@ -90,9 +92,11 @@ def _flying_pixels(model: NoiseModel, z: np.ndarray, hit: np.ndarray, rng) -> np
         wider = d > gap[here]
         gap[here] = np.where(wider, d, gap[here])
         other[here] = np.where(wider, z[there], other[here])
-    edge = (gap > model.flying_edge_m) & (rng.random(z.shape, dtype=np.float32) < model.flying_prob)
-    mix = rng.random(z.shape, dtype=np.float32)
-    return np.where(edge, z + mix * (other - z), z)
+    edge = np.flatnonzero(gap > model.flying_edge_m)
+    edge = edge[rng.random(len(edge)) < model.flying_prob]
+    out = z.copy()
+    out.flat[edge] += rng.random(len(edge)).astype(np.float32) * (other.flat[edge] - z.flat[edge])
+    return out
 
 
 def noisy_colour(model: NoiseModel, cam: CameraNoise, rgb: np.ndarray, rng) -> np.ndarray:

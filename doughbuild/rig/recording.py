@@ -101,14 +101,16 @@ def record(directory: Path, start_ns: int, motion: Motion, world_at: Callable[[f
 
 class _CachedRenderer:
     """Renders frames, reusing ray casts where nothing moved: a static camera's
-    view of the world per dough state, and every camera's whole view while the
-    robot holds still (hovering, holding the grasp)."""
+    rays and view of the world per dough state, and every camera's whole view
+    while the robot holds still (hovering, holding the grasp).  Noise is always
+    drawn afresh."""
 
     def __init__(self, rig: Rig):
         self.rig = rig
-        self._robot: tuple[bytes, Scene, np.ndarray] | None = None
+        self._robot: tuple[bytes, Scene, np.ndarray] | None = None  # (pose key, scene, panda_link0 <- hand)
+        self._static_rays: dict[int, np.ndarray] = {}
         self._world_hits: dict[tuple[int, Scene], Hits] = {}
-        self._last: dict[int, tuple[tuple, Hits]] = {}  # camera -> (what it saw, hits)
+        self._last: dict[int, tuple[tuple, Hits]] = {}  # camera -> ((pose key, world), hits)
 
     def frame(self, c: int, q: np.ndarray, width: float, world: Scene, rng):
         cam = self.rig.cameras[c]
@@ -118,21 +120,25 @@ class _CachedRenderer:
             T_hand = links[6] @ kinematics.T_LINK7_HAND
             self._robot = (key, Scene(robot_meshes(links, T_hand, width)), T_hand)
         _, robot, T_hand = self._robot
-        T_base_cam = cam.T_parent_cam if cam.static else T_hand @ cam.T_parent_cam
-        rays = camera_rays(cam, T_base_cam)
-        seen = (key, world)
-        if c in self._last and self._last[c][0] == seen:
-            hits = self._last[c][1]
+        if cam.static:
+            T_base_cam = cam.T_parent_cam
+            if c not in self._static_rays:
+                self._static_rays[c] = camera_rays(cam, T_base_cam)
+            rays = self._static_rays[c]
         else:
-            if not cam.static:
-                world_hits = world.cast(rays)
-            else:
-                if (c, world) not in self._world_hits:
-                    self._world_hits[(c, world)] = world.cast(rays)
-                world_hits = self._world_hits[(c, world)]
-            hits = world_hits.nearest(cast_in_view(robot, cam, T_base_cam, rays))
-            self._last[c] = (seen, hits)
-        return image(cam, rays, hits, self.rig.noise, self.rig.camera_noise[c], rng)
+            T_base_cam = T_hand @ cam.T_parent_cam
+            rays = camera_rays(cam, T_base_cam)
+        if self._last.get(c, (None,))[0] != (key, world):
+            hits = self._world_view(c, world, rays).nearest(cast_in_view(robot, cam, T_base_cam, rays))
+            self._last[c] = ((key, world), hits)
+        return image(cam, rays, self._last[c][1], self.rig.noise, self.rig.camera_noise[c], rng)
+
+    def _world_view(self, c: int, world: Scene, rays: np.ndarray) -> Hits:
+        if not self.rig.cameras[c].static:
+            return world.cast(rays)
+        if (c, world) not in self._world_hits:
+            self._world_hits[(c, world)] = world.cast(rays)
+        return self._world_hits[(c, world)]
 
 
 def _tf_transforms(joints: np.ndarray, widths: np.ndarray) -> np.ndarray:

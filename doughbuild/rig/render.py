@@ -20,13 +20,15 @@ import open3d as o3d
 
 from .cameras import Camera
 from .noise import CameraNoise, NoiseModel, noisy_colour, noisy_depth
-from .scene import MATERIALS, Mesh
+from .scene import MATERIALS, Mesh, merge
 
 MATERIAL_NAMES = tuple(MATERIALS)
-ALBEDO = np.array([MATERIALS[m] for m in MATERIAL_NAMES], np.float32)
 LIGHT = (np.array([-0.3, 0.2, 1.0]) / np.linalg.norm([-0.3, 0.2, 1.0])).astype(np.float32)
 AMBIENT, DIFFUSE = 0.45, 0.55
-BACKGROUND = np.array([0.15, 0.15, 0.17], np.float32)  # rays that hit nothing
+BACKGROUND = np.array([0.15, 0.15, 0.17])  # rays that hit nothing
+# Albedo per material index; the last row serves misses (material -1, normal 0,
+# so shade = AMBIENT) and is scaled to come out as BACKGROUND.
+ALBEDO = np.array([MATERIALS[m] for m in MATERIAL_NAMES] + [BACKGROUND / AMBIENT], np.float32)
 DOUGH = MATERIAL_NAMES.index("dough")
 
 
@@ -49,20 +51,24 @@ class Hits:
 
 
 class Scene:
-    """Triangle meshes with one material each, ready for ray casting."""
+    """Triangle meshes with one material each, ready for ray casting.  A material
+    may come as several pieces; ``pieces`` keeps their vertices for screen bounds."""
 
-    def __init__(self, meshes: dict[str, Mesh]):
+    def __init__(self, meshes: dict[str, Mesh | list[Mesh]]):
         self._scene = o3d.t.geometry.RaycastingScene()
         self._material = {}
-        for material, mesh in meshes.items():
+        self.pieces = []
+        for material, parts in meshes.items():
+            parts = parts if isinstance(parts, list) else [parts]
+            mesh = merge(parts)
             gid = self._scene.add_triangles(
                 o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32))
             )
             self._material[gid] = MATERIAL_NAMES.index(material)
+            self.pieces += [p.vertices for p in parts]
         self._lookup = np.full(max(self._material) + 2, -1)  # the last slot catches INVALID_ID
         for gid, m in self._material.items():
             self._lookup[gid] = m
-        self.vertices = np.vstack([m.vertices for m in meshes.values()])
 
     def cast(self, rays: np.ndarray) -> Hits:
         hit = self._scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)))
@@ -79,22 +85,25 @@ def camera_rays(camera: Camera, T_base_cam: np.ndarray) -> np.ndarray:
 
 
 def cast_in_view(scene: Scene, camera: Camera, T_base_cam: np.ndarray, rays: np.ndarray) -> Hits:
-    """Cast only the rays inside the image bounding box of ``scene``'s vertices
-    (all rays if any vertex is behind the camera)."""
+    """Cast only the rays inside the image bounding boxes of ``scene``'s pieces
+    (a piece reaching behind the camera takes the whole image)."""
     T_cam_base = np.linalg.inv(T_base_cam)
-    p = np.einsum("ij,kj->ik", scene.vertices, T_cam_base[:3, :3]) + T_cam_base[:3, 3]
-    if (p[:, 2] <= 1e-3).any():
-        return scene.cast(rays)
-    u = camera.K[0, 0] * p[:, 0] / p[:, 2] + camera.K[0, 2]
-    v = camera.K[1, 1] * p[:, 1] / p[:, 2] + camera.K[1, 2]
-    u0, u1 = np.clip([int(np.floor(u.min())), int(np.ceil(u.max())) + 1], 0, camera.width)
-    v0, v1 = np.clip([int(np.floor(v.min())), int(np.ceil(v.max())) + 1], 0, camera.height)
+    mask = np.zeros((camera.height, camera.width), bool)
+    for vertices in scene.pieces:
+        p = np.einsum("ij,kj->ik", vertices, T_cam_base[:3, :3]) + T_cam_base[:3, 3]
+        if (p[:, 2] <= 1e-3).any():
+            mask[:] = True
+            break
+        u = camera.K[0, 0] * p[:, 0] / p[:, 2] + camera.K[0, 2]
+        v = camera.K[1, 1] * p[:, 1] / p[:, 2] + camera.K[1, 2]
+        u0, u1 = np.clip([int(np.floor(u.min())), int(np.ceil(u.max())) + 1], 0, camera.width)
+        v0, v1 = np.clip([int(np.floor(v.min())), int(np.ceil(v.max())) + 1], 0, camera.height)
+        mask[v0:v1, u0:u1] = True
     hits = Hits.misses(len(rays))
-    if u0 >= u1 or v0 >= v1:
-        return hits
-    index = (np.arange(v0, v1)[:, None] * camera.width + np.arange(u0, u1)).ravel()
-    part = scene.cast(rays[index])
-    hits.t[index], hits.material[index], hits.normal[index] = part.t, part.material, part.normal
+    index = np.flatnonzero(mask)
+    if len(index):
+        part = scene.cast(rays[index])
+        hits.t[index], hits.material[index], hits.normal[index] = part.t, part.material, part.normal
     return hits
 
 
@@ -104,7 +113,7 @@ def image(camera: Camera, rays: np.ndarray, hits: Hits, model: NoiseModel, cam_n
     hit = hits.material >= 0
     cos_view = np.abs(np.einsum("ij,ij->i", hits.normal, dirs)) / camera.ray_lengths
     shade = AMBIENT + DIFFUSE * np.abs(np.einsum("ij,j->i", hits.normal, LIGHT))
-    colour = np.where(hit[:, None], ALBEDO[hits.material] * shade[:, None], BACKGROUND)
+    colour = ALBEDO[hits.material] * shade[:, None]
     dough = np.flatnonzero(hits.material == DOUGH)
     colour[dough] *= _dough_texture(rays[dough, :3] + hits.t[dough, None] * dirs[dough])[:, None]
 

@@ -166,12 +166,13 @@ def finger_axes_y(width: float) -> tuple[float, float]:
     return offset, -offset
 
 
-def robot_meshes(links: np.ndarray, T_base_hand: np.ndarray, width: float) -> dict[str, Mesh]:
-    """Visible robot parts for one configuration: ``links`` are the panda_link1..7
+def robot_meshes(links: np.ndarray, T_base_hand: np.ndarray, width: float) -> dict[str, list[Mesh]]:
+    """Visible robot parts for one configuration, as separate pieces per material
+    (the renderer bounds each piece on screen); ``links`` are the panda_link1..7
     poses (7, 4, 4); the arm is drawn as cylinders between joint origins."""
     gripper = [box((-0.03, -0.1, 0.0), (0.03, 0.1, FINGER_JOINT_Z))]
     for y in finger_axes_y(width):
         gripper.append(cylinder(FINGER_RADIUS, FINGER_LENGTH).transformed(make_T(np.eye(3), (0, y, FINGER_JOINT_Z))))
     points = [np.zeros(3), *links[:, :3, 3], T_base_hand[:3, 3]]
     arm = [cylinder_between(a, b, ARM_LINK_RADIUS) for a, b in zip(points[:-1], points[1:]) if np.linalg.norm(b - a) > 0.01]
-    return {"gripper": merge(gripper).transformed(T_base_hand), "arm": merge(arm)}
+    return {"gripper": [m.transformed(T_base_hand) for m in gripper], "arm": arm}

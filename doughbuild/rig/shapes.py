@@ -1,7 +1,7 @@
 """Hand-made initial dough shapes.
 
 Each shape is a 2-D outline (a signed distance function, mm, negative inside),
-extruded to a height of 3-4 cm with a rounded top edge (6 mm fillet) and a
+extruded to a height of 2.8-3.8 cm with a rounded top edge (6 mm fillet) and a
 slightly rounded bottom edge (2 mm), then scaled in the plane so the voxelised
 volume is ``TARGET_VOLUME`` (130 cm^3, i.e. 168 g of Play-Doh).  Outlines are
 unions of rounded boxes, discs, an ellipse, an arc and a polygon, joined with a
@@ -154,7 +154,7 @@ def make_shape(name: str, grid: Grid, rng: np.random.Generator) -> np.ndarray:
         sdf_world = sdf(xy_mm @ R / scale + anchor) * scale
         occupancy = _occupancy(grid, sdf_world.reshape(x.shape), height)
         footprint = np.argwhere(occupancy.any(2))
-        m = EDGE_MARGIN_MM
+        m = round(EDGE_MARGIN_MM / (grid.voxel * 1000))
         if footprint.min() >= m and (footprint.max(0) < np.array(grid.shape[:2]) - m).all():
             return occupancy
     raise ValueError(f"shape {name!r} does not fit on the platform with its rod inside; shrink it in SHAPES")

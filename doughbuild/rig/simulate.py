@@ -18,7 +18,11 @@ take) + 10 min per episode within it."""
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+import sys
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Callable
 
@@ -47,6 +51,7 @@ BLOCK_TAKE_S = 3.0
 BLOCK_HOVER_HEIGHT = 0.14  # TCP above the platform top during the block take
 BLOCK_HOVER_WIDTH = 0.06
 SUMMARY_VERSION = 1
+MAX_WORKERS = 4  # each worker holds ~0.5 GB
 
 # Purposes of the random streams, so adding one never shifts another.
 _CAMERAS, _EPISODE, _RECORDING, _GROUND_TRUTH = range(4)
@@ -61,19 +66,21 @@ def simulate(
     fps: float = DEFAULT_FPS,
     grasps: tuple[int, int] = (3, 5),
     progress: Callable[[str], None] | None = None,
+    workers: int | None = None,
 ) -> dict:
     """Simulate ``episodes`` episodes in each of ``sessions`` sessions into ``outdir``.
 
     ``resolution`` is (width, height) of every camera, ``fps`` the image rate
     (robot state is always 200 Hz), ``grasps`` the inclusive range of grasps per
-    episode.  Returns a JSON-able summary (see the keys below)."""
+    episode.  Recordings are rendered by ``workers`` processes (default: one per
+    CPU, at most MAX_WORKERS); the output does not depend on it.  Returns a
+    JSON-able summary."""
     _check_arguments(episodes, sessions, seed, resolution, fps, grasps)
     outdir = Path(outdir)
     say = progress or (lambda message: None)
     started = time.perf_counter()
     model = NoiseModel()
-    static = static_meshes()
-    summary_sessions, summary_episodes = [], []
+    summary_sessions, tasks = [], []
 
     for s in range(sessions):
         session = f"s{s:02d}"
@@ -85,35 +92,28 @@ def simulate(
         calib_dir = outdir / "calibration" / session
         for name, T in calibration.published.items():
             calib.write_yaml(calib_dir / f"{name}.yaml", name, T)
-
-        say(f"{session}: calibration block take")
         block_pose = _block_pose(rng)
         block_mesh().write_ply(calib_dir / "block.ply")
-        world = Scene({**static, "block": block_mesh().transformed(block_pose)})
-        hover = make_T(tcp_rotation(0.0, np.zeros(3)), [*PLATFORM["center_xy"], PLATFORM["top_z"] + BLOCK_HOVER_HEIGHT])
-        session_ns = (EPOCH_S + s * SESSION_SPACING_S) * 10**9
-        block_bags = record(calib_dir / "block", session_ns, Motion.solve(plan_hover(hover, BLOCK_HOVER_WIDTH, BLOCK_TAKE_S)),
-                            lambda t: world, rig, (seed, s, 0, _RECORDING))
         groundtruth.write_session(outdir / "ground_truth" / f"{session}_calibration.npz", block_pose, true,
                                   calibration.published, calibration.bad_camera)
+        session_ns = (EPOCH_S + s * SESSION_SPACING_S) * 10**9
+        tasks.append((_block_take, (outdir, session, (seed, s, 0), session_ns, rig, block_pose)))
         summary_sessions.append({
             "name": session,
             "calibration": sorted(str(p.relative_to(outdir)) for p in calib_dir.glob("*.yaml")),
             "block_mesh": str((calib_dir / "block.ply").relative_to(outdir)),
-            "block_bags": {b: str(info["path"].relative_to(outdir)) for b, info in block_bags.items()},
             "bad_camera": calibration.bad_camera,
         })
-
         for e in range(episodes):
             index = s * episodes + e
-            name = f"{session}_e{index:03d}"
-            t0 = time.perf_counter()
-            info = _episode(outdir, session, name, (seed, s, index), session_ns + (e + 1) * EPISODE_SPACING_S * 10**9,
-                            rig, static, grasps, true, calibration.published)
-            info["seconds"] = round(time.perf_counter() - t0, 3)
-            say(f"{name}: {info['shape']}, {info['n_grasps']} grasps, {info['bytes'] / 1e6:.1f} MB, {info['seconds']:.1f} s")
-            summary_episodes.append(info)
+            start_ns = session_ns + (e + 1) * EPISODE_SPACING_S * 10**9
+            tasks.append((_episode, (outdir, session, f"{session}_e{index:03d}", (seed, s, index), start_ns, rig,
+                                     tuple(grasps), true, calibration.published)))
 
+    results = _run(tasks, workers, say)
+    block_takes = [r for r in results if "block_bags" in r]
+    for session_summary, take in zip(summary_sessions, block_takes):
+        session_summary["block_bags"] = take["block_bags"]
     files = [p for p in outdir.rglob("*") if p.is_file()]
     return {
         "version": SUMMARY_VERSION,
@@ -121,7 +121,7 @@ def simulate(
         "resolution": list(resolution),
         "fps": float(fps),
         "sessions": summary_sessions,
-        "episodes": summary_episodes,
+        "episodes": [{k: v for k, v in r.items() if k != "message"} for r in results if "block_bags" not in r],
         "sizes": {
             "total_bytes": sum(p.stat().st_size for p in files),
             "bag_bytes": sum(p.stat().st_size for p in files if p.suffix == ".bag"),
@@ -133,8 +133,45 @@ def simulate(
     }
 
 
-def _episode(outdir, session, name, key, start_ns, rig, static, grasp_range, true, published) -> dict:
+def _run(tasks: list, workers: int | None, say: Callable[[str], None]) -> list[dict]:
+    """Run (function, args) tasks, in worker processes when more than one; results in task order."""
+    workers = min(len(tasks), workers or min(os.cpu_count() or 1, MAX_WORKERS))
+    # Spawned workers re-import the parent's __main__ from its file; a script fed on
+    # stdin has no such file, so that parent must work alone.
+    main_file = getattr(sys.modules["__main__"], "__file__", None)
+    if workers <= 1 or (main_file is not None and not os.path.exists(main_file)):
+        results = []
+        for fn, args in tasks:
+            results.append(fn(*args))
+            say(results[-1]["message"])
+        return results
+    # spawn, not fork: Open3D deadlocks in forked children once the parent used it.
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(fn, *args) for fn, args in tasks]
+        for future in as_completed(futures):
+            say(future.result()["message"])
+        return [f.result() for f in futures]
+
+
+def _block_take(outdir, session, key, start_ns, rig, block_pose) -> dict:
+    """The calibration-block recording: the robot hovers still above the platform."""
+    seed, s, _ = key
+    t0 = time.perf_counter()
+    calib_dir = outdir / "calibration" / session
+    world = Scene({**static_meshes(), "block": block_mesh().transformed(block_pose)})
+    hover = make_T(tcp_rotation(0.0, np.zeros(3)), [*PLATFORM["center_xy"], PLATFORM["top_z"] + BLOCK_HOVER_HEIGHT])
+    motion = Motion.solve(plan_hover(hover, BLOCK_HOVER_WIDTH, BLOCK_TAKE_S))
+    bags = record(calib_dir / "block", start_ns, motion, lambda t: world, rig, (seed, s, 0, _RECORDING))
+    return {
+        "block_bags": {b: str(info["path"].relative_to(outdir)) for b, info in bags.items()},
+        "message": f"{session}: calibration block take, {time.perf_counter() - t0:.1f} s",
+    }
+
+
+def _episode(outdir, session, name, key, start_ns, rig, grasp_range, true, published) -> dict:
     seed, s, index = key
+    t0 = time.perf_counter()
+    static = static_meshes()
     rng = np.random.default_rng([seed, s, index, _EPISODE])
     grid = platform_grid()
     shape = SHAPE_NAMES[index % len(SHAPE_NAMES)]
@@ -166,6 +203,8 @@ def _episode(outdir, session, name, key, start_ns, rig, static, grasp_range, tru
         np.random.default_rng([seed, s, index, _GROUND_TRUTH]),
     )
     files = {b: str(info["path"].relative_to(outdir)) for b, info in bags.items()}
+    size = sum(info["path"].stat().st_size for info in bags.values())
+    seconds = round(time.perf_counter() - t0, 3)
     return {
         "name": name,
         "session": session,
@@ -176,7 +215,9 @@ def _episode(outdir, session, name, key, start_ns, rig, static, grasp_range, tru
         "n_grasps": len(grasps),
         "duration_s": round(plan.duration, 3),
         "message_counts": {b: info["counts"] for b, info in bags.items()},
-        "bytes": sum(info["path"].stat().st_size for info in bags.values()),
+        "bytes": size,
+        "seconds": seconds,
+        "message": f"{name}: {shape}, {len(grasps)} grasps, {size / 1e6:.1f} MB, {seconds:.1f} s",
     }
 
 

@@ -39,13 +39,13 @@ from .kinematics import Q_READY, T_HAND_TCP, solve_ik
 STATE_HZ = 200.0  # /joint_states and /tf
 IK_HZ = 25.0
 HOVER_S = 1.5
-DESCEND_S = 1.0
+DESCEND_S = 0.8
 SETTLE_S = 0.25
 CLOSE_SPEED = 0.05  # m/s of finger width
 HOLD_S = 0.3
 OPEN_SPEED = 0.1
-LIFT_S = 1.0
-TRANSIT_S = 1.2
+LIFT_S = 0.8
+TRANSIT_S = 1.0
 HOVER_BACKOFF = 0.11  # m along the finger axis
 
 
