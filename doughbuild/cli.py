@@ -549,6 +549,38 @@ def review(target: str = typer.Argument(..., help="EPISODE or EPISODE/STATE"),
 
 
 @app.command()
+@_guard
+def inspect(episode: str = typer.Argument(..., help="Episode name."),
+            state: Optional[str] = typer.Option(None, "--state", help="Only this state (default: all)."),
+            stage: Optional[str] = typer.Option(None, "--stage", help="Only this stage."),
+            all_: bool = typer.Option(False, "--all", help="Every stage of the strip (the default)."),
+            out: Path = typer.Option(Path("inspect"), "--out", help="Folder for the PNGs."),
+            pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json")):
+    """Render PNGs of an episode's artifacts: the thesis figure 4.1 strip per state, top and side
+    views with points in and out; the finger-width trace with key frames; camera skew."""
+    from .inspect import inspect as render
+    from .stageapi import describe
+
+    proj = Project(pipeline)
+    if episode not in proj.parts.episodes:
+        err(f"error: no episode '{episode}' in {proj.pipeline.path}")
+        raise typer.Exit(EXIT_SPEC)
+    if stage and stage not in proj.pipeline.spec.stages:
+        err(f"error: no stage '{stage}'; stages are {proj.pipeline.order}")
+        raise typer.Exit(EXIT_SPEC)
+    merge = proj.pipeline.spec.stages.get("merge")
+    files = render(proj.store, episode, out, [state] if state else None, None if (all_ or not stage) else [stage],
+                   merge_fn=describe(merge.function) if merge else None)
+    if json_out:
+        typer.echo(json.dumps([str(f) for f in files]))
+    else:
+        typer.echo(f"wrote {len(files)} images to {out}")
+    if not files:
+        err(f"nothing to show for {episode}: build it first (doughbuild status)")
+        raise typer.Exit(EXIT_FAILED)
+
+
+@app.command()
 def schema():
     """Print the JSON Schema of pipeline.yaml (for editor completion)."""
     typer.echo(json.dumps(json_schema(), indent=2))

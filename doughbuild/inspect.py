@@ -1,0 +1,178 @@
+"""Reviewer pictures of stored artifacts, rendered offscreen with matplotlib (no display).
+
+Knows the array conventions of the stages (`points`/`colors`/`camera` clouds, `vertices`/
+`faces` meshes, the keyframes trace, ingest skews) but nothing of how they were made.
+It reads the store through its refs only; it never builds anything.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .store import Store
+
+# The thesis figure 4.1 strip, panels a-k, in order; stages missing from a pipeline are skipped.
+STRIP = ["merge", "calibrate", "crop", "hsv_mask", "outliers", "fps_shell", "floor", "mesh", "inside_sample",
+         "refine", "fps_volume"]
+CAMERA_COLORS = np.array([[0.89, 0.10, 0.11], [0.22, 0.49, 0.72], [0.30, 0.69, 0.29], [0.60, 0.31, 0.64],
+                          [1.00, 0.50, 0.00], [0.65, 0.34, 0.16], [0.97, 0.51, 0.75], [0.5, 0.5, 0.5]])
+MAX_POINTS = 20000  # plotting more only slows the review down
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _cloud(art: dict, by_camera: bool):
+    pts = np.asarray(art.get("points", art.get("vertices")), dtype=np.float64).reshape(-1, 3)
+    n = len(pts)
+    idx = np.linspace(0, n - 1, min(n, MAX_POINTS)).astype(int) if n else np.zeros(0, int)
+    pts = pts[idx]
+    if by_camera and "camera" in art:
+        col = CAMERA_COLORS[np.asarray(art["camera"])[idx] % len(CAMERA_COLORS)]
+    elif "colors" in art:
+        col = np.asarray(art["colors"])[idx] / 255.0
+    else:
+        col = np.tile([0.2, 0.5, 0.2], (len(pts), 1))
+    return pts, col, n
+
+
+def render_cloud(art: dict, title: str, out: Path, points_in: int | None = None, by_camera: bool = False) -> Path:
+    """Top-down (x, y) and side (x, z) views of one cloud or mesh artifact."""
+    plt = _plt()
+    pts, col, n = _cloud(art, by_camera)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4.2), dpi=90)
+    for ax, (i, j, name) in zip(axes, ((0, 1, "top (x, y)"), (0, 2, "side (x, z)"))):
+        if len(pts):
+            ax.scatter(pts[:, i], pts[:, j], c=col, s=1.5, linewidths=0)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(name, fontsize=9)
+        ax.tick_params(labelsize=7)
+    counts = f"{points_in} in → {n} out" if points_in is not None else f"{n} points"
+    extra = ""
+    m = art.get("attrs", {})
+    if "volume" in m:
+        extra = f", volume {m['volume'] * 1e6:.1f} cm³, watertight {m.get('watertight')}"
+    fig.suptitle(f"{title}: {counts}{extra}", fontsize=10)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def render_width(kf: dict, title: str, out: Path) -> Path:
+    """Finger width against time, with grasp starts/ends and the chosen state frames."""
+    plt = _plt()
+    t0 = float(kf["width_t"][0])
+    fig, ax = plt.subplots(figsize=(9, 3.2), dpi=90)
+    ax.plot(kf["width_t"] - t0, kf["width"] * 1000, lw=0.8, color="k", label="finger width")
+    for i, (a, b) in enumerate(zip(kf["grasp_start"], kf["grasp_end"])):
+        ax.axvline(a - t0, color="tab:green", lw=1, label="grasp start" if i == 0 else None)
+        ax.axvline(b - t0, color="tab:red", lw=1, label="grasp end" if i == 0 else None)
+    for i, s in enumerate(kf["times"]):
+        ax.axvline(s - t0, color="tab:blue", lw=1.5, ls="--", label="state frame" if i == 0 else None)
+        ax.text(s - t0, ax.get_ylim()[1], f"P{i}", fontsize=8, color="tab:blue", va="top")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("width (mm)")
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def render_skew(skews: dict[str, dict[str, float]], title: str, out: Path) -> Path:
+    """Camera frame skew (ms) per state."""
+    plt = _plt()
+    states = sorted(skews, key=lambda s: int(s) if s.isdigit() else s)
+    cams = sorted({c for s in states for c in skews[s]})
+    fig, ax = plt.subplots(figsize=(9, 3), dpi=90)
+    w = 0.8 / max(1, len(cams))
+    for j, c in enumerate(cams):
+        ax.bar(np.arange(len(states)) + j * w, [skews[s].get(c, 0) * 1000 for s in states], w, label=c,
+               color=CAMERA_COLORS[j % len(CAMERA_COLORS)])
+    ax.set_xticks(np.arange(len(states)) + 0.4 - w / 2, [f"P{s}" for s in states])
+    ax.set_ylabel("skew (ms)")
+    ax.legend(fontsize=7, ncol=len(cams))
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def _art(store: Store, stage: str, part: str) -> dict | None:
+    ref = store.refs.get((stage, part))
+    if ref is None or ref.status != "ok":
+        return None
+    return store.read_artifact(stage, ref.key)
+
+
+def _hand_eye_only(store: Store, part: str, merge_fn, merge_params: dict | None) -> dict | None:
+    """Panel a: the state merged with the hand-eye poses only, by re-running the merge
+    function without the session's ICP correction (the store keeps only the corrected one)."""
+    ingest = _art(store, "ingest", part)
+    if ingest is None or merge_fn is None:
+        return None
+    kwargs = {"params": merge_fn.params_model.model_validate(merge_params or {})} if merge_fn.params_model else {}
+    for name in merge_fn.inputs:  # the ingest input by position, every other input left out
+        kwargs[name] = ingest if name == merge_fn.inputs[0] else None
+    return merge_fn.func(**kwargs)
+
+
+def inspect(store: Store, episode: str, out: Path, states: list[str] | None = None,
+            stages: list[str] | None = None, merge_fn=None) -> list[Path]:
+    """merge_fn: the pipeline's merge stage (stageapi.StageFunction), for panel a."""
+    """Write the PNGs for one episode; returns their paths."""
+    written: list[Path] = []
+    kf = _art(store, "keyframes", episode)
+    if kf is not None and (stages is None or "keyframes" in stages):
+        written.append(render_width(kf, f"{episode}: finger width and key frames", out / f"{episode}_width.png"))
+    all_states = sorted({p.split("/", 1)[1] for (s, p) in store.refs if p.startswith(episode + "/")},
+                        key=lambda s: int(s) if s.isdigit() else s)
+    skews = {}
+    for st in all_states:
+        ref = store.refs.get(("ingest", f"{episode}/{st}"))
+        if ref is not None and ref.status == "ok":
+            prov = store.provenance("ingest", ref.key)
+            skews[st] = prov.get("metrics", {}).get("skew", {})
+    if skews and (stages is None or "ingest" in stages):
+        written.append(render_skew(skews, f"{episode}: camera skew per state", out / f"{episode}_skew.png"))
+    for st in states or all_states:
+        part = f"{episode}/{st}"
+        prev_n = None
+        for stage in STRIP:
+            if stages is not None and stage not in stages:
+                continue
+            if stage == "merge":  # panel a: before calibrate
+                ref = store.refs.get(("merge", part))
+                art = _hand_eye_only(store, part, merge_fn, store.tables.get(ref.params) if ref else None)
+                if art is not None:
+                    written.append(render_cloud(art, f"{part} merged, hand-eye poses (per camera)",
+                                                out / f"{episode}_{st}_a_merge_hand_eye.png", by_camera=True))
+                continue
+            art = _art(store, "merge" if stage == "calibrate" else stage, part)
+            if stage == "calibrate":  # panel b: the stored merge, which has the ICP correction
+                if art is not None:
+                    written.append(render_cloud(art, f"{part} merged after calibrate (per camera)",
+                                                out / f"{episode}_{st}_b_calibrated.png", by_camera=True))
+                    prev_n = len(art["points"])
+                continue
+            if art is None or ("points" not in art and "vertices" not in art):
+                continue
+            n_in = art.get("attrs", {}).get("points_in", prev_n)
+            label = chr(ord("a") + STRIP.index(stage))
+            path = out / f"{episode}_{st}_{label}_{stage}.png"
+            written.append(render_cloud(art, f"{part} {stage}", path, n_in, by_camera=stage == "merge"))
+            prev_n = len(art.get("points", art.get("vertices", [])))
+    return written
