@@ -85,10 +85,12 @@ stages:
     states_from: keyframes
     inputs: {cloud: outliers}
   floor:
+    # The floor and mesh work on the 1024-point shell, as the thesis does: meshing the full
+    # cloud takes about 4x longer for no better volume.
     function: stages.floor:floor
     partition: state
     states_from: keyframes
-    inputs: {cloud: outliers}
+    inputs: {cloud: fps_shell}
   mesh:
     function: stages.mesh:mesh
     partition: state

@@ -45,11 +45,10 @@ class MeshParams(StageParams):
     alphas: list[float] = Field(
         [0.01, 0.015, 0.02, 0.03], min_length=1, description="alpha values (m) tried in order"
     )
-    max_cloud_to_mesh: float = Field(
-        1.5, gt=0, description="accept: 95th percentile cloud-to-mesh distance at most this many cloud point spacings"
-    )
-    max_mesh_to_cloud: float = Field(
-        2.0, gt=0, description="accept: 95th percentile mesh-to-cloud distance at most this many cloud point spacings"
+    max_cloud_to_mesh: float = Field(0.003, gt=0, description="accept: 95th percentile cloud-to-mesh distance at most this, m")
+    max_mesh_to_cloud: float = Field(0.004, gt=0, description="accept: 95th percentile mesh-to-cloud distance at most this, m")
+    spacing_allowance: float = Field(
+        1.5, gt=0, description="or at most this many cloud point spacings, where that is more (sparse clouds)"
     )
     max_boundary_edges: float = Field(
         0.02, ge=0,
@@ -148,15 +147,14 @@ def assess(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, params: 
 def rejection(metrics: dict, params: MeshParams, cloud_spacing: float) -> str | None:
     """Why a mesh is not usable, or None if it is.
 
-    Distances are judged against the cloud's spacing: even a perfect mesh's surface lies
-    up to half a spacing from the nearest of 1024 points, and a sparser cloud of the same
-    noise is smoothed over a wider area."""
-    limit = params.max_cloud_to_mesh * cloud_spacing * 1000
-    if metrics["cloud_to_mesh_p95_mm"] > limit:
-        return f"cloud-to-mesh p95 {metrics['cloud_to_mesh_p95_mm']:.2f} mm > {limit:.2f} mm"
-    limit = params.max_mesh_to_cloud * cloud_spacing * 1000
-    if metrics["mesh_to_cloud_p95_mm"] > limit:
-        return f"mesh-to-cloud p95 {metrics['mesh_to_cloud_p95_mm']:.2f} mm > {limit:.2f} mm"
+    A sparse cloud earns looser distance limits: even a perfect mesh's surface lies up to
+    half a spacing from the nearest of 1024 points, and their noise is smoothed over a
+    wider area; a dense cloud is held to the limits in metres."""
+    allowance = params.spacing_allowance * cloud_spacing
+    for name, limit in (("cloud_to_mesh", params.max_cloud_to_mesh), ("mesh_to_cloud", params.max_mesh_to_cloud)):
+        limit_mm = max(limit, allowance) * 1000
+        if metrics[f"{name}_p95_mm"] > limit_mm:
+            return f"{name.replace('_', '-')} p95 {metrics[f'{name}_p95_mm']:.2f} mm > {limit_mm:.2f} mm"
     if metrics["boundary_edge_fraction"] > params.max_boundary_edges:
         return f"open edges {metrics['boundary_edge_fraction']:.1%} > {params.max_boundary_edges:.1%}"
     if metrics["solidity"] < params.min_solidity:

@@ -143,8 +143,8 @@ def test_doughtrain_never_imports_the_engine():
     import ast
     from pathlib import Path
 
-    import doughtrain
-    for f in Path(doughtrain.__file__).parent.glob("*.py"):
+    import doughtrain.cli
+    for f in Path(doughtrain.cli.__file__).parent.glob("*.py"):
         for node in ast.walk(ast.parse(f.read_text())):
             names = ([a.name for a in node.names] if isinstance(node, ast.Import)
                      else [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else [])

@@ -49,7 +49,7 @@ def test_alpha_schedule_rejects_the_hollow_skin_then_accepts():
 
 
 def test_fallback_order_and_failure_lists_every_attempt():
-    params = MeshParams(methods=["alpha", "poisson"], alphas=[0.004], max_cloud_to_mesh=1e-3)
+    params = MeshParams(methods=["alpha", "poisson"], alphas=[0.004], max_cloud_to_mesh=1e-6, spacing_allowance=1e-4)
     expected = r"mesh: no reconstruction of 1024 points accepted \(alpha 0.004: .*; poisson 6: .*\)"
     with pytest.raises(StageError, match=expected):
         mesh(shell(SPHERE), params)
