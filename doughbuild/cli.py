@@ -247,11 +247,24 @@ def status(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title=f"status of {proj.pipeline.path}")
-    t.add_column("partition")
-    for s in order:
-        t.add_column(s, overflow="fold")
+    console = Console()
+    words = ("fresh", "stale", "failed", "missing", "blocked")
     colors = {"fresh": "green", "stale": "yellow", "failed": "red", "missing": "magenta", "blocked": "red"}
+    marks = {"fresh": "✓", "stale": "~", "failed": "✗", "missing": "?", "blocked": "-"}
+    t = Table(title=f"stages of {proj.pipeline.path}")
+    t.add_column("#", justify="right")
+    t.add_column("stage")
+    t.add_column("level")
+    for w in words:
+        t.add_column(w, justify="right", style=colors[w])
+    for i, s in enumerate(order, 1):
+        t.add_row(str(i), s, proj.pipeline.spec.stages[s].partition, *[str(totals[s].get(w, "")) for w in words])
+    console.print(t)
+    # One compact row per partition: a mark per stage (its worst unit), numbered as above.
+    g = Table(title="partitions (✓ fresh, ~ stale, ✗ failed, ? missing, - blocked; n = units not fresh)")
+    g.add_column("partition")
+    for i, _ in enumerate(order, 1):
+        g.add_column(str(i), justify="center")
     for row in sorted(cell):
         vals = []
         for s in order:
@@ -260,11 +273,10 @@ def status(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
                 vals.append("")
                 continue
             worst = next(w for w in ("failed", "blocked", "missing", "stale", "fresh") if c.get(w))
-            n = sum(c.values())
-            vals.append(f"[{colors[worst]}]{worst}" + (f" {c.get('fresh', 0)}/{n}" if n > 1 else "") + "[/]")
-        t.add_row(row, *vals)
-    t.add_row("[bold]total", *[" ".join(f"{k}:{v}" for k, v in sorted(totals[s].items())) for s in order])
-    Console().print(t)
+            bad = sum(c.values()) - c.get("fresh", 0)
+            vals.append(f"[{colors[worst]}]{marks[worst]}{bad if bad > 1 else ''}[/]")
+        g.add_row(row, *vals)
+    console.print(g)
 
 
 def _status_word(d) -> str:
@@ -303,7 +315,7 @@ def why(episode: str = typer.Argument(..., help="Episode name (or EPISODE/STATE)
         sc = d.scope
         if stage and d.stage != stage:
             continue
-        mine = sc.episode == ep or (sc.level == "session" and sc.session == session)
+        mine = sc.episode == ep or (sc.level == "session" and sc.session == session) or sc.level == "dataset"
         if not mine or (state and sc.state not in (None, state, "*")):
             continue
         code = proj.pipeline.spec.stages[d.stage]
