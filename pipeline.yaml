@@ -111,9 +111,14 @@ stages:
     partition: state
     states_from: keyframes
     inputs: {cloud: refine}
+  qa:
+    # Quality flags per episode; reads only the metrics of its inputs (#attrs).
+    function: stages.qa:qa
+    partition: episode
+    inputs: {mesh: mesh#attrs, ingest: ingest#attrs, retention: outliers#attrs, calibrate: calibrate#attrs}
   publish:
     function: stages.publish:publish
     partition: dataset
-    inputs: {keyframes: keyframes, shell: fps_shell, volumetric: fps_volume, dense: refine}
+    inputs: {keyframes: keyframes, shell: fps_shell, volumetric: fps_volume, dense: refine, qa: qa#attrs}
 
 overrides: []

@@ -240,9 +240,11 @@ def status(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
         cell[row][d.stage][st] += 1
         totals[d.stage][st] += 1
     order = proj.pipeline.order
+    flags = quality_flags(proj.store)
     if json_out:
         typer.echo(json.dumps({"stages": {s: dict(totals[s]) for s in order},
-                               "partitions": {r: {s: dict(c) for s, c in row.items()} for r, row in cell.items()}}))
+                               "partitions": {r: {s: dict(c) for s, c in row.items()} for r, row in cell.items()},
+                               "flags": flags}))
         return
     from rich.console import Console
     from rich.table import Table
@@ -277,6 +279,23 @@ def status(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
             vals.append(f"[{colors[worst]}]{marks[worst]}{bad if bad > 1 else ''}[/]")
         g.add_row(row, *vals)
     console.print(g)
+    if flags:
+        by_kind = Counter(f["kind"] for f in flags)
+        console.print(f"[bold]{len(flags)} quality flags[/] ({', '.join(f'{k} {n}' for k, n in sorted(by_kind.items()))}):")
+        for f in flags[:30]:
+            console.print(f"  [yellow]{f['kind']:<12}[/] {f['target']:<16} {f['detail']}")
+        if len(flags) > 30:
+            console.print(f"  ... and {len(flags) - 30} more (--json lists all)")
+
+
+def quality_flags(store: Store) -> list[dict]:
+    """Flags raised by current artifacts (e.g. the qa stage); only flagged ones are opened."""
+    out = []
+    for (stage, part), ref in sorted(store.refs.items()):
+        if ref.status == "ok" and ref.flags:
+            for f in store.provenance(stage, ref.key).get("metrics", {}).get("flags", []):
+                out.append({"stage": stage, "partition": part, **f})
+    return out
 
 
 def _status_word(d) -> str:

@@ -57,7 +57,8 @@ class StageSpec(_Strict):
     partition: Literal["session", "episode", "state", "dataset"] = Field(
         description="The partition level this stage runs at.")
     inputs: dict[str, str] = Field(default_factory=dict, description=(
-        "argument name -> 'STAGE' (another stage's output), 'source.NAME' or 'session.NAME'"))
+        "argument name -> 'STAGE' (another stage's output; 'STAGE#attrs' for its metrics only), "
+        "'source.NAME' or 'session.NAME'"))
     params: dict[str, Any] = Field(default_factory=dict, description="Validated by the stage's parameter model.")
     states_from: str | None = Field(default=None, description=(
         "For partition: state. A stage whose output attrs list 'partitions', or 'source.NAME' whose "
@@ -118,8 +119,15 @@ def stage_inputs(st: StageSpec) -> dict[str, tuple[str, str]]:
         elif ref.startswith("session."):
             out[arg] = ("session", ref[len("session."):])
         else:
-            out[arg] = ("stage", ref)
+            out[arg] = ("stage", ref.removesuffix(ATTRS_ONLY))
     return out
+
+
+ATTRS_ONLY = "#attrs"  # 'mesh#attrs': pass only the upstream artifact's attrs (metrics), not its arrays
+
+
+def attrs_only_inputs(st: StageSpec) -> set[str]:
+    return {arg for arg, ref in st.inputs.items() if ref.endswith(ATTRS_ONLY)}
 
 
 def _check_graph(spec: PipelineSpec, path: Path, lines) -> list[str]:

@@ -26,7 +26,7 @@ from typing import Any
 import yaml
 from pydantic import ValidationError
 
-from .config import Pipeline, SpecError, format_validation_error, stage_inputs
+from .config import Pipeline, SpecError, attrs_only_inputs, format_validation_error, stage_inputs
 from .keys import StatCache, canonical, combine, digest_text, stage_key
 from .partitions import Partitions, state_sort_key
 from .stageapi import StageLoadError, add_pythonpath, code_digest, describe, explicit_version_digest
@@ -81,6 +81,7 @@ class _StageInfo:
     level: str
     fn_ref: str
     inputs: dict[str, tuple[str, str]]
+    attrs_only: set[str]
     params: dict
     code: str
     code_files: tuple
@@ -151,7 +152,8 @@ class Planner:
                     msg = f"{label}: {msg}"
                 raise SpecError(msg) from None
 
-        info = _StageInfo(name, st.partition, st.function, wired, st.params, code, files, patches, validate)
+        info = _StageInfo(name, st.partition, st.function, wired, attrs_only_inputs(st), st.params, code, files,
+                          patches, validate)
         validate(st.params)  # fail at load time, with the line, not at run time
         for _, path, value, label in patches:  # each override alone must fit the model too
             raw = _deepcopy(st.params)
@@ -247,6 +249,8 @@ class Planner:
                     else:
                         blocked = blocked or why
                     continue
+                if arg in info.attrs_only:  # a different view of the same bytes: a different input
+                    dig, load = combine([("attrs-only", dig)]), load + (True,)
             else:
                 files = self._files(kind, ref, scope)
                 root = str(self.p.root)
@@ -306,9 +310,10 @@ class Planner:
                 return Reason("upstream", f"'{up}' for {part} rebuilds first")
             if d.status == "blocked" and d.reason is not None:
                 return Reason("blocked", d.reason.detail)  # name the root cause, not the messenger
-            return Reason("blocked", f"'{up}' failed for {part}")
         ref = self.store.refs.get((up, part))
-        if ref is None or ref.status != "ok":
+        if ref is not None and ref.status == "failed":
+            return Reason("blocked", f"'{up}' failed for {part}: {_first_line(ref.error)}")
+        if ref is None or ref.status != "ok" or (d is not None and d.status != "fresh"):
             return Reason("blocked", f"'{up}' has no output for {part}" +
                           (f" ({ref.status})" if ref is not None else ""))
         return ref

@@ -55,9 +55,9 @@ def execute(task: dict) -> dict:
             if load[0] == "files":
                 kwargs[arg] = list(load[1])
             elif load[0] == "artifact":
-                kwargs[arg] = store.read_artifact(load[1], load[2])
+                kwargs[arg] = _read(store, load[1], load[2], attrs_only=len(load) > 3)
             else:
-                kwargs[arg] = {n: store.read_artifact(s, k) for n, (s, k) in load[1].items()}
+                kwargs[arg] = {n: _read(store, s, k, attrs_only=len(load) > 3) for n, (s, k) in load[1].items()}
                 excluded[arg] = dict(load[2])
         if desc.params_model is not None:
             kwargs["params"] = desc.params_model.model_validate(task["params"])
@@ -73,13 +73,21 @@ def execute(task: dict) -> dict:
         parts = attrs.get("partitions") if isinstance(attrs, dict) else None
         prov = dict(task["provenance"], started=t0, ended=t1, seconds=round(t1 - t0, 6))
         digest = store.write_artifact(task["stage"], task["key"], result, prov)
+        flags = attrs.get("flags") if isinstance(attrs, dict) else None
         out.update(status="ok", digest=digest, seconds=time.time() - t0,
-                   partitions=[str(p) for p in parts] if parts is not None else None)
+                   partitions=[str(p) for p in parts] if parts is not None else None,
+                   flags=len(flags) if isinstance(flags, list) else None)
     except KeyboardInterrupt:
         raise
     except BaseException as e:  # a stage may fail in any way; the build goes on
         out.update(status="failed", error=format_error(e), seconds=time.time() - t0)
     return out
+
+
+def _read(store: Store, stage: str, key: str, attrs_only: bool) -> dict:
+    if attrs_only:
+        return {"attrs": dict(store.provenance(stage, key).get("metrics", {}))}
+    return store.read_artifact(stage, key)
 
 
 def format_error(e: BaseException) -> str:
@@ -254,6 +262,7 @@ def build(planner: Planner, executor: Executor, reporter: Reporter | None = None
                                  status="ok" if ok else "failed", digest=result.get("digest"),
                                  code=d.code, params=d.params_digest, inputs=d.inputs, overrides=d.overrides,
                                  partitions=result.get("partitions"), error=result.get("error"),
+                                 flags=result.get("flags") or None,
                                  seconds=round(result.get("seconds", 0.0), 4)))
             d.status = "fresh" if ok else "failed"
             (res.built.append(d) if ok else res.failed.append((d, result.get("error", "?"))))
@@ -273,9 +282,12 @@ def _restore(store: Store, d: Decision) -> bool:
         digest = prov["doughbuild"]["output_digest"]
     except (KeyError, ValueError, OSError):
         return False
-    parts = prov.get("metrics", {}).get("partitions")
+    metrics = prov.get("metrics", {})
+    parts = metrics.get("partitions")
+    flags = metrics.get("flags")
     store.commit_ref(Ref(stage=d.stage, partition=d.partition, key=d.key, status="ok", digest=digest, code=d.code,
                          params=d.params_digest, inputs=d.inputs, overrides=d.overrides,
-                         partitions=[str(p) for p in parts] if parts is not None else None))
+                         partitions=[str(p) for p in parts] if parts is not None else None,
+                         flags=len(flags) if isinstance(flags, list) and flags else None))
     d.status = "fresh"
     return True

@@ -55,6 +55,7 @@ class Ref:
     overrides: dict[str, str] = field(default_factory=dict)   # dotted param -> where the value came from
     partitions: list[str] | None = None   # dynamic child partitions published by this artifact
     error: str | None = None
+    flags: int | None = None               # quality flags the artifact raised (attrs["flags"])
     seconds: float | None = None
     time: float = 0.0
 

@@ -42,7 +42,7 @@ def _unit(name: str, seed: int) -> float:
 
 
 def publish(keyframes: dict, shell: dict, volumetric: dict, dense: dict, excluded: dict,
-            params: PublishParams) -> dict:
+            params: PublishParams, qa: dict | None = None) -> dict:
     left_out: dict[str, str] = {}
     for arg in ("shell", "volumetric", "dense"):
         for part, why in excluded.get(arg, {}).items():
@@ -127,5 +127,6 @@ def publish(keyframes: dict, shell: dict, volumetric: dict, dense: dict, exclude
                   "split_mode": params.split, "test_fraction": params.test_fraction,
                   "n_states": S, "n_episodes": len(names), "n_transitions": int(has_action.sum()),
                   "excluded": {"count": len(left_out), "why": dict(sorted(left_out.items()))},
+                  "qa_flags": [f for ep in sorted(qa or {}) for f in qa[ep]["attrs"].get("flags", [])],
                   "dims": dims},
     }
