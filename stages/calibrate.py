@@ -7,11 +7,18 @@ Methods:
   fixed and defines where the block is; each other camera is registered to it, then all
   are refined jointly, each against the merged cloud of all the others.
 - block_mesh: the block's known mesh (z up, bottom face at z = 0: it stands on the
-  platform as modelled) is placed by a yaw search, every camera is registered to the
-  placed mesh on its own, then rounds of (re-place the mesh on the merged cloud,
-  re-register every camera) refine jointly. The block's true shape replaces a camera's
-  partial view as the target; the frame is kept by the anchor: the reference camera, or
-  the cameras' mean (their average hand-eye error is the only absolute datum there is).
+  platform as modelled) is placed by a yaw search and every camera is registered to the
+  placed mesh; rounds of (re-place the mesh on the merged cloud, re-register every
+  camera) refine jointly. The block's true shape replaces a camera's partial view as the
+  target. What fixes the frame is the anchor:
+  - platform (default): the platform, a raised square of known place and size (region)
+    whose top is the plane z = platform_z. Every camera, wrist cameras too, sees all of
+    it, and its view alone fixes the camera's pose: the top's plane gives height and
+    tilt, the outline (where the top gives way to the table platform_height below) gives
+    x, y and yaw. Each camera is first fitted to the platform, then to block and
+    platform together, so nothing is left to average out.
+  - reference or mean: the reference camera, or the cameras' mean, keeps its hand-eye
+    pose; their average hand-eye error (about 3–5 mm at the platform) then remains.
 
 ICP is a point-to-plane Gauss-Newton in numpy on scipy's kd-tree rather than Open3D's:
 Open3D sums its normal equations across OpenMP threads in completion order, so its
@@ -43,11 +50,21 @@ class CalibrateParams(StageParams):
     )
     region: Box = Field(
         Box(z_min=-0.02, z_max=0.1),
-        description="where the block stands: the platform square, from below the platform (a miscalibrated "
-        "camera sees it off its true height) to above the block but below the hovering gripper",
+        description="where the block stands: the platform square (anchor platform: its outline, exactly), from "
+        "below the platform (a miscalibrated camera sees it off its true height) to above the block but below "
+        "the hovering gripper",
     )
     platform_z: float = Field(
         0.003, description="height of the platform top, m, where each camera's platform plane is sought"
+    )
+    platform_height: float = Field(
+        0.003, gt=0, description="anchor platform: how far the platform top stands above the table around it, m"
+    )
+    platform_weight: float = Field(
+        1.0, gt=0, description="anchor platform: weight of a platform residual against a block residual"
+    )
+    min_outline_points: int = Field(
+        100, ge=3, description="anchor platform: fail when a camera sees fewer samples of the platform's outline"
     )
     platform_margin: float = Field(
         0.004, gt=0, description="drop points within this height of each camera's fitted platform plane, or below it, m"
@@ -64,8 +81,10 @@ class CalibrateParams(StageParams):
         description="first registration: also start ICP shifted by ± this in x, y, z, m (27 starts); 0: one start",
     )
     joint_rounds: int = Field(3, ge=0, description="rounds of joint refinement at the finest cut-off")
-    anchor: Literal["reference", "mean"] = Field(
-        "mean", description="block_mesh: what keeps its hand-eye pose: the reference camera, or the cameras on average"
+    anchor: Literal["platform", "reference", "mean"] = Field(
+        "platform",
+        description="block_mesh: what fixes the frame: the platform's known top and outline, each camera's "
+        "view of them; or the hand-eye pose of the reference camera, or of the cameras on average",
     )
     coarse_voxel: float = Field(0.005, gt=0, description="block_mesh: mesh sampling for placing the block, m")
     yaw_step_deg: float = Field(15.0, gt=0, le=90, description="block_mesh: yaw grid for placing the block, degrees")
@@ -111,7 +130,7 @@ def damped(jtj: np.ndarray, damping: float = 1e-3) -> np.ndarray:
 
 
 def icp(source, source_normals, target, target_normals, init, distances, iterations, spacing,
-        tree=None) -> Registration:
+        tree=None, prior=None) -> Registration:
     """Point-to-plane ICP of source onto target, coarse to fine over the distance cut-offs.
 
     The coarse cut-offs solve for translation only: at the block, a camera's small turn
@@ -123,7 +142,9 @@ def icp(source, source_normals, target, target_normals, init, distances, iterati
     other view's top face), and pairs whose offset along the surface exceeds the target's
     point spacing, or half the cut-off while that is larger (a point beyond the edge of
     the other view, pulled towards that edge). `tree`, the target's kd-tree, saves
-    rebuilding it for repeated registrations to one target."""
+    rebuilding it for repeated registrations to one target. `prior(current, center)`
+    returns more normal equations (J'J, J'b about `center`) to add at every iteration:
+    the platform's constraints on the same camera."""
     tree = cKDTree(target) if tree is None else tree
     current = init.copy()
     for cutoff in distances:
@@ -141,9 +162,11 @@ def icp(source, source_normals, target, target_normals, init, distances, iterati
             # Linearise about the source centroid: rotations about a far origin (the robot
             # base) would couple with translation and condition the 6x6 system badly.
             center = p.mean(axis=0)
-            a = np.hstack([np.cross(p - center, n), n])
-            b = np.einsum("ij,ij->i", q - p, n)
-            jtj, jtb = damped(np.einsum("ni,nj->ij", a, a)), np.einsum("ni,n->i", a, b)
+            jtj, jtb = normal_equations(p, n, np.einsum("ij,ij->i", q - p, n), center)
+            if prior is not None:
+                more = prior(current, center)
+                jtj, jtb = jtj + more[0], jtb + more[1]
+            jtj = damped(jtj)
             x = np.zeros(6)
             if cutoff == distances[-1]:
                 x = np.linalg.solve(jtj, jtb)
@@ -153,13 +176,27 @@ def icp(source, source_normals, target, target_normals, init, distances, iterati
             # iteration undoes; small steps let the pairs improve first.
             turn, shift = np.linalg.norm(x[:3]), np.linalg.norm(x[3:])
             x *= min(1.0, MAX_TURN / max(turn, 1e-15), cutoff / 2 / max(shift, 1e-15))
-            step = np.eye(4)
-            step[:3, :3] = rotation(x[:3])
-            step[:3, 3] = center + x[3:] - step[:3, :3] @ center
-            current = step @ current
+            current = step_transform(x, center) @ current
             if np.linalg.norm(x) < 1e-7:  # 0.1 µm, 0.1 µrad
                 break
     return score(tree, source, current, distances[-1])
+
+
+def normal_equations(points, normals, b, center, weights=None) -> tuple[np.ndarray, np.ndarray]:
+    """J'J and J'b of point-to-plane residuals: moving `points` by a small turn omega about
+    `center` and a shift t changes their distance along `normals` by (p - c) x n . omega +
+    n . t, which should equal b."""
+    a = np.hstack([np.cross(points - center, normals), normals])
+    wa = a if weights is None else a * weights[:, None]
+    return np.einsum("ni,nj->ij", wa, a), np.einsum("ni,n->i", wa, b)
+
+
+def step_transform(x: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """The rigid transform of a Gauss-Newton step: turn x[:3] about `center`, shift x[3:]."""
+    step = np.eye(4)
+    step[:3, :3] = rotation(x[:3])
+    step[:3, 3] = center + x[3:] - step[:3, :3] @ center
+    return step
 
 
 def score(tree: cKDTree, source: np.ndarray, t: np.ndarray, cutoff: float) -> Registration:
@@ -174,6 +211,203 @@ def normals(points: np.ndarray, radius: float) -> np.ndarray:
     pcd = o3d_cloud(points)
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
     return np.asarray(pcd.normals)
+
+
+# The platform datum (anchor platform). Pixels are labelled by their height above the
+# platform top as this camera sees it: on the top, or down on the table (or the wall
+# between). A pixel pair, side by side, of which one sees the top and the other the table
+# straddles the outline; where the two pixels' rays cross the top's plane, the outline lies
+# between, so the midpoint of the crossings samples it without bias, whatever the depth
+# noise (depth only labels the pixels). Where the camera faces a side of the platform it
+# also sees the side wall, and the wall pixels higher than half the step are labelled top:
+# that moves the observed outline towards the camera by half the step times the cotangent
+# of the ray's slope across the side, which is taken off.
+PLATFORM_ITERATIONS = 12  # Gauss-Newton iterations of the platform-only fit
+COARSE_ITERATIONS = 4  # of which the first use the wide bands below
+COARSE_BAND = 0.03  # m: outline samples this far off the outline (the first iterations), ...
+FINE_BAND = 0.005  # m: ... then this far, or two sample spacings where that is more
+COARSE_CORNER, FINE_CORNER = 0.03, 0.004  # m: samples this near a corner are left out (which side?)
+PLANE_MARGIN = 0.008  # m: top points used for the plane lie this far inside the outline
+LEVEL_MARGIN = 0.02  # m: the first levelling uses points this far inside, whatever the xy error
+TOP, TABLE = 1, 2  # pixel labels
+
+
+class PlatformView(NamedTuple):
+    """One camera's view of the platform, in its optical frame: points on the top clear of
+    its edges, and the rays (z = 1) of pixel pairs straddling the outline, `ray_top` seeing
+    the top and `ray_table` the table; each pair's outline side is x (axis 0) or y (axis 1)
+    = centre + sign * half size."""
+
+    plane: np.ndarray
+    ray_top: np.ndarray
+    ray_table: np.ndarray
+    axis: np.ndarray
+    sign: np.ndarray
+
+
+def image_rays(shape: tuple[int, int], K: np.ndarray) -> np.ndarray:
+    """(H, W, 3) camera-frame rays through the pixel centres, scaled to z = 1."""
+    v, u = np.mgrid[0 : shape[0], 0 : shape[1]]
+    return np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(shape)], axis=-1)
+
+
+def on_top(pose: np.ndarray, rays: np.ndarray, top: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where camera-frame rays cross the plane z = top (base frame), and their base-frame directions."""
+    directions = rays @ pose[:3, :3].T
+    with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to the plane never cross it
+        reach = (top - pose[2, 3]) / directions[..., 2]
+    return pose[:3, 3] + directions * reach[..., None], directions
+
+
+def outline_residuals(view: PlatformView, pose: np.ndarray, params: "CalibrateParams"):
+    """Per outline sample: the midpoint of the pair's crossings, the outward normal of its side
+    made to move with the crossing (a camera motion slides the crossing along its ray), and
+    its signed distance from the side, corrected for the side wall, m."""
+    crossing_top, direction = on_top(pose, view.ray_top, params.platform_z)
+    crossing_table, direction_table = on_top(pose, view.ray_table, params.platform_z)
+    mid, direction = (crossing_top + crossing_table) / 2, (direction + direction_table) / 2
+    rows = np.arange(len(mid))
+    normal = np.zeros_like(mid)
+    normal[rows, view.axis] = view.sign
+    across = direction[rows, view.axis] * view.sign  # < 0: the ray runs inwards, the wall is in view
+    slope = across / np.abs(direction[:, 2])
+    wall = np.where(across < 0, params.platform_height / 2 * slope, 0.0)
+    center, half = np.asarray(params.region.center), np.asarray(params.region.size) / 2
+    residual = (mid[rows, view.axis] - center[view.axis]) * view.sign - half[view.axis] + wall
+    moving = normal.copy()
+    moving[:, 2] -= across / direction[:, 2]
+    return mid, moving, residual
+
+
+def platform_equations(view: PlatformView, pose: np.ndarray, center: np.ndarray, params: "CalibrateParams",
+                       band: float) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Normal equations of the platform residuals at `pose` about `center` (the top's points
+    off z = platform_z, the outline samples off their sides), samples off by more than half
+    the step or `band` left out; and how many of each were used."""
+    plane = transform(pose, view.plane)
+    height = plane[:, 2] - params.platform_z
+    on = np.abs(height) < params.platform_height / 2
+    up = np.broadcast_to([0.0, 0.0, 1.0], plane[on].shape)
+    jtj, jtb = normal_equations(plane[on], up, -height[on], center)
+    mid, moving, residual = outline_residuals(view, pose, params)
+    near = np.abs(residual) < band
+    more = normal_equations(mid[near], moving[near], -residual[near], center)
+    return jtj + more[0], jtb + more[1], int(on.sum()), int(near.sum())
+
+
+def level(points: np.ndarray, params: "CalibrateParams") -> np.ndarray:
+    """The correction that lays the camera's view of the platform top (base frame, hand-eye
+    pose) flat onto z = platform_z: a turn about the platform centre and a lift.
+
+    The top is the commonest height well inside the outline (the block covers less of it);
+    its plane is then fitted by trimmed least squares."""
+    center, half = np.asarray(params.region.center), np.asarray(params.region.size) / 2
+    window = params.max_correction_mm / 1000
+    inner = np.all(np.abs(points[:, :2] - center) < half - LEVEL_MARGIN, axis=1)
+    points = points[inner & (np.abs(points[:, 2] - params.platform_z) < window)]
+    if len(points) < 50:
+        return np.eye(4)
+    counts, edges = np.histogram(points[:, 2], bins=max(1, int(np.ceil(2 * window / 0.001))),
+                                 range=(params.platform_z - window, params.platform_z + window))
+    mode = edges[np.argmax(counts)] + 0.0005
+    design = np.column_stack([points[:, :2] - center, np.ones(len(points))])
+    fit = np.abs(points[:, 2] - mode) < params.platform_height
+    for _ in range(3):
+        plane = np.linalg.lstsq(design[fit], points[fit, 2], rcond=None)[0]
+        fit = np.abs(points[:, 2] - design @ plane) < params.platform_height / 2
+    up = np.array([-plane[0], -plane[1], 1.0]) / np.hypot(np.hypot(plane[0], plane[1]), 1.0)
+    axis = np.cross(up, [0.0, 0.0, 1.0])
+    out = np.eye(4)
+    out[:3, :3] = rotation(axis / max(np.linalg.norm(axis), 1e-15) * np.arcsin(min(np.linalg.norm(axis), 1.0)))
+    pivot = np.array([*center, plane[2]])
+    out[:3, 3] = np.array([*center, params.platform_z]) - out[:3, :3] @ pivot
+    return out
+
+
+def select_platform(depth: np.ndarray, rays: np.ndarray, pose: np.ndarray, params: "CalibrateParams",
+                    band: float, corner: float) -> PlatformView:
+    """The top's points and the outline's pixel pairs as the camera sees them at `pose`.
+
+    A pair counts only where each pixel has the same label as its other neighbour along the
+    pair's direction too, so a single pixel of depth noise makes no outline."""
+    points = rays * depth[..., None]
+    base = transform(pose, points)
+    height = base[..., 2] - params.platform_z
+    split = params.platform_height / 2
+    label = np.zeros(depth.shape, np.int8)
+    label[(depth > 0) & (np.abs(height) < split)] = TOP
+    label[(depth > 0) & (height <= -split) & (height > -params.platform_height - split)] = TABLE
+    center, half = np.asarray(params.region.center), np.asarray(params.region.size) / 2
+    crossing, _ = on_top(pose, rays, params.platform_z)
+    inside = np.all(np.abs(crossing[..., :2] - center) < half - PLANE_MARGIN, axis=-1)
+    plane = points[(label == TOP) & inside]
+    plane = plane[first_per_voxel(transform(pose, plane), params.voxel)]
+    tops, tables = [], []
+    for a, b, before, after in (
+        ((slice(None), slice(1, -2)), (slice(None), slice(2, -1)), (slice(None), slice(0, -3)), (slice(None), slice(3, None))),
+        ((slice(1, -2), slice(None)), (slice(2, -1), slice(None)), (slice(0, -3), slice(None)), (slice(3, None), slice(None))),
+    ):
+        steady = (label[before] == label[a]) & (label[after] == label[b])
+        for up, down in ((a, b), (b, a)):
+            pair = steady & (label[up] == TOP) & (label[down] == TABLE)
+            tops.append(rays[up][pair])
+            tables.append(rays[down][pair])
+    ray_top, ray_table = np.concatenate(tops), np.concatenate(tables)
+    crossing_top, _ = on_top(pose, ray_top, params.platform_z)
+    crossing_table, _ = on_top(pose, ray_table, params.platform_z)
+    offset = (crossing_top + crossing_table)[:, :2] / 2 - center
+    outside = np.abs(offset) - half
+    axis = np.argmax(outside, axis=1)
+    rows = np.arange(len(axis))
+    spacing = float(np.median(np.linalg.norm(crossing_top - crossing_table, axis=1))) if len(axis) else 0.0
+    keep = (np.abs(outside[rows, axis]) < max(band, 2 * spacing)) & (outside[rows, 1 - axis] < -corner)
+    return PlatformView(plane, ray_top[keep], ray_table[keep], axis[keep], np.sign(offset[rows, axis])[keep])
+
+
+def fit_platform(block: dict, camera: str, params: "CalibrateParams") -> tuple[np.ndarray, PlatformView]:
+    """The correction (base frame) that puts the camera's view of the platform where the
+    platform is, from its view alone: levelled, then Gauss-Newton on the top's points and
+    the outline's samples, re-selecting them at every iteration."""
+    prefix = f"cams/{camera}/"
+    if prefix + "depth" not in block:
+        raise StageError(
+            f"calibrate: anchor platform needs depth images, and camera {camera!r} has none "
+            f"(only {prefix}points); use anchor: mean, or list the camera under skip"
+        )
+    low, high = params.depth_range[camera_kinds(block, "calibrate")[camera]]
+    depth = np.asarray(block[prefix + "depth"], dtype=np.float64)[:: params.stride, :: params.stride]
+    depth = np.where((depth >= low) & (depth <= high), depth, 0.0)
+    K = np.diag([1 / params.stride, 1 / params.stride, 1.0]) @ np.asarray(block[prefix + "K"], dtype=np.float64)
+    rays = image_rays(depth.shape, K)
+    pose = np.asarray(block[prefix + "pose"], dtype=np.float64)
+    correction = level(transform(pose, (rays * depth[..., None])[depth > 0]), params)
+    center = np.array([*params.region.center, params.platform_z])
+    for iteration in range(PLATFORM_ITERATIONS):
+        coarse = iteration < COARSE_ITERATIONS
+        band = COARSE_BAND if coarse else FINE_BAND
+        view = select_platform(depth, rays, correction @ pose, params, band, COARSE_CORNER if coarse else FINE_CORNER)
+        jtj, jtb, on_plane, on_outline = platform_equations(view, correction @ pose, center, params, np.inf)
+        if on_plane < params.min_points or on_outline < params.min_outline_points:
+            raise StageError(
+                f"calibrate: camera {camera!r} sees {on_plane} points of the platform top and {on_outline} of its "
+                f"outline, need ≥ {params.min_points} and ≥ {params.min_outline_points}; check platform_z, "
+                "platform_height and region (centre, size) against the block recording, use anchor: mean, "
+                "or list the camera under skip"
+            )
+        x = np.linalg.solve(damped(jtj), jtb)
+        correction = step_transform(x, center) @ correction
+    return correction, view
+
+
+def platform_stats(view: PlatformView, pose: np.ndarray, params: "CalibrateParams") -> dict:
+    plane = transform(pose, view.plane)[:, 2] - params.platform_z
+    _, _, outline = outline_residuals(view, pose, params)
+    return {
+        "platform_points": len(plane),
+        "platform_rmse_mm": float(np.sqrt(np.mean(plane**2)) * 1000),
+        "outline_points": len(outline),
+        "outline_rmse_mm": float(np.sqrt(np.mean(outline**2)) * 1000),
+    }
 
 
 def register(view: "View", target, target_normals, params: "CalibrateParams", spacing: float) -> Registration:
@@ -230,8 +464,9 @@ def above_platform(points: np.ndarray, platform_z: float, margin: float) -> np.n
     return points[height > margin]
 
 
-def block_views(block: dict, params: CalibrateParams) -> dict[str, View]:
-    """Per camera: its block points (hand-eye pose, cropped to the region, voxelised)."""
+def block_views(block: dict, params: CalibrateParams, starts: dict[str, np.ndarray]) -> dict[str, View]:
+    """Per camera: its block points (at its hand-eye pose moved by its start correction,
+    cropped to the region, voxelised)."""
     kinds = camera_kinds(block, "calibrate")
     check_kinds(kinds, params.depth_range, "calibrate")
     unknown = [c for c in params.skip if c not in kinds]
@@ -240,7 +475,7 @@ def block_views(block: dict, params: CalibrateParams) -> dict[str, View]:
     views = {}
     for camera, kind in kinds.items():
         points, _, _ = camera_points(block, camera, params.depth_range[kind], params.stride, "calibrate")
-        pose = np.asarray(block[f"cams/{camera}/pose"], dtype=np.float64)
+        pose = starts.get(camera, np.eye(4)) @ np.asarray(block[f"cams/{camera}/pose"], dtype=np.float64)
         base = transform(pose, points)
         base = base[params.region.contains(base)]
         base = above_platform(base, params.platform_z, params.platform_margin)
@@ -364,14 +599,17 @@ def place_block(views: dict[str, View], active: list[str], mesh_points, mesh_nor
 
 
 def register_to_mesh(views: dict[str, View], active: list[str], reference: str, mesh_path: str,
-                     params: CalibrateParams, rng) -> tuple[dict, np.ndarray]:
+                     params: CalibrateParams, rng, platform: dict[str, PlatformView]) -> tuple[dict, np.ndarray]:
     """Per-camera fits against the placed block mesh, and the block's pose (block frame -> base).
 
     Every camera is registered to the placed mesh on its own: against the complete shape
     each observed point has a counterpart, which pins a small block far better than
     another camera's partial view does. Each round re-places the mesh on the now sharper
-    merged cloud and moves block and cameras together so that the anchor (the reference
-    camera, or the cameras on average) keeps its hand-eye pose."""
+    merged cloud, then re-registers the cameras. With anchor platform the views start where
+    the platform puts each camera, and each camera is fitted to block and platform
+    together (`platform`: its view of the platform); otherwise block and cameras are moved
+    together so that the anchor (the reference camera, or the cameras on average) keeps
+    its hand-eye pose."""
     mesh_points, mesh_normals = sample_block_mesh(mesh_path, params.mesh_points, rng)
     mesh_spacing = surface_spacing(mesh_points)
     center = np.array([*params.region.center, params.platform_z])
@@ -381,25 +619,40 @@ def register_to_mesh(views: dict[str, View], active: list[str], reference: str, 
         parts = [views[c].moved(corrections[c]) for c in active]
         return np.concatenate([p for p, _ in parts]), np.concatenate([n for _, n in parts])
 
+    def prior(camera: str):
+        if camera not in platform:
+            return None
+        band = max(FINE_BAND, params.max_distances[-1])
+        return lambda current, about: tuple(
+            params.platform_weight * m
+            for m in platform_equations(platform[camera], current @ views[camera].pose, about, params, band)[:2]
+        )
+
     block_pose = place_block(views, active, mesh_points, mesh_normals, params)
     fits = {}
     for round_index in range(params.joint_rounds + 1):
         distances = params.max_distances if round_index == 0 else params.max_distances[-1:]
-        if round_index > 0:
+        if round_index > 0 or params.anchor == "platform":
             to_mesh = icp(*merged(), mesh_points, mesh_normals, np.linalg.inv(block_pose), distances,
                           params.iterations, mesh_spacing).transform
             block_pose = np.linalg.inv(to_mesh)
         placed = transform(block_pose, mesh_points), mesh_normals @ block_pose[:3, :3].T
         for camera in active:
             view = views[camera]
-            fits[camera] = register(view, *placed, params, mesh_spacing) if round_index == 0 else icp(
-                view.points, view.normals, *placed, corrections[camera], distances, params.iterations, mesh_spacing
-            )
-        anchor = fits[reference].transform if params.anchor == "reference" else mean_transform(
-            [fits[c].transform for c in active], center)
-        shift = np.linalg.inv(anchor)
-        block_pose = shift @ block_pose
-        fits = {c: fit._replace(transform=shift @ fit.transform) for c, fit in fits.items()}
+            if params.anchor == "platform":
+                fits[camera] = icp(view.points, view.normals, *placed, corrections[camera], params.max_distances[-1:],
+                                   params.iterations, mesh_spacing, prior=prior(camera))
+            elif round_index == 0:
+                fits[camera] = register(view, *placed, params, mesh_spacing)
+            else:
+                fits[camera] = icp(view.points, view.normals, *placed, corrections[camera], distances,
+                                   params.iterations, mesh_spacing)
+        if params.anchor != "platform":
+            anchor = fits[reference].transform if params.anchor == "reference" else mean_transform(
+                [fits[c].transform for c in active], center)
+            shift = np.linalg.inv(anchor)
+            block_pose = shift @ block_pose
+            fits = {c: fit._replace(transform=shift @ fit.transform) for c, fit in fits.items()}
         corrections = {c: fits[c].transform for c in active}
     return fits, block_pose
 
@@ -409,24 +662,33 @@ def angle_deg(t: np.ndarray) -> float:
 
 
 def calibrate(block: dict, block_mesh: list[str], params: CalibrateParams, seed: int = 0) -> dict:
-    views = block_views(block, params)
-    active = [c for c in views if c not in params.skip]
-    attrs = {"method": params.method, "cameras": list(views)}
+    kinds = camera_kinds(block, "calibrate")
+    attrs = {"method": params.method, "cameras": list(kinds)}
     if params.method == "block_mesh" and not block_mesh:
         raise StageError("calibrate: method block_mesh needs the block's mesh as source block_mesh[0]")
-    attrs["reference"] = pick_reference(views, camera_kinds(block, "calibrate"), active, params)
+    check_kinds(kinds, params.depth_range, "calibrate")
+    platform, starts = {}, {}
+    if params.method == "block_mesh" and params.anchor == "platform":
+        for camera in kinds:
+            if camera not in params.skip:
+                starts[camera], platform[camera] = fit_platform(block, camera, params)
+    views = block_views(block, params, starts)
+    active = [c for c in views if c not in params.skip]
+    attrs["reference"] = pick_reference(views, kinds, active, params)
     if params.method == "reference_camera":
         fits = register_to_reference(views, active, attrs["reference"], params)
     else:
         fits, block_pose = register_to_mesh(
-            views, active, attrs["reference"], block_mesh[0], params, np.random.default_rng(seed)
+            views, active, attrs["reference"], block_mesh[0], params, np.random.default_rng(seed), platform
         )
         attrs["block_pose"] = block_pose.tolist()
+    fits = {c: fit._replace(transform=fit.transform @ starts.get(c, np.eye(4))) for c, fit in fits.items()}
     # Corrections are reported at the platform centre: a rotation about the far-away base
     # origin would otherwise read as a large translation.
     center = np.array([*params.region.center, (params.region.z_min + params.region.z_max) / 2])
     corrections, corrections_cam, refined, per_camera = [], [], [], {}
-    for camera, (points, _, pose) in views.items():
+    for camera, (points, _, _) in views.items():
+        pose = np.asarray(block[f"cams/{camera}/pose"], dtype=np.float64)
         fit = fits.get(camera, Registration(np.eye(4), None, None))
         corrections.append(fit.transform)
         corrections_cam.append(np.linalg.inv(pose) @ fit.transform @ pose)
@@ -439,6 +701,8 @@ def calibrate(block: dict, block_mesh: list[str], params: CalibrateParams, seed:
             "points": len(points),
             "skipped": camera in params.skip,
         }
+        if camera in platform:
+            per_camera[camera].update(platform_stats(platform[camera], fit.transform @ pose, params))
     # Hand-eye calibration is off by millimetres; a far larger correction is ICP locked
     # onto something else, and merging with it would layer every state's cloud.
     implausible = {

@@ -67,10 +67,11 @@ def publish(keyframes: dict, shell: dict, volumetric: dict, dense: dict, exclude
         if ep in params.rejected:
             left_out[ep] = f"rejected: {params.rejected[ep]}"
             continue
-        for s in list(have):
+        for s in states:  # a reviewer's reason wins over a stage failure's
             if f"{ep}/{s}" in params.rejected:
                 left_out[f"{ep}/{s}"] = f"rejected: {params.rejected[f'{ep}/{s}']}"
-                have.remove(s)
+                if s in have:
+                    have.remove(s)
         ep_rows = []
         for s in have:
             k = int(s)

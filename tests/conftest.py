@@ -40,3 +40,24 @@ def write_engine_project(root: Path, episodes=("e1", "e2", "e3"), extra: str = "
 @pytest.fixture
 def engine_project(tmp_path):
     return write_engine_project(tmp_path)
+
+
+@pytest.fixture(scope="session")
+def demo_dir(tmp_path_factory):
+    """A small simulated demo (2 episodes of 3 grasps), built and published once per test run.
+
+    Tests that change it (reviews, overrides) must put it back as they found it."""
+    import json
+    import shutil
+    import subprocess
+
+    from doughbuild import rig
+
+    d = tmp_path_factory.mktemp("demo")
+    rig.simulate(d, episodes=2, seed=1, grasps=(3, 3))
+    shutil.copyfile(REPO / "pipeline.yaml", d / "pipeline.yaml")
+    out = subprocess.run([sys.executable, "-m", "doughbuild.cli", "publish", "-q", "--json", "-j", "2",
+                          "-p", str(d / "pipeline.yaml")], capture_output=True, text=True, timeout=900)
+    info = json.loads(out.stdout) if out.stdout.strip() else {}
+    assert "path" in info, out.stderr
+    return d
