@@ -6,9 +6,14 @@ cd "$(dirname "$0")"
 
 SUDO=""
 [ "$(id -u)" -eq 0 ] || SUDO="sudo"
-# open3d needs libusb at import time (shared/NOTES.md).
-if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then
-  $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || { $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q libusb-1.0-0 >/dev/null; }
+# open3d needs libusb at import time (shared/NOTES.md); the report's browser test needs
+# Debian's chromium and its driver.
+need=""
+ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0 || need="$need libusb-1.0-0"
+command -v chromium >/dev/null || need="$need chromium"
+command -v chromedriver >/dev/null || need="$need chromium-driver"
+if [ -n "$need" ]; then
+  $SUDO apt-get install -y -q $need >/dev/null 2>&1 || { $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q $need >/dev/null; }
 fi
 
 PY=${PYTHON:-python3.11}

@@ -20,7 +20,7 @@ from .config import SpecError, json_schema, load
 from .keys import StatCache
 from .lock import Lease, LockBusy
 from .partitions import discover
-from .plan import Planner
+from .plan import Planner, status_word
 from .run import BuildResult, Reporter, build as run_build, make_executor
 from .store import Ref, Store, StoreError
 
@@ -235,7 +235,7 @@ def status(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
     cell: dict[str, dict[str, Counter]] = defaultdict(lambda: defaultdict(Counter))
     totals: dict[str, Counter] = defaultdict(Counter)
     for d in decisions:
-        st = _status_word(d)
+        st = status_word(d)
         row = d.scope.episode or d.scope.session or d.partition
         cell[row][d.stage][st] += 1
         totals[d.stage][st] += 1
@@ -296,18 +296,6 @@ def quality_flags(store: Store) -> list[dict]:
             for f in store.provenance(stage, ref.key).get("metrics", {}).get("flags", []):
                 out.append({"stage": stage, "partition": part, **f})
     return out
-
-
-def _status_word(d) -> str:
-    if d.status == "fresh":
-        return "fresh"
-    if d.status == "blocked":
-        return "blocked"
-    if d.reason and d.reason.kind == "failed":
-        return "failed"
-    if d.reason and d.reason.kind == "missing":
-        return "missing"
-    return "stale"
 
 
 @app.command()
@@ -609,6 +597,21 @@ def inspect(episode: str = typer.Argument(..., help="Episode name."),
     if not files:
         err(f"nothing to show for {episode}: build it first (doughbuild status)")
         raise typer.Exit(EXIT_FAILED)
+
+
+@app.command()
+@_guard
+def report(out: Path = typer.Option(Path("report"), "--out", help="Folder for index.html and its files."),
+           pipeline: Path = PIPELINE_OPT,
+           thumbnails: bool = typer.Option(True, "--thumbnails/--no-thumbnails", help="Render PNG thumbnails.")):
+    """Write a static HTML report (works offline): episodes x stages grid with errors, QA flags,
+    timings, calibration residuals, thumbnails and a 3-D point-cloud viewer."""
+    from .report import write_report
+
+    proj = Project(pipeline)
+    decisions = proj.planner().plan()
+    page = write_report(proj.store, decisions, proj.pipeline.order, quality_flags(proj.store), out, thumbnails)
+    typer.echo(f"wrote {page}")
 
 
 @app.command()

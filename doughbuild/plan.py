@@ -18,7 +18,6 @@ The planner reads refs and tables from the store and never runs a stage. The run
 from __future__ import annotations
 
 import os
-from collections import Counter
 from dataclasses import dataclass, field
 from fnmatch import fnmatchcase
 from typing import Any
@@ -383,16 +382,13 @@ class Planner:
         self.store.remember(d.code, [list(x) for x in self.stages[d.stage].code_files])
 
 
-def summarize(decisions: list[Decision]) -> dict:
-    """Group stale units by (stage, reason kind) with counts, for a few-line display."""
-    groups: Counter = Counter()
-    fresh = 0
-    for d in decisions:
-        if d.status == "fresh":
-            fresh += 1
-        else:
-            groups[(d.stage, d.status, d.reason.kind if d.reason else "?")] += 1
-    return {"fresh": fresh, "groups": groups}
+def status_word(d: Decision) -> str:
+    """fresh | stale | failed | missing | blocked: how status and the report show a unit."""
+    if d.status in ("fresh", "blocked"):
+        return d.status
+    if d.reason is not None and d.reason.kind in ("failed", "missing"):
+        return d.reason.kind
+    return "stale"
 
 
 # --- helpers ------------------------------------------------------------------------------

@@ -222,11 +222,12 @@ def normals(points: np.ndarray, radius: float) -> np.ndarray:
 # also sees the side wall, and the wall pixels higher than half the step are labelled top:
 # that moves the observed outline towards the camera by half the step times the cotangent
 # of the ray's slope across the side, which is taken off.
-PLATFORM_ITERATIONS = 12  # Gauss-Newton iterations of the platform-only fit
-COARSE_ITERATIONS = 4  # of which the first use the wide bands below
-COARSE_BAND = 0.03  # m: outline samples this far off the outline (the first iterations), ...
-FINE_BAND = 0.005  # m: ... then this far, or two sample spacings where that is more
-COARSE_CORNER, FINE_CORNER = 0.03, 0.004  # m: samples this near a corner are left out (which side?)
+# (band, corner) per selection of the platform's points: wide while the hand-eye error
+# (up to max_correction_mm) may still put the outline far off, then tight. Each selection
+# is followed by a few Gauss-Newton steps on it.
+SELECTIONS = ((0.03, 0.03), (0.03, 0.03), (0.005, 0.004), (0.005, 0.004))
+PLATFORM_STEPS = 3
+PLANE_POINTS = 4000  # about this many points of the top, taken on a pixel grid, fit its plane
 PLANE_MARGIN = 0.008  # m: top points used for the plane lie this far inside the outline
 LEVEL_MARGIN = 0.02  # m: the first levelling uses points this far inside, whatever the xy error
 TOP, TABLE = 1, 2  # pixel labels
@@ -256,6 +257,7 @@ def on_top(pose: np.ndarray, rays: np.ndarray, top: float) -> tuple[np.ndarray, 
     directions = rays @ pose[:3, :3].T
     with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to the plane never cross it
         reach = (top - pose[2, 3]) / directions[..., 2]
+    reach[~(reach > 0)] = np.nan  # nor do rays that point away from it
     return pose[:3, 3] + directions * reach[..., None], directions
 
 
@@ -324,13 +326,13 @@ def level(points: np.ndarray, params: "CalibrateParams") -> np.ndarray:
     return out
 
 
-def select_platform(depth: np.ndarray, rays: np.ndarray, pose: np.ndarray, params: "CalibrateParams",
-                    band: float, corner: float) -> PlatformView:
-    """The top's points and the outline's pixel pairs as the camera sees them at `pose`.
+def select_platform(depth: np.ndarray, rays: np.ndarray, points: np.ndarray, pose: np.ndarray,
+                    params: "CalibrateParams", band: float, corner: float) -> PlatformView:
+    """The top's points and the outline's pixel pairs as the camera sees them at `pose`
+    (`points`: the pixels' camera-frame points, 0 where `depth` is).
 
     A pair counts only where each pixel has the same label as its other neighbour along the
     pair's direction too, so a single pixel of depth noise makes no outline."""
-    points = rays * depth[..., None]
     base = transform(pose, points)
     height = base[..., 2] - params.platform_z
     split = params.platform_height / 2
@@ -338,10 +340,10 @@ def select_platform(depth: np.ndarray, rays: np.ndarray, pose: np.ndarray, param
     label[(depth > 0) & (np.abs(height) < split)] = TOP
     label[(depth > 0) & (height <= -split) & (height > -params.platform_height - split)] = TABLE
     center, half = np.asarray(params.region.center), np.asarray(params.region.size) / 2
-    crossing, _ = on_top(pose, rays, params.platform_z)
-    inside = np.all(np.abs(crossing[..., :2] - center) < half - PLANE_MARGIN, axis=-1)
-    plane = points[(label == TOP) & inside]
-    plane = plane[first_per_voxel(transform(pose, plane), params.voxel)]
+    plane = (label == TOP) & np.all(np.abs(base[..., :2] - center) < half - PLANE_MARGIN, axis=-1)
+    grid = np.zeros(depth.shape, bool)
+    stride = max(1, int(np.sqrt(plane.sum() / PLANE_POINTS)))
+    grid[::stride, ::stride] = True
     tops, tables = [], []
     for a, b, before, after in (
         ((slice(None), slice(1, -2)), (slice(None), slice(2, -1)), (slice(None), slice(0, -3)), (slice(None), slice(3, None))),
@@ -361,13 +363,14 @@ def select_platform(depth: np.ndarray, rays: np.ndarray, pose: np.ndarray, param
     rows = np.arange(len(axis))
     spacing = float(np.median(np.linalg.norm(crossing_top - crossing_table, axis=1))) if len(axis) else 0.0
     keep = (np.abs(outside[rows, axis]) < max(band, 2 * spacing)) & (outside[rows, 1 - axis] < -corner)
-    return PlatformView(plane, ray_top[keep], ray_table[keep], axis[keep], np.sign(offset[rows, axis])[keep])
+    return PlatformView(points[plane & grid], ray_top[keep], ray_table[keep], axis[keep],
+                        np.sign(offset[rows, axis])[keep])
 
 
 def fit_platform(block: dict, camera: str, params: "CalibrateParams") -> tuple[np.ndarray, PlatformView]:
     """The correction (base frame) that puts the camera's view of the platform where the
     platform is, from its view alone: levelled, then Gauss-Newton on the top's points and
-    the outline's samples, re-selecting them at every iteration."""
+    the outline's samples, selected afresh a few times as the pose improves."""
     prefix = f"cams/{camera}/"
     if prefix + "depth" not in block:
         raise StageError(
@@ -379,23 +382,31 @@ def fit_platform(block: dict, camera: str, params: "CalibrateParams") -> tuple[n
     depth = np.where((depth >= low) & (depth <= high), depth, 0.0)
     K = np.diag([1 / params.stride, 1 / params.stride, 1.0]) @ np.asarray(block[prefix + "K"], dtype=np.float64)
     rays = image_rays(depth.shape, K)
+    points = rays * depth[..., None]
     pose = np.asarray(block[prefix + "pose"], dtype=np.float64)
-    correction = level(transform(pose, (rays * depth[..., None])[depth > 0]), params)
+    correction = level(transform(pose, points[depth > 0]), params)
+    # Only the pixels whose rays cross the top near the platform can matter: crop to them.
+    crossing, _ = on_top(correction @ pose, rays, params.platform_z)
+    reach = np.asarray(params.region.size) / 2 + SELECTIONS[0][0] + 0.01
+    with np.errstate(invalid="ignore"):
+        near = (depth > 0) & np.all(np.abs(crossing[..., :2] - np.asarray(params.region.center)) < reach, axis=-1)
+    if near.any():
+        rows, cols = np.flatnonzero(near.any(axis=1)), np.flatnonzero(near.any(axis=0))
+        window = slice(max(rows[0] - 2, 0), rows[-1] + 3), slice(max(cols[0] - 2, 0), cols[-1] + 3)
+        depth, rays, points = depth[window], rays[window], points[window]
     center = np.array([*params.region.center, params.platform_z])
-    for iteration in range(PLATFORM_ITERATIONS):
-        coarse = iteration < COARSE_ITERATIONS
-        band = COARSE_BAND if coarse else FINE_BAND
-        view = select_platform(depth, rays, correction @ pose, params, band, COARSE_CORNER if coarse else FINE_CORNER)
-        jtj, jtb, on_plane, on_outline = platform_equations(view, correction @ pose, center, params, np.inf)
-        if on_plane < params.min_points or on_outline < params.min_outline_points:
-            raise StageError(
-                f"calibrate: camera {camera!r} sees {on_plane} points of the platform top and {on_outline} of its "
-                f"outline, need ≥ {params.min_points} and ≥ {params.min_outline_points}; check platform_z, "
-                "platform_height and region (centre, size) against the block recording, use anchor: mean, "
-                "or list the camera under skip"
-            )
-        x = np.linalg.solve(damped(jtj), jtb)
-        correction = step_transform(x, center) @ correction
+    for band, corner in SELECTIONS:
+        view = select_platform(depth, rays, points, correction @ pose, params, band, corner)
+        for _ in range(PLATFORM_STEPS):
+            jtj, jtb, on_plane, on_outline = platform_equations(view, correction @ pose, center, params, band)
+            if on_plane < params.min_points or on_outline < params.min_outline_points:
+                raise StageError(
+                    f"calibrate: camera {camera!r} sees {on_plane} points of the platform top and {on_outline} of "
+                    f"its outline, need ≥ {params.min_points} and ≥ {params.min_outline_points}; check platform_z, "
+                    "platform_height and region (centre, size) against the block recording, use anchor: mean, "
+                    "or list the camera under skip"
+                )
+            correction = step_transform(np.linalg.solve(damped(jtj), jtb), center) @ correction
     return correction, view
 
 
@@ -622,7 +633,7 @@ def register_to_mesh(views: dict[str, View], active: list[str], reference: str, 
     def prior(camera: str):
         if camera not in platform:
             return None
-        band = max(FINE_BAND, params.max_distances[-1])
+        band = max(SELECTIONS[-1][0], params.max_distances[-1])
         return lambda current, about: tuple(
             params.platform_weight * m
             for m in platform_equations(platform[camera], current @ views[camera].pose, about, params, band)[:2]
