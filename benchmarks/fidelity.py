@@ -1,21 +1,33 @@
-"""Geometry fidelity on the simulated rig: the stage functions called in sequence on
-simulated recordings and compared with the rig's ground truth, once per way of posing
-the cameras: the published hand-eye calibration, the two `calibrate` methods, and the
-true extrinsics (the upper bound the geometry stages reach with perfect calibration).
+"""Geometry fidelity on the simulated rig, against the targets of issue 5: the stage
+functions called in sequence on simulated recordings and compared with the rig's ground
+truth, once per way of posing the cameras: no calibrate (the published hand-eye
+calibration), `calibrate` by each method (block_mesh with its platform anchor, the
+default; block_mesh with the mean anchor, the default before the platform datum; the
+thesis's reference_camera), and the true extrinsics (the upper bound the geometry stages
+reach with perfect calibration).
 
-    python benchmarks/fidelity.py [--workdir DIR] [--episodes 1] [--resolution 320x240]
+    python benchmarks/fidelity.py [--workdir DIR] [--episodes 1] [--sessions 1] [--resolution 320x240]
 
-Simulates into DIR unless it already holds recordings. Key frames are the ground truth's
+It calls the stage functions directly (ingest_block, calibrate, ingest, merge ... mesh,
+with the parameters pipeline.yaml gives them); it does not read a built store. It
+simulates into DIR unless DIR already holds recordings. Key frames are the ground truth's
 state times: this measures the geometry, not key-frame detection.
 
-Calibration: each camera's pose error at the platform centre (mm) after correction,
-"spread" the cameras' disagreement there (mean distance from their mean), the part
-that layers the merged cloud. Per state: shell accuracy / completeness (mean distance
-ours -> true surface / true surface -> ours, mm; the true surface includes the hidden
-bottom), mesh volume error, volumetric IoU of our mesh with the true one, and the
-volumetric Chamfer (mean nearest-neighbour distance each way, averaged, non-squared, mm)
-of our 1024-point volumetric state against an FPS of true inside samples, beside the
-floor: the same Chamfer between two independent samplings of the true volume."""
+Figures, with the targets (a state that fails to build fails every state target):
+- pose error, per camera: how far (refined pose) o (true pose)^-1 moves a point, mm, and
+  its rotation, degrees; at the platform centre for the block take, and at the dough's
+  centroid for every state (wrist cameras move with the hand, so theirs changes): target
+  ≤ 1.5 mm and ≤ 0.3°. "spread" is the cameras' disagreement (mean distance from their
+  mean), the part that layers the merged cloud;
+- accuracy: mean distance from the shell's points (fps_shell) to the true surface, mm:
+  target ≤ 1.5 (p90 shown beside);
+- completeness: share of the true surface (20k samples, the hidden bottom included) within
+  2 mm of our mesh, %: target ≥ 95;
+- IoU: volumetric IoU of our mesh with the true one: target ≥ 0.90;
+- volume error: of our mesh against the true volume, %: target |.| ≤ 5;
+- volumetric Chamfer (no target): mean nearest-neighbour distance each way, averaged,
+  non-squared, mm, of our 1024-point volumetric state against an FPS of true inside
+  samples, beside its floor: the same between two independent samplings of the true volume."""
 
 from __future__ import annotations
 
@@ -48,6 +60,23 @@ from stages.outliers import OutlierParams, outliers  # noqa: E402
 from stages.refine import RefineParams, refine  # noqa: E402
 
 PLATFORM_CENTER = np.array([*rig.PLATFORM["center_xy"], rig.PLATFORM["top_z"] + 0.02])
+COMPLETENESS_TAU = 0.002  # m
+NO_CALIBRATE = "no calibrate"
+TRUE = "true extrinsics"
+CALIBRATIONS = {  # name -> calibrate parameters
+    "block_mesh": {"method": "block_mesh"},
+    "block_mesh mean": {"method": "block_mesh", "anchor": "mean"},
+    "reference_camera": {"method": "reference_camera"},
+}
+# name -> (test, limit, how it reads); pose targets are per camera, the others per state.
+TARGETS = {
+    "pose_mm": (lambda v: v <= 1.5, "≤ 1.5 mm"),
+    "pose_deg": (lambda v: v <= 0.3, "≤ 0.3°"),
+    "accuracy_mm": (lambda v: v <= 1.5, "≤ 1.5 mm"),
+    "completeness_pct": (lambda v: v >= 95.0, "≥ 95 %"),
+    "iou": (lambda v: v >= 0.90, "≥ 0.90"),
+    "volume_error_pct": (lambda v: abs(v) <= 5.0, "|.| ≤ 5 %"),
+}
 
 
 def chamfer_mm(a: np.ndarray, b: np.ndarray) -> float:
@@ -66,37 +95,52 @@ def true_volume_sample(vertices, faces, rng, n=100_000) -> np.ndarray:
 
 
 def calibrations(block: dict, mesh_path: str, truth) -> dict[str, dict | None]:
+    """Per way of posing the cameras: what merge takes as `calibrate` (None: no calibrate)."""
     names = list(truth["camera_names"])
     pairs = zip(truth["extrinsics_published"], truth["extrinsics_true"])
     corrections_true = np.stack([np.linalg.inv(published) @ true for published, true in pairs])
-    out = {"hand-eye": None}
-    for method in ("reference_camera", "block_mesh"):
+    out = {NO_CALIBRATE: None}
+    for name, params in CALIBRATIONS.items():
         t = time.perf_counter()
         try:
-            out[method] = calibrate(block, [mesh_path], CalibrateParams(method=method), seed=1)
+            out[name] = calibrate(block, [mesh_path], CalibrateParams(**params), seed=1)
         except StageError as error:
-            print(f"calibrate {method} failed: {error}")
+            print(f"calibrate {name} failed: {error}")
             continue
-        print(f"calibrate {method}: {time.perf_counter() - t:.1f} s")
-    out["true extrinsics"] = {"corrections_cam": corrections_true, "attrs": {"cameras": names}}
+        print(f"calibrate {name}: {time.perf_counter() - t:.1f} s")
+    out[TRUE] = {"corrections_cam": corrections_true, "attrs": {"cameras": names}}
     return out
 
 
-def calibration_errors(block: dict, calibration: dict | None, truth) -> tuple[np.ndarray, float, float]:
-    """Per camera, how far (refined pose) o (true pose)^-1 moves the platform centre, mm;
-    the cameras' spread about their mean there, mm; and the largest rotation error, degrees."""
-    moved, turns = [], []
+def pose_errors(capture: dict, calibration: dict | None, truth, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per camera of one capture (the block take or a state): how far (refined pose) o (true
+    pose)^-1 moves `point`, mm, and its rotation, degrees."""
+    mm, deg = [], []
     for i, camera in enumerate(truth["camera_names"]):
-        pose = block[f"cams/{camera}/pose"]
+        pose = capture[f"cams/{camera}/pose"]
         true = pose @ np.linalg.inv(truth["extrinsics_published"][i]) @ truth["extrinsics_true"][i]
         if calibration is not None:
             pose = pose @ calibration["corrections_cam"][calibration["attrs"]["cameras"].index(camera)]
         error = pose @ np.linalg.inv(true)
-        moved.append(error[:3, :3] @ PLATFORM_CENTER + error[:3, 3])
-        turns.append(angle_deg(error))
+        mm.append(np.linalg.norm(error[:3, :3] @ point + error[:3, 3] - point) * 1000)
+        deg.append(angle_deg(error))
+    return np.array(mm), np.array(deg)
+
+
+def spread_mm(capture: dict, calibration: dict | None, truth, point: np.ndarray) -> float:
+    moved = []
+    for i, camera in enumerate(truth["camera_names"]):
+        pose = capture[f"cams/{camera}/pose"]
+        true = pose @ np.linalg.inv(truth["extrinsics_published"][i]) @ truth["extrinsics_true"][i]
+        if calibration is not None:
+            pose = pose @ calibration["corrections_cam"][calibration["attrs"]["cameras"].index(camera)]
+        moved.append(transform_point(pose @ np.linalg.inv(true), point))
     moved = np.array(moved)
-    spread = float(np.linalg.norm(moved - moved.mean(axis=0), axis=1).mean() * 1000)
-    return np.linalg.norm(moved - PLATFORM_CENTER, axis=1) * 1000, spread, max(turns)
+    return float(np.linalg.norm(moved - moved.mean(axis=0), axis=1).mean() * 1000)
+
+
+def transform_point(t: np.ndarray, point: np.ndarray) -> np.ndarray:
+    return t[:3, :3] @ point + t[:3, 3]
 
 
 def state_chain(ingested: dict, calibration: dict | None, recording_hsv) -> dict:
@@ -113,39 +157,77 @@ def state_metrics(result: dict, truth, k: int, rng) -> dict[str, float]:
     surface = truth["surface_points"][k].astype(np.float64)
     vertices, faces = truth[f"mesh_vertices_{k}"].astype(np.float64), truth[f"mesh_faces_{k}"]
     shell = result["shell"]["points"].astype(np.float64)
-    ours_v, ours_f = result["mesh"]["vertices"], result["mesh"]["faces"]
+    ours_v = np.asarray(result["mesh"]["vertices"], np.float64)
+    ours_f = np.asarray(result["mesh"]["faces"], np.int64)
     both = np.vstack([vertices, ours_v])
     probes = both.min(axis=0) + rng.random((200_000, 3)) * np.ptp(both, axis=0)
     a, b = inside(vertices, faces, probes), inside(ours_v, ours_f, probes)
+    to_mesh, _, _ = pcu.closest_points_on_mesh(surface, ours_v, ours_f)
     true_dense = true_volume_sample(vertices, faces, rng)
     params = FpsParams()
     true_state = true_dense[farthest_points(true_dense, params, "fidelity")]
     other = true_volume_sample(vertices, faces, rng)
+    accuracy = cKDTree(surface).query(shell)[0]
     return {
-        "shell_accuracy_mm": float(cKDTree(surface).query(shell)[0].mean() * 1000),
-        "shell_completeness_mm": float(cKDTree(shell).query(surface)[0].mean() * 1000),
-        "volume_error_pct": float((result["mesh"]["attrs"]["volume_m3"] / truth["volume"][k] - 1) * 100),
+        "accuracy_mm": float(accuracy.mean() * 1000),
+        "accuracy_p90_mm": float(np.percentile(accuracy, 90) * 1000),
+        "completeness_pct": float((to_mesh < COMPLETENESS_TAU).mean() * 100),
         "iou": float((a & b).sum() / (a | b).sum()),
+        "volume_error_pct": float((result["mesh"]["attrs"]["volume_m3"] / truth["volume"][k] - 1) * 100),
         "volumetric_chamfer_mm": chamfer_mm(result["volume"]["points"].astype(np.float64), true_state),
         "floor_chamfer_mm": chamfer_mm(other[farthest_points(other, params, "fidelity")], true_state),
     }
 
 
+def mark(name: str, value: float) -> str:
+    return "" if name not in TARGETS else (" " if TARGETS[name][0](value) else "!")
+
+
+def cameras_line(mm: np.ndarray, deg: np.ndarray) -> str:
+    return " ".join(f"{m:5.2f}{mark('pose_mm', m)}/{d:4.2f}{mark('pose_deg', d)}" for m, d in zip(mm, deg))
+
+
+class Tally:
+    """Per way of posing, per target: the worst value seen and whether every one passed."""
+
+    def __init__(self, names):
+        self.worst = {n: {} for n in names}
+        self.passed = {n: {t: True for t in TARGETS} for n in names}
+        self.failed_states = {n: 0 for n in names}
+
+    def add(self, name: str, target: str, values) -> None:
+        for v in np.atleast_1d(values):
+            self.passed[name][target] &= bool(TARGETS[target][0](v))
+            worst = self.worst[name].get(target)
+            key = abs if target == "volume_error_pct" else (lambda x: -x if target in ("completeness_pct", "iou") else x)
+            if worst is None or key(v) > key(worst):
+                self.worst[name][target] = float(v)
+
+    def fail_state(self, name: str) -> None:
+        self.failed_states[name] += 1
+        for target in ("accuracy_mm", "completeness_pct", "iou", "volume_error_pct"):
+            self.passed[name][target] = False
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--workdir", type=Path, default=Path("/tmp/doughbuild-fidelity"))
-    parser.add_argument("--episodes", type=int, default=1)
+    parser.add_argument("--episodes", type=int, default=1, help="episodes per session when simulating")
+    parser.add_argument("--sessions", type=int, default=1, help="sessions when simulating")
     parser.add_argument("--resolution", default="320x240", help="camera WxH when simulating")
     args = parser.parse_args()
     out = args.workdir
     if not (out / "recordings").exists():
         width, height = (int(v) for v in args.resolution.split("x"))
         t = time.perf_counter()
-        rig.simulate(out, episodes=args.episodes, resolution=(width, height))
-        print(f"simulated {args.episodes} episode(s) at {args.resolution} in {time.perf_counter() - t:.0f} s")
+        rig.simulate(out, episodes=args.episodes, sessions=args.sessions, resolution=(width, height))
+        print(f"simulated {args.sessions} session(s) of {args.episodes} episode(s) at {args.resolution} "
+              f"in {time.perf_counter() - t:.0f} s")
     recording = yaml.safe_load((REPO / "pipeline.yaml").read_text())["shared"]["recording"]
     hsv = HsvParams(low=tuple(rig.spec.DOUGH_HSV["lower"]), high=tuple(rig.spec.DOUGH_HSV["upper"]))
     rng = np.random.default_rng(0)
+    names = [NO_CALIBRATE, *CALIBRATIONS, TRUE]
+    tally = Tally(names)
     for session_dir in sorted((out / "calibration").iterdir()):
         session = session_dir.name
         calibration_files = sorted(glob.glob(str(session_dir / "*.yaml")))
@@ -154,12 +236,15 @@ def main() -> None:
                              IngestParams(recording=recording, max_skew=1.0), {"session": session})
         session_truth = np.load(out / "ground_truth" / f"{session}_calibration.npz")
         poses = calibrations(block, str(session_dir / "block.ply"), session_truth)
-        print(f"\nsession {session} (bad camera {session_truth['bad_camera']}): error at the platform centre, mm")
+        cameras = " ".join(f"{c:>11s}" for c in session_truth["camera_names"])
+        print(f"\nsession {session} (bad camera {session_truth['bad_camera']}): pose error at the platform centre "
+              f"in the block take, mm/degrees ('!': misses ≤ 1.5 mm, ≤ 0.3°)")
+        print(f"  {'':17s} {cameras}  spread")
         for name, calibration in poses.items():
-            mm, spread, deg = calibration_errors(block, calibration, session_truth)
-            per_camera = " ".join(f"{m:5.1f}" for m in mm)
-            print(f"  {name:17s} per camera {per_camera}  spread {spread:4.1f}  max turn {deg:4.2f}°")
-        metrics: dict[str, list[dict]] = {name: [] for name in poses}
+            mm, deg = pose_errors(block, calibration, session_truth, PLATFORM_CENTER)
+            tally.add(name, "pose_mm", mm)
+            tally.add(name, "pose_deg", deg)
+            print(f"  {name:17s} {cameras_line(mm, deg)}  {spread_mm(block, calibration, session_truth, PLATFORM_CENTER):5.2f}")
         for episode_dir in sorted((out / "recordings" / session).iterdir()):
             truth = np.load(out / "ground_truth" / f"{episode_dir.name}.npz")
             bags = sorted(glob.glob(str(episode_dir / "*.bag")))
@@ -167,19 +252,38 @@ def main() -> None:
                 partition = {"session": session, "episode": episode_dir.name, "state": str(k)}
                 ingested = ingest(bags, calibration_files, {"times": truth["state_times"]}, partition,
                                   IngestParams(recording=recording, max_skew=0.2))
+                dough = truth["surface_points"][k].astype(np.float64).mean(axis=0)
+                print(f"\n{episode_dir.name}/{k}: pose error at the dough's centroid, mm/degrees; the geometry "
+                      "('!': misses its target)")
+                print(f"  {'':17s} {cameras}  {'accuracy (p90)':>15s} {'complete':>9s} {'IoU':>6s} "
+                      f"{'volume':>8s} {'vol. Chamfer (floor)':>21s}")
                 for name, calibration in poses.items():
-                    t = time.perf_counter()
+                    mm, deg = pose_errors(ingested, calibration, truth, dough)
+                    tally.add(name, "pose_mm", mm)
+                    tally.add(name, "pose_deg", deg)
+                    line = f"  {name:17s} {cameras_line(mm, deg)}"
                     try:
                         result = state_chain(ingested, calibration, hsv)
                     except StageError as error:
-                        print(f"  {episode_dir.name}/{k} {name}: {error}")
+                        tally.fail_state(name)
+                        print(f"{line}  failed: {error}")
                         continue
-                    metrics[name].append({**state_metrics(result, truth, k, rng), "seconds": time.perf_counter() - t})
-        keys = list(metrics["true extrinsics"][0])
-        print("\nper state, mean over the states that built")
-        print(f"  {'':17s} {'states':>6s} " + " ".join(f"{k:>22s}" for k in keys))
-        for name, rows in metrics.items():
-            print(f"  {name:17s} {len(rows):6d} " + " ".join(f"{np.mean([r[k] for r in rows]):22.2f}" for k in keys))
+                    m = state_metrics(result, truth, k, rng)
+                    for target in ("accuracy_mm", "completeness_pct", "iou", "volume_error_pct"):
+                        tally.add(name, target, m[target])
+                    print(f"{line}  {m['accuracy_mm']:5.2f}{mark('accuracy_mm', m['accuracy_mm'])} "
+                          f"({m['accuracy_p90_mm']:5.2f}) {m['completeness_pct']:7.1f}{mark('completeness_pct', m['completeness_pct'])} "
+                          f"{m['iou']:5.2f}{mark('iou', m['iou'])} {m['volume_error_pct']:+6.1f}{mark('volume_error_pct', m['volume_error_pct'])} "
+                          f"{m['volumetric_chamfer_mm']:12.2f} ({m['floor_chamfer_mm']:.2f})")
+    print("\ntargets: worst value over cameras and states, and PASS when every one meets it")
+    print(f"  {'':17s} " + " ".join(f"{t + ' ' + TARGETS[t][1]:>27s}" for t in TARGETS) + "  failed states")
+    for name in names:
+        cells = []
+        for target in TARGETS:
+            worst = tally.worst[name].get(target)
+            verdict = "PASS" if tally.passed[name][target] and worst is not None else "FAIL"
+            cells.append(f"{verdict} {'-' if worst is None else f'{worst:.2f}':>8s}")
+        print(f"  {name:17s} " + " ".join(f"{c:>27s}" for c in cells) + f"  {tally.failed_states[name]:13d}")
 
 
 if __name__ == "__main__":

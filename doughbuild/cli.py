@@ -162,7 +162,8 @@ def build(pipeline: Path = PIPELINE_OPT,
     if dry_run:
         planner = proj.planner()
         decisions = planner.plan()
-        proj.statcache.save() if _can_write(proj) else None
+        if _can_write(proj):  # a dry run may save its hashes, unless a build owns the store now
+            proj.statcache.save()
         if json_out:
             typer.echo(json.dumps({"tasks": [{"stage": d.stage, "partition": d.partition, "status": d.status,
                                               "reason": {"kind": d.reason.kind, "detail": d.reason.detail}}
@@ -177,34 +178,40 @@ def build(pipeline: Path = PIPELINE_OPT,
     lease = proj.lease("build")
     lease.acquire(wait=not no_wait, say=err)
     try:
-        proj.store.reload_if_changed()  # another build may have committed while we waited
-        proj.store.clear_staging()  # leftovers of a killed build; nothing references them
-        initial = proj.planner().plan()
-        totals = Counter(d.stage for d in initial if d.status in ("stale", "pending"))
-        if not json_out and not quiet:
-            err("\n".join(render_plan(initial)))
-        if not totals:  # nothing stale: the plan already is the result
-            res = BuildResult(fresh=sum(d.status == "fresh" for d in initial),
-                              skipped=[d for d in initial if d.status == "blocked"])
-        else:
-            reporter = RichReporter(dict(totals), enabled=not quiet and not json_out)
-            executor = make_executor(scheduler, jobs)
-            try:
-                res = run_build(proj.planner(), executor, reporter)
-            finally:
-                executor.close()
-                reporter.close()
-        proj.statcache.save()
+        res, cutoff = _build_locked(proj, jobs, scheduler, show_plan=not json_out and not quiet,
+                                    progress=not quiet and not json_out)
     finally:
         lease.release()
+    _print_build(res, json_out, cutoff)
+    if res.failed:
+        raise typer.Exit(EXIT_FAILED)
+
+
+def _build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, progress: bool):
+    """Plan, then build what is stale; the caller holds the lease. (result, early cutoffs)."""
+    proj.store.reload_if_changed()  # another build may have committed while we waited
+    proj.store.clear_staging()  # leftovers of a killed build; nothing references them
+    initial = proj.planner().plan()
+    totals = Counter(d.stage for d in initial if d.status in ("stale", "pending"))
+    if show_plan:
+        err("\n".join(render_plan(initial)))
+    if not totals:  # nothing stale: the plan already is the result
+        res = BuildResult(fresh=sum(d.status == "fresh" for d in initial),
+                          skipped=[d for d in initial if d.status == "blocked"])
+    else:
+        reporter = RichReporter(dict(totals), enabled=progress)
+        executor = make_executor(scheduler, jobs)
+        try:
+            res = run_build(proj.planner(), executor, reporter)
+        finally:
+            executor.close()
+            reporter.close()
+    proj.statcache.save()
     # Early cutoff: units that waited on an upstream rebuild and then turned out fresh.
     waited = {(d.stage, d.partition) for d in initial if d.status == "pending" and d.scope.state != "*"}
     touched = {(d.stage, d.partition) for d in res.built + res.restored + res.skipped} | \
         {(d.stage, d.partition) for d, _ in res.failed}
-    cutoff = len(waited - touched)
-    _print_build(res, json_out, cutoff)
-    if res.failed:
-        raise typer.Exit(EXIT_FAILED)
+    return res, len(waited - touched)
 
 
 def _can_write(proj) -> bool:
@@ -423,16 +430,7 @@ def publish(pipeline: Path = PIPELINE_OPT, name: str = typer.Option("dough", "--
     lease = proj.lease("publish")
     lease.acquire(wait=not no_wait, say=err)
     try:
-        proj.store.reload()
-        proj.store.clear_staging()
-        reporter = RichReporter({}, enabled=False) if quiet or json_out else _reporter_for(proj)
-        executor = make_executor(scheduler, jobs)
-        try:
-            res = run_build(proj.planner(), executor, reporter)
-        finally:
-            executor.close()
-            reporter.close()
-        proj.statcache.save()
+        res, _ = _build_locked(proj, jobs, scheduler, show_plan=False, progress=not quiet and not json_out)
         ref = proj.store.refs.get((stage, "all"))
         if ref is None or ref.status != "ok":
             why = ref.error if ref is not None else "it was not built"
@@ -450,11 +448,6 @@ def publish(pipeline: Path = PIPELINE_OPT, name: str = typer.Option("dough", "--
         typer.echo(f"{'published' if created else 'unchanged, still'} {path}")
     if res.failed:
         raise typer.Exit(EXIT_FAILED)
-
-
-def _reporter_for(proj) -> "RichReporter":
-    initial = proj.planner().plan()
-    return RichReporter(dict(Counter(d.stage for d in initial if d.status in ("stale", "pending"))), enabled=True)
 
 
 @app.command()

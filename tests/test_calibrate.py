@@ -1,13 +1,15 @@
 """ICP fine-tuning on a synthetic block recording: four static cameras around an
-asymmetric block (an L-prism with a ball on one arm), rendered by ray casting, with
-0.5 mm depth noise; camera 2's published pose is off by 6 mm and 0.8°."""
+asymmetric block (an L-prism with a ball on one arm) on a 15 cm platform 3 mm above the
+table, rendered by ray casting, with 0.5 mm depth noise; camera 2's published pose is off
+by 6 mm and 0.8°. A second take has every camera off, and a wrist camera (eye-in-hand)
+looking down from the hand, for the platform anchor, which needs no camera to be right."""
 
 import numpy as np
 import open3d as o3d
 import pytest
 import trimesh
 
-from stages.calibrate import CalibrateParams, angle_deg, calibrate, rotation
+from stages.calibrate import CalibrateParams, angle_deg, calibrate, fit_platform, icp, rotation
 from stages.errors import StageError
 
 CENTER = np.array([0.5, 0.0, 0.02])  # the platform centre, as CalibrateParams assumes
@@ -58,9 +60,9 @@ def render(meshes, pose, rng, noise=0.0005) -> np.ndarray:
     return depth
 
 
-def offset(mm, deg) -> np.ndarray:
+def offset(mm, deg, axis=(0.3, 0.5, 0.8), direction=(1.0, -1.0, 0.5)) -> np.ndarray:
     """A rotation of `deg` about the platform centre, then a shift of `mm`."""
-    axis, direction = np.array([0.3, 0.5, 0.8]), np.array([1.0, -1.0, 0.5])
+    axis, direction = np.asarray(axis, dtype=float), np.asarray(direction, dtype=float)
     t = np.eye(4)
     t[:3, :3] = rotation(axis / np.linalg.norm(axis) * np.radians(deg))
     t[:3, 3] = CENTER - t[:3, :3] @ CENTER + direction / np.linalg.norm(direction) * mm / 1000
@@ -72,9 +74,8 @@ def error(t) -> tuple[float, float]:
     return float(np.linalg.norm(t[:3, :3] @ CENTER + t[:3, 3] - CENTER) * 1000), angle_deg(t)
 
 
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory):
-    rng = np.random.default_rng(0)
+def world() -> tuple[list[trimesh.Trimesh], np.ndarray]:
+    """The block placed on the platform, the platform, the table; and the block's pose."""
     placed = block_mesh()
     yaw = trimesh.transformations.rotation_matrix(np.radians(30), [0, 0, 1])
     yaw[:3, 3] = [0.51, 0.01, 0.003]
@@ -83,6 +84,13 @@ def scene(tmp_path_factory):
     platform.apply_translation([0.5, 0, 0.0015])
     table = trimesh.creation.box((0.9, 0.8, 0.01))
     table.apply_translation([0.5, 0, -0.005])
+    return [placed, platform, table], yaw
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    rng = np.random.default_rng(0)
+    meshes, yaw = world()
     elevation = np.radians(40)
     true_poses = [
         look_at(CENTER + 0.42 * np.array([np.cos(a) * np.cos(elevation), np.sin(a) * np.cos(elevation),
@@ -92,13 +100,39 @@ def scene(tmp_path_factory):
     cameras = [f"cam{i}" for i in range(4)]
     block = {"attrs": {"cameras": cameras, "kinds": ["static"] * len(cameras)}}
     for i, (camera, pose) in enumerate(zip(cameras, true_poses)):
-        block[f"cams/{camera}/depth"] = render([placed, platform, table], pose, rng)
+        block[f"cams/{camera}/depth"] = render(meshes, pose, rng)
         block[f"cams/{camera}/color"] = np.zeros((*SHAPE, 3), np.uint8)
         block[f"cams/{camera}/K"] = K
         block[f"cams/{camera}/pose"] = (offset(6, 0.8) if i == 2 else np.eye(4)) @ pose
     path = tmp_path_factory.mktemp("block") / "block.ply"
     block_mesh().export(path)
     return block, true_poses, str(path), yaw
+
+
+# The hand above the platform, pointing down, and the wrist camera's true and published
+# poses in the hand frame (published: off by 7 mm and 0.9° there).
+HAND = np.array([[1.0, 0, 0, 0.5], [0, -1, 0, 0.0], [0, 0, -1, 0.4], [0, 0, 0, 1]])
+WRIST_TRUE = np.linalg.inv(HAND) @ look_at(np.array([0.55, 0.04, 0.30]), CENTER)
+WRIST_PUBLISHED = WRIST_TRUE @ np.linalg.inv(offset(7, 0.9, (1, 0, 0.2), (0.2, 1, -0.3)))
+ALL_OFF = [(9, 0.6, (0, 0, 1), (1, 0.2, 0)), (5, 1.0, (1, 1, 0), (0, 1, 1)), (6, 0.8, (0.3, 0.5, 0.8), (1, -1, 0.5)),
+           (15, 0.7, (-0.5, 0.2, 1), (-1, -0.5, 0.2))]
+
+
+@pytest.fixture(scope="module")
+def all_off(scene):
+    """The scene's take with every static camera's pose off by 5-15 mm and 0.6-1°, all in
+    different directions, and a wrist camera added; and the true poses."""
+    block, true_poses, mesh_path, block_pose = scene
+    off = {k: v for k, v in block.items() if k != "attrs"}
+    for i, (mm, deg, axis, direction) in enumerate(ALL_OFF):
+        off[f"cams/cam{i}/pose"] = offset(mm, deg, axis, direction) @ true_poses[i]
+    wrist_true = HAND @ WRIST_TRUE
+    off["cams/wrist/depth"] = render(world()[0], wrist_true, np.random.default_rng(1), noise=0.0004)
+    off["cams/wrist/color"] = np.zeros((*SHAPE, 3), np.uint8)
+    off["cams/wrist/K"] = K
+    off["cams/wrist/pose"] = HAND @ WRIST_PUBLISHED
+    off["attrs"] = {"cameras": [*block["attrs"]["cameras"], "wrist"], "kinds": [*block["attrs"]["kinds"], "wrist"]}
+    return off, [*true_poses, wrist_true], mesh_path, block_pose
 
 
 # Camera-to-camera registration of partial views leaves more rotation than registering
@@ -142,6 +176,55 @@ def test_mean_anchor_keeps_the_cameras_right_on_average(scene):
     assert np.linalg.norm(moved.mean(axis=0) - CENTER) == pytest.approx(1.5e-3, abs=0.4e-3)
 
 
+def test_icp_recovers_a_known_offset():
+    """Point-to-plane ICP of one sampling of the block onto another, moved by 3 mm and 1.5°."""
+    mesh = block_mesh()
+    target, faces = trimesh.sample.sample_surface(mesh, 6000, seed=np.random.default_rng(0))
+    source, source_faces = trimesh.sample.sample_surface(mesh, 3000, seed=np.random.default_rng(1))
+    center = np.array([0.0, 0.0, 0.02])
+    known = offset(3, 1.5)
+    known[:3, 3] += CENTER - center - known[:3, :3] @ (CENTER - center)  # the same turn, about the block's centre
+    away = np.linalg.inv(known)
+    moved = source @ away[:3, :3].T + away[:3, 3]
+    fit = icp(moved, mesh.face_normals[source_faces] @ away[:3, :3].T, target, mesh.face_normals[faces], np.eye(4),
+              [0.01, 0.005, 0.0025], 30, 0.001)
+    mm = np.linalg.norm(fit.transform[:3, :3] @ center + fit.transform[:3, 3] - known[:3, :3] @ center - known[:3, 3])
+    assert mm * 1000 < 0.05 and angle_deg(fit.transform @ away) < 0.02, (mm * 1000, angle_deg(fit.transform @ away))
+    assert fit.fitness > 0.99 and fit.rmse < 0.001
+
+
+def test_platform_fit_puts_each_camera_where_its_view_of_the_platform_says(scene):
+    block, true_poses, _, _ = scene
+    params = CalibrateParams(method="block_mesh")
+    for i in (0, 2):  # right, and off by 6 mm and 0.8°
+        correction, view = fit_platform(block, f"cam{i}", params)
+        mm, deg = error(correction @ block[f"cams/cam{i}/pose"] @ np.linalg.inv(true_poses[i]))
+        assert mm < 0.3 and deg < 0.1, (i, mm, deg)
+        assert len(view.plane) > 1000 and len(view.ray_top) > 200
+        assert set(zip(view.axis.tolist(), view.sign.tolist())) == {(0, -1.0), (0, 1.0), (1, -1.0), (1, 1.0)}
+
+
+def test_platform_anchor_recovers_every_camera_and_is_deterministic(all_off):
+    """No camera is right, so an anchor of hand-eye poses (mean, reference) keeps their
+    error; the platform fixes each camera on its own, the wrist camera in its hand frame."""
+    block, true_poses, mesh_path, block_pose = all_off
+    params = CalibrateParams(method="block_mesh", joint_rounds=1)
+    out = calibrate(block, [mesh_path], params, seed=1)
+    for i, true in enumerate(true_poses):
+        before = error(block[f"cams/{out['attrs']['cameras'][i]}/pose"] @ np.linalg.inv(true))
+        mm, deg = error(out["refined_poses"][i] @ np.linalg.inv(true))
+        assert before[0] > 4 and mm < 0.5 and deg < 0.15, (i, before, mm, deg)
+    mm, deg = error(np.asarray(out["attrs"]["block_pose"]) @ np.linalg.inv(block_pose))
+    assert mm < 0.5 and deg < 0.2
+    # Eye-in-hand: the correction holds in the hand frame, so at any other hand pose too.
+    assert np.allclose(out["corrections_cam"][4], np.linalg.inv(WRIST_PUBLISHED) @ WRIST_TRUE, atol=2e-3)
+    per = out["attrs"]["per_camera"]
+    assert all(per[c]["outline_points"] > 200 and per[c]["outline_rmse_mm"] < 1.0 for c in per)
+    assert all(per[c]["platform_points"] > 1000 and per[c]["platform_rmse_mm"] < 1.0 for c in per)
+    again = calibrate(block, [mesh_path], params, seed=1)
+    assert all(out[k].tobytes() == again[k].tobytes() for k in ("corrections", "corrections_cam", "refined_poses"))
+
+
 def test_deterministic_and_skip(scene):
     block, _, _, _ = scene
     params = CalibrateParams(skip=["cam3"], joint_rounds=1, start_offset=0)
@@ -158,6 +241,19 @@ def test_camera_without_block_points_fails(scene):
         calibrate(empty, [], CalibrateParams())
     with pytest.raises(StageError, match="block_mesh needs the block's mesh"):
         calibrate(block, [], CalibrateParams(method="block_mesh"))
+
+
+def test_platform_out_of_view_fails(scene):
+    block, _, mesh_path, _ = scene
+    elsewhere = CalibrateParams(method="block_mesh", region={"center": (0.5, 0.3), "z_min": -0.02, "z_max": 0.1})
+    with pytest.raises(StageError, match=r"camera 'cam0' sees \d+ points of the platform top and \d+ of its outline, "
+                                         r"need ≥ 200 and ≥ 100; check platform_z"):
+        calibrate(block, [mesh_path], elsewhere)
+    clouds = dict(block)
+    del clouds["cams/cam0/depth"]
+    clouds["cams/cam0/points"] = np.zeros((10, 3), np.float32)
+    with pytest.raises(StageError, match="anchor platform needs depth images, and camera 'cam0' has none"):
+        calibrate(clouds, [mesh_path], CalibrateParams(method="block_mesh"))
 
 
 def test_implausible_correction_fails(scene):
