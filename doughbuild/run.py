@@ -93,8 +93,12 @@ def _read(store: Store, stage: str, key: str, attrs_only: bool) -> dict:
 def format_error(e: BaseException) -> str:
     from stages.errors import StageError  # the one engine→stages touch: how to print a stage's own error
 
+    from .store import StoreError
+
     if isinstance(e, StageError):
         return str(e)
+    if isinstance(e, StoreError):
+        return f"store: {e}"
     tb = traceback.extract_tb(e.__traceback__)
     where = f" (at {os.path.basename(tb[-1].filename)}:{tb[-1].lineno} in {tb[-1].name})" if tb else ""
     return f"{type(e).__name__}: {e}{where}"

@@ -171,13 +171,18 @@ class Store:
         if final.exists():  # same key, same inputs: a previous build already committed it
             return digest
         tmp = self.staging / f"{stage}-{key[:12]}-{uuid.uuid4().hex[:8]}"
-        g = zarr.open_group(store=LocalStore(str(tmp)), mode="w", zarr_format=3)
-        for name in sorted(arrays):
-            a = arrays[name]
-            g.create_array(name, data=a, chunks=_chunks(a), write_data=True)
-        g.attrs.update({"metrics": _jsonable(attrs),
-                        "doughbuild": {**provenance, "output_digest": digest, "doughbuild_version": __version__,
-                                       "host": socket.gethostname()}})
+        try:
+            g = zarr.open_group(store=LocalStore(str(tmp)), mode="w", zarr_format=3)
+            for name in sorted(arrays):
+                a = arrays[name]
+                g.create_array(name, data=a, chunks=_chunks(a), write_data=True)
+            g.attrs.update({"metrics": _jsonable(attrs),
+                            "doughbuild": {**provenance, "output_digest": digest, "doughbuild_version": __version__,
+                                           "host": socket.gethostname()}})
+        except OSError as e:  # disk full, quota, permissions: nothing half-written may stay
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise StoreError(f"cannot write artifact {stage}/{key[:12]} to {self.staging}: "
+                             f"{e.strerror or e} (errno {e.errno})") from None
         stage_dir = self.objects / stage
         if not (stage_dir / "zarr.json").exists():
             stage_dir.mkdir(parents=True, exist_ok=True)

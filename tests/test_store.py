@@ -83,3 +83,39 @@ def test_gc_removes_unreferenced_only(engine_project):
     res, _ = run(engine_project, ["per_state.factor=2"])
     assert built(res) == set()  # the live artifacts survived
     assert doughbuild("verify", "-p", str(engine_project)).returncode == 0
+
+
+def test_disk_full_while_writing_is_a_clear_failure_and_the_store_stays_consistent(engine_project, monkeypatch):
+    import errno
+
+    from zarr.core.group import Group
+
+    real = Group.create_array
+    calls = {"n": 0}
+
+    def full(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 5:  # one artifact's write fails mid-way
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(Group, "create_array", full)
+    res, _ = run(engine_project)
+    assert len(res.failed) == 1
+    d, msg = res.failed[0]
+    assert "No space left on device" in msg and "errno 28" in msg and d.stage in msg
+    store = engine_project.parent / "artifacts" / "store.zarr"
+    assert not any((store / "staging").iterdir())
+    monkeypatch.setattr(Group, "create_array", real)
+    res, _ = run(engine_project)  # space is back: the failed unit and what it blocked build
+    assert not res.failed and (d.stage, d.partition) in built(res)
+    assert doughbuild("verify", "-p", str(engine_project)).returncode == 0
+
+
+def test_store_as_a_file_url(engine_project):
+    text = engine_project.read_text()
+    url = (engine_project.parent / "elsewhere.zarr").as_uri()
+    engine_project.write_text(f"store: {url}\n" + text)
+    res, proj = run(engine_project)
+    assert not res.failed and proj.store.root == engine_project.parent / "elsewhere.zarr"
+    assert (engine_project.parent / "elsewhere.zarr" / "refs.log").exists()
