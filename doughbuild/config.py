@@ -193,16 +193,6 @@ def _check_graph(spec: PipelineSpec, path: Path, lines) -> list[str]:
 
 # --- YAML with line numbers -------------------------------------------------------------
 
-def _compose(text: str, path: Path):
-    try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f"{path}:{mark.line + 1}" if mark else str(path)
-        raise SpecError(f"{where}: not valid YAML: {getattr(e, 'problem', e)}") from None
-    return node
-
-
 def _line_map(node, loc=(), out=None) -> dict[tuple, int]:
     out = {} if out is None else out
     if node is None:
@@ -255,12 +245,17 @@ def load(path: str | Path) -> Pipeline:
     if not path.is_file():
         raise SpecError(f"{path}: pipeline file not found (pass --pipeline PATH)")
     text = path.read_text()
-    node = _compose(text, path)
+    loader = yaml.SafeLoader(text)
+    try:  # one parse: the node tree gives line numbers, and constructs the data
+        node = loader.get_single_node()
+        data = loader.construct_document(node) if node is not None else None
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f"{path}:{mark.line + 1}" if mark else str(path)
+        raise SpecError(f"{where}: not valid YAML: {getattr(e, 'problem', e)}") from None
+    finally:
+        loader.dispose()
     lines = _line_map(node)
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:  # pragma: no cover - compose already caught syntax errors
-        raise SpecError(f"{path}: not valid YAML: {e}") from None
     if not isinstance(data, dict):
         raise SpecError(f"{path}:1: (top level): expected a mapping with 'sources' and 'stages'")
     try:

@@ -98,6 +98,7 @@ class Planner:
         self.parts = parts
         self.statcache = statcache or StatCache(None)
         self.decided: dict[tuple[str, str], Decision] = {}
+        self._stored: dict[str, set[str]] = {}  # stage -> keys in objects/, listed once per plan
         self._scopes: dict[str, tuple[list[Scope], list[Decision]]] = {}
         self.skipped_dataset = False
         add_pythonpath(str((pipeline.root / d).resolve()) for d in pipeline.spec.pythonpath)
@@ -171,7 +172,10 @@ class Planner:
         if info.level == "session":
             out = [Scope("session", s, session=s) for s in self.parts.sessions]
         elif info.level == "episode":
-            out = [Scope("episode", e, session=ep.session, episode=e) for e, ep in self.parts.episodes.items()]
+            if not hasattr(self, "_episode_scopes"):  # the same for every episode-level stage
+                self._episode_scopes = [Scope("episode", e, session=ep.session, episode=e)
+                                        for e, ep in self.parts.episodes.items()]
+            out = self._episode_scopes
         elif info.level == "dataset":
             if self.parts_filtered:
                 self.skipped_dataset = True
@@ -220,7 +224,8 @@ class Planner:
         return decisions
 
     def _params_for(self, info: _StageInfo, scope: Scope) -> tuple[dict, str, dict]:
-        applied = tuple(i for i, (match, _, _, _) in enumerate(info.patches) if _matches(match, scope))
+        applied = tuple(i for i, (match, _, _, _) in enumerate(info.patches) if _matches(match, scope)) \
+            if info.patches else ()
         hit = info.cache.get(applied)
         if hit is None:
             raw = _deepcopy(info.params)
@@ -341,7 +346,10 @@ class Planner:
                 return Reason("failed", f"failed last time: {_first_line(old.error)}")
             if old.status == "corrupt":
                 return Reason("corrupt", old.error or "stored bytes do not match their digest")
-            if not self.store.has_artifact(d.stage, d.key):
+            stored = self._stored.get(d.stage)
+            if stored is None:
+                stored = self._stored[d.stage] = self.store.object_keys(d.stage)
+            if d.key not in stored:
                 return Reason("missing", "artifact is not in the store")
             return None
         own = self._own_change(info, d, old)

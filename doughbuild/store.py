@@ -110,7 +110,14 @@ class Store:
         return self.objects / stage / key
 
     def has_artifact(self, stage: str, key: str) -> bool:
-        return (self.objects / stage / key / "zarr.json").exists()
+        return os.path.exists(os.path.join(self.objects, stage, key, "zarr.json"))
+
+    def object_keys(self, stage: str) -> set[str]:
+        """Keys stored for a stage, from one directory listing (cheaper than a stat per unit)."""
+        try:
+            return {e.name for e in os.scandir(os.path.join(self.objects, stage)) if e.is_dir()}
+        except FileNotFoundError:
+            return set()
 
     # --- logs -----------------------------------------------------------------------------
     def _log_stamp(self) -> tuple:
@@ -302,12 +309,17 @@ def _write_group_json(path: Path, attrs: dict) -> None:
 def _read_log(path: Path) -> Iterator[dict]:
     if not path.exists():
         return
-    with open(path, "rb") as f:
-        for line in f:
-            try:
-                yield json.loads(line)
-            except ValueError:
-                continue  # a torn line from a killed writer
+    data = path.read_bytes()
+    try:  # fast path: the whole log as one JSON array (one parser call for 10^5 lines)
+        yield from json.loads(b"[" + b",".join(data.splitlines()) + b"]")
+        return
+    except ValueError:
+        pass
+    for line in data.splitlines():
+        try:
+            yield json.loads(line)
+        except ValueError:
+            continue  # a torn line from a killed writer
 
 
 def _append_line(path: Path, line: str) -> None:
