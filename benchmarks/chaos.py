@@ -1,0 +1,82 @@
+"""Chaos: kill -9 the build client at random moments, then rebuild, verify and check that
+nothing already finished was recomputed.
+
+    python benchmarks/chaos.py [--trials 20] [--episodes 20] [--seed 0]
+
+Every trial changes a parameter (so there is work), starts `doughbuild build -j 2`, kills it
+(SIGKILL, no cleanup) after a random delay, then reruns it to completion. It counts as an
+inconsistency: a rerun that fails, `verify` finding a corrupt artifact, a staging leftover
+after the rerun, or a unit recomputed although its artifact had been committed before the
+kill. The total must be 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from benchmarks.engine import make_project  # noqa: E402
+from doughbuild.store import Store  # noqa: E402
+
+
+def cli(p: Path, *args) -> list[str]:
+    return [sys.executable, "-m", "doughbuild.cli", *args, "-p", str(p)]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--trials", type=int, default=20)
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    rng = random.Random(args.seed)
+    work = Path(tempfile.mkdtemp(prefix="doughbuild-chaos-"))
+    p = make_project(work, args.episodes, 12, busy=0.02)
+    store_dir = work / "artifacts" / "store.zarr"
+    bad = {"rerun_failed": 0, "corrupt": 0, "staging_left": 0, "recomputed": 0}
+    killed_at = []
+    for trial in range(args.trials):
+        sets = ["--set", f"s05.step={trial + 1}"]
+        proc = subprocess.Popen(cli(p, "build", "-q", "-j", "2", *sets), stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+        delay = rng.uniform(0.5, 4.0)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        killed_at.append(round(delay, 2))
+        before = {k: r.key for k, r in Store(store_dir).refs.items() if r.status == "ok"}
+        offset = (store_dir / "refs.log").stat().st_size
+        out = subprocess.run(cli(p, "build", "-q", "--json", "-j", "2", *sets), capture_output=True, text=True)
+        if out.returncode != 0:
+            bad["rerun_failed"] += 1
+            continue
+        res = json.loads(out.stdout)
+        # A ref line the rerun appended for a (unit, key) already committed before the kill
+        # means finished work was redone.
+        with open(store_dir / "refs.log", "rb") as f:
+            f.seek(offset)
+            appended = [json.loads(x) for x in f.read().splitlines() if x.strip()]
+        bad["recomputed"] += sum(1 for d in appended if before.get((d["stage"], d["partition"])) == d["key"])
+        v = subprocess.run(cli(p, "verify", "--json"), capture_output=True, text=True)
+        bad["corrupt"] += len(json.loads(v.stdout)["corrupt"]) if v.stdout else 1
+        bad["staging_left"] += sum(1 for _ in (store_dir / "staging").iterdir())
+        print(f"trial {trial + 1:2d}: killed after {delay:.2f} s; rerun built {res['built']}, "
+              f"restored {res['restored']}, fresh {res['fresh']}")
+    total = sum(bad.values())
+    print(f"trials: {args.trials}; inconsistencies: {total} {bad}")
+    print(json.dumps({"trials": args.trials, "inconsistencies": total, **bad}))
+    sys.exit(1 if total else 0)
+
+
+if __name__ == "__main__":
+    main()
