@@ -43,6 +43,8 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="doughbuild-chaos-"))
     p = make_project(work, args.episodes, 12, busy=0.02)
     store_dir = work / "artifacts" / "store.zarr"
+    # Start from a completed build, so every trial has both finished and unfinished work.
+    subprocess.run(cli(p, "build", "-q", "-j", "2"), check=True, capture_output=True)
     bad = {"rerun_failed": 0, "corrupt": 0, "staging_left": 0, "recomputed": 0}
     killed_at = []
     for trial in range(args.trials):
@@ -55,7 +57,8 @@ def main() -> None:
         proc.wait()
         killed_at.append(round(delay, 2))
         before = {k: r.key for k, r in Store(store_dir).refs.items() if r.status == "ok"}
-        offset = (store_dir / "refs.log").stat().st_size
+        log = store_dir / "refs.log"
+        offset = log.stat().st_size if log.exists() else 0  # a kill before the first commit
         out = subprocess.run(cli(p, "build", "-q", "--json", "-j", "2", *sets), capture_output=True, text=True)
         if out.returncode != 0:
             bad["rerun_failed"] += 1
