@@ -7,9 +7,11 @@ thesis's reference_camera), and the true extrinsics (the upper bound the geometr
 reach with perfect calibration).
 
     python benchmarks/fidelity.py [--workdir DIR] [--episodes 1] [--sessions 1] [--resolution 320x240]
+                                  [--mesh-points 1024]
 
 It calls the stage functions directly (ingest_block, calibrate, ingest, merge ... mesh,
-with the parameters pipeline.yaml gives them); it does not read a built store. It
+with the parameters pipeline.yaml gives them); it does not read a built store.
+--mesh-points shows what meshing a denser shell would give (a change to pipeline.yaml). It
 simulates into DIR unless DIR already holds recordings. Key frames are the ground truth's
 state times: this measures the geometry, not key-frame detection.
 
@@ -68,15 +70,22 @@ CALIBRATIONS = {  # name -> calibrate parameters
     "block_mesh mean": {"method": "block_mesh", "anchor": "mean"},
     "reference_camera": {"method": "reference_camera"},
 }
-# name -> (test, limit, how it reads); pose targets are per camera, the others per state.
+# name -> (comparison, limit, unit); pose targets are per camera, the others per state.
 TARGETS = {
-    "pose_mm": (lambda v: v <= 1.5, "≤ 1.5 mm"),
-    "pose_deg": (lambda v: v <= 0.3, "≤ 0.3°"),
-    "accuracy_mm": (lambda v: v <= 1.5, "≤ 1.5 mm"),
-    "completeness_pct": (lambda v: v >= 95.0, "≥ 95 %"),
-    "iou": (lambda v: v >= 0.90, "≥ 0.90"),
-    "volume_error_pct": (lambda v: abs(v) <= 5.0, "|.| ≤ 5 %"),
+    "pose_mm": ("≤", 1.5, " mm"),
+    "pose_deg": ("≤", 0.3, "°"),
+    "accuracy_mm": ("≤", 1.5, " mm"),
+    "completeness_pct": ("≥", 95.0, " %"),
+    "iou": ("≥", 0.90, ""),
+    "volume_error_pct": ("|≤|", 5.0, " %"),
 }
+STATE_TARGETS = ("accuracy_mm", "completeness_pct", "iou", "volume_error_pct")
+
+
+def badness(target: str, value: float) -> float:
+    """How far `value` is from meeting `target`'s limit: > 0 misses it."""
+    comparison, limit, _ = TARGETS[target]
+    return {"≤": value - limit, "≥": limit - value, "|≤|": abs(value) - limit}[comparison]
 
 
 def chamfer_mm(a: np.ndarray, b: np.ndarray) -> float:
@@ -112,42 +121,34 @@ def calibrations(block: dict, mesh_path: str, truth) -> dict[str, dict | None]:
     return out
 
 
-def pose_errors(capture: dict, calibration: dict | None, truth, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per camera of one capture (the block take or a state): how far (refined pose) o (true
-    pose)^-1 moves `point`, mm, and its rotation, degrees."""
-    mm, deg = [], []
+def error_transforms(capture: dict, calibration: dict | None, truth) -> list[np.ndarray]:
+    """Per camera of one capture (the block take or a state): (refined pose) o (true pose)^-1."""
+    out = []
     for i, camera in enumerate(truth["camera_names"]):
         pose = capture[f"cams/{camera}/pose"]
         true = pose @ np.linalg.inv(truth["extrinsics_published"][i]) @ truth["extrinsics_true"][i]
         if calibration is not None:
             pose = pose @ calibration["corrections_cam"][calibration["attrs"]["cameras"].index(camera)]
-        error = pose @ np.linalg.inv(true)
-        mm.append(np.linalg.norm(error[:3, :3] @ point + error[:3, 3] - point) * 1000)
-        deg.append(angle_deg(error))
-    return np.array(mm), np.array(deg)
+        out.append(pose @ np.linalg.inv(true))
+    return out
 
 
-def spread_mm(capture: dict, calibration: dict | None, truth, point: np.ndarray) -> float:
-    moved = []
-    for i, camera in enumerate(truth["camera_names"]):
-        pose = capture[f"cams/{camera}/pose"]
-        true = pose @ np.linalg.inv(truth["extrinsics_published"][i]) @ truth["extrinsics_true"][i]
-        if calibration is not None:
-            pose = pose @ calibration["corrections_cam"][calibration["attrs"]["cameras"].index(camera)]
-        moved.append(transform_point(pose @ np.linalg.inv(true), point))
-    moved = np.array(moved)
-    return float(np.linalg.norm(moved - moved.mean(axis=0), axis=1).mean() * 1000)
+def pose_errors(errors: list[np.ndarray], point: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Per camera, how far its error transform moves `point`, mm, and its rotation, degrees;
+    and the cameras' spread there (mean distance from their mean), mm."""
+    moved = np.array([t[:3, :3] @ point + t[:3, 3] for t in errors])
+    spread = float(np.linalg.norm(moved - moved.mean(axis=0), axis=1).mean() * 1000)
+    return np.linalg.norm(moved - point, axis=1) * 1000, np.array([angle_deg(t) for t in errors]), spread
 
 
-def transform_point(t: np.ndarray, point: np.ndarray) -> np.ndarray:
-    return t[:3, :3] @ point + t[:3, 3]
-
-
-def state_chain(ingested: dict, calibration: dict | None, recording_hsv) -> dict:
+def state_chain(ingested: dict, calibration: dict | None, recording_hsv, mesh_points: int) -> dict:
+    """pipeline.yaml's state stages, merge to fps_volume; floor and mesh take an FPS of
+    `mesh_points` of the surface (pipeline.yaml: the 1024-point shell)."""
     cloud = merge(ingested, MergeParams(), calibrate=calibration)
     surface = outliers(hsv_mask(crop(cloud, CropParams()), recording_hsv), OutlierParams())
     shell = fps_shell(surface, FpsParams())
-    floored = floor(shell, FloorParams())
+    to_mesh = shell if mesh_points == FpsParams().n_points else fps_shell(surface, FpsParams(n_points=mesh_points))
+    floored = floor(to_mesh, FloorParams())
     surface_mesh = mesh(floored, MeshParams(), seed=1)
     dense = refine(inside_sample(surface_mesh, InsideParams(), seed=2), floored, RefineParams())
     return {"shell": shell, "mesh": surface_mesh, "dense": dense, "volume": fps_volume(dense, FpsParams())}
@@ -179,16 +180,25 @@ def state_metrics(result: dict, truth, k: int, rng) -> dict[str, float]:
     }
 
 
-def mark(name: str, value: float) -> str:
-    return "" if name not in TARGETS else (" " if TARGETS[name][0](value) else "!")
+def mark(target: str, value: float) -> str:
+    return "!" if badness(target, value) > 0 else " "
 
 
 def cameras_line(mm: np.ndarray, deg: np.ndarray) -> str:
     return " ".join(f"{m:5.2f}{mark('pose_mm', m)}/{d:4.2f}{mark('pose_deg', d)}" for m, d in zip(mm, deg))
 
 
+def state_line(m: dict[str, float]) -> str:
+    return (f"{m['accuracy_mm']:5.2f}{mark('accuracy_mm', m['accuracy_mm'])} ({m['accuracy_p90_mm']:5.2f}) "
+            f"{m['completeness_pct']:7.1f}{mark('completeness_pct', m['completeness_pct'])} "
+            f"{m['iou']:5.2f}{mark('iou', m['iou'])} "
+            f"{m['volume_error_pct']:+6.1f}{mark('volume_error_pct', m['volume_error_pct'])} "
+            f"{m['volumetric_chamfer_mm']:12.2f} ({m['floor_chamfer_mm']:.2f})")
+
+
 class Tally:
-    """Per way of posing, per target: the worst value seen and whether every one passed."""
+    """Per way of posing, per target: the worst value seen, whether every one met the target,
+    and how many states failed to build (each fails every state target)."""
 
     def __init__(self, names):
         self.worst = {n: {} for n in names}
@@ -197,16 +207,27 @@ class Tally:
 
     def add(self, name: str, target: str, values) -> None:
         for v in np.atleast_1d(values):
-            self.passed[name][target] &= bool(TARGETS[target][0](v))
+            self.passed[name][target] &= bool(badness(target, v) <= 0)
             worst = self.worst[name].get(target)
-            key = abs if target == "volume_error_pct" else (lambda x: -x if target in ("completeness_pct", "iou") else x)
-            if worst is None or key(v) > key(worst):
+            if worst is None or badness(target, v) > badness(target, worst):
                 self.worst[name][target] = float(v)
 
     def fail_state(self, name: str) -> None:
         self.failed_states[name] += 1
-        for target in ("accuracy_mm", "completeness_pct", "iou", "volume_error_pct"):
+        for target in STATE_TARGETS:
             self.passed[name][target] = False
+
+    def print(self) -> None:
+        print("\ntargets: the worst value over cameras and states; PASS when every one meets the target")
+        heads = [f"{t} {c} {limit:g}{unit}" for t, (c, limit, unit) in TARGETS.items()]
+        print(f"  {'':17s} " + " ".join(f"{h:>27s}" for h in heads) + "  failed states")
+        for name in self.worst:
+            cells = []
+            for target in TARGETS:
+                worst = self.worst[name].get(target)
+                verdict = "PASS" if self.passed[name][target] and worst is not None else "FAIL"
+                cells.append(f"{verdict} {'-' if worst is None else f'{worst:.2f}':>8s}")
+            print(f"  {name:17s} " + " ".join(f"{c:>27s}" for c in cells) + f"  {self.failed_states[name]:13d}")
 
 
 def main() -> None:
@@ -215,6 +236,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=1, help="episodes per session when simulating")
     parser.add_argument("--sessions", type=int, default=1, help="sessions when simulating")
     parser.add_argument("--resolution", default="320x240", help="camera WxH when simulating")
+    parser.add_argument("--mesh-points", type=int, default=FpsParams().n_points,
+                        help="floor and mesh an FPS of this many surface points (pipeline.yaml: the 1024-point "
+                        "shell); the shell scored for accuracy stays the 1024-point one")
     args = parser.parse_args()
     out = args.workdir
     if not (out / "recordings").exists():
@@ -241,10 +265,10 @@ def main() -> None:
               f"in the block take, mm/degrees ('!': misses ≤ 1.5 mm, ≤ 0.3°)")
         print(f"  {'':17s} {cameras}  spread")
         for name, calibration in poses.items():
-            mm, deg = pose_errors(block, calibration, session_truth, PLATFORM_CENTER)
+            mm, deg, spread = pose_errors(error_transforms(block, calibration, session_truth), PLATFORM_CENTER)
             tally.add(name, "pose_mm", mm)
             tally.add(name, "pose_deg", deg)
-            print(f"  {name:17s} {cameras_line(mm, deg)}  {spread_mm(block, calibration, session_truth, PLATFORM_CENTER):5.2f}")
+            print(f"  {name:17s} {cameras_line(mm, deg)}  {spread:5.2f}")
         for episode_dir in sorted((out / "recordings" / session).iterdir()):
             truth = np.load(out / "ground_truth" / f"{episode_dir.name}.npz")
             bags = sorted(glob.glob(str(episode_dir / "*.bag")))
@@ -258,33 +282,21 @@ def main() -> None:
                 print(f"  {'':17s} {cameras}  {'accuracy (p90)':>15s} {'complete':>9s} {'IoU':>6s} "
                       f"{'volume':>8s} {'vol. Chamfer (floor)':>21s}")
                 for name, calibration in poses.items():
-                    mm, deg = pose_errors(ingested, calibration, truth, dough)
+                    mm, deg, _ = pose_errors(error_transforms(ingested, calibration, truth), dough)
                     tally.add(name, "pose_mm", mm)
                     tally.add(name, "pose_deg", deg)
                     line = f"  {name:17s} {cameras_line(mm, deg)}"
                     try:
-                        result = state_chain(ingested, calibration, hsv)
+                        result = state_chain(ingested, calibration, hsv, args.mesh_points)
                     except StageError as error:
                         tally.fail_state(name)
                         print(f"{line}  failed: {error}")
                         continue
                     m = state_metrics(result, truth, k, rng)
-                    for target in ("accuracy_mm", "completeness_pct", "iou", "volume_error_pct"):
+                    for target in STATE_TARGETS:
                         tally.add(name, target, m[target])
-                    print(f"{line}  {m['accuracy_mm']:5.2f}{mark('accuracy_mm', m['accuracy_mm'])} "
-                          f"({m['accuracy_p90_mm']:5.2f}) {m['completeness_pct']:7.1f}{mark('completeness_pct', m['completeness_pct'])} "
-                          f"{m['iou']:5.2f}{mark('iou', m['iou'])} {m['volume_error_pct']:+6.1f}{mark('volume_error_pct', m['volume_error_pct'])} "
-                          f"{m['volumetric_chamfer_mm']:12.2f} ({m['floor_chamfer_mm']:.2f})")
-    print("\ntargets: worst value over cameras and states, and PASS when every one meets it")
-    print(f"  {'':17s} " + " ".join(f"{t + ' ' + TARGETS[t][1]:>27s}" for t in TARGETS) + "  failed states")
-    for name in names:
-        cells = []
-        for target in TARGETS:
-            worst = tally.worst[name].get(target)
-            verdict = "PASS" if tally.passed[name][target] and worst is not None else "FAIL"
-            cells.append(f"{verdict} {'-' if worst is None else f'{worst:.2f}':>8s}")
-        print(f"  {name:17s} " + " ".join(f"{c:>27s}" for c in cells) + f"  {tally.failed_states[name]:13d}")
-
+                    print(f"{line}  {state_line(m)}")
+    tally.print()
 
 if __name__ == "__main__":
     main()

@@ -12,11 +12,14 @@ Methods:
   camera) refine jointly. The block's true shape replaces a camera's partial view as the
   target. What fixes the frame is the anchor:
   - platform (default): the platform, a raised square of known place and size (region)
-    whose top is the plane z = platform_z. Every camera, wrist cameras too, sees all of
-    it, and its view alone fixes the camera's pose: the top's plane gives height and
-    tilt, the outline (where the top gives way to the table platform_height below) gives
-    x, y and yaw. Each camera is first fitted to the platform, then to block and
-    platform together, so nothing is left to average out.
+    whose top is the plane z = platform_z. On the simulated rig every camera, the wrist
+    cameras too, sees all of it, and a camera's view of it alone fixes its pose: the
+    top's plane gives height and tilt, the outline (where the top gives way to the table
+    platform_height below) gives x, y and yaw. Each camera is first fitted to the
+    platform, then to block and platform together, so no camera's error is shared out
+    to the others, and the frame is the robot's own. On the demo rig this leaves about
+    0.1 mm and 0.1° (at most 0.4 mm: a side seen parallel to a pixel row gives only its
+    whole-pixel position).
   - reference or mean: the reference camera, or the cameras' mean, keeps its hand-eye
     pose; their average hand-eye error (about 3–5 mm at the platform) then remains.
 
@@ -78,7 +81,8 @@ class CalibrateParams(StageParams):
     iterations: int = Field(30, ge=1, description="ICP iterations per cut-off")
     start_offset: float = Field(
         0.01, ge=0,
-        description="first registration: also start ICP shifted by ± this in x, y, z, m (27 starts); 0: one start",
+        description="first registration (but for anchor platform, which starts where the platform puts each "
+        "camera): also start ICP shifted by ± this in x, y, z, m (27 starts); 0: one start",
     )
     joint_rounds: int = Field(3, ge=0, description="rounds of joint refinement at the finest cut-off")
     anchor: Literal["platform", "reference", "mean"] = Field(
@@ -94,7 +98,10 @@ class CalibrateParams(StageParams):
         30.0, gt=0, description="fail when a correction moves the platform centre further, mm"
     )
     max_correction_deg: float = Field(5.0, gt=0, description="fail when a correction turns a camera further, degrees")
-    min_points: int = Field(200, ge=3, description="fail when a calibrated camera sees fewer block points")
+    min_points: int = Field(
+        200, ge=3, description="fail when a calibrated camera sees fewer block points (anchor platform: or points of "
+        "the platform top)"
+    )
 
 
 COMPATIBLE = np.cos(np.radians(30))  # |cos| of the largest angle between paired normals
@@ -182,13 +189,12 @@ def icp(source, source_normals, target, target_normals, init, distances, iterati
     return score(tree, source, current, distances[-1])
 
 
-def normal_equations(points, normals, b, center, weights=None) -> tuple[np.ndarray, np.ndarray]:
+def normal_equations(points, normals, b, center) -> tuple[np.ndarray, np.ndarray]:
     """J'J and J'b of point-to-plane residuals: moving `points` by a small turn omega about
     `center` and a shift t changes their distance along `normals` by (p - c) x n . omega +
     n . t, which should equal b."""
     a = np.hstack([np.cross(points - center, normals), normals])
-    wa = a if weights is None else a * weights[:, None]
-    return np.einsum("ni,nj->ij", wa, a), np.einsum("ni,n->i", wa, b)
+    return np.einsum("ni,nj->ij", a, a), np.einsum("ni,n->i", a, b)
 
 
 def step_transform(x: np.ndarray, center: np.ndarray) -> np.ndarray:
@@ -213,18 +219,21 @@ def normals(points: np.ndarray, radius: float) -> np.ndarray:
     return np.asarray(pcd.normals)
 
 
-# The platform datum (anchor platform). Pixels are labelled by their height above the
-# platform top as this camera sees it: on the top, or down on the table (or the wall
-# between). A pixel pair, side by side, of which one sees the top and the other the table
-# straddles the outline; where the two pixels' rays cross the top's plane, the outline lies
+# The platform datum (anchor platform). A camera's pixels are labelled by their height
+# above the platform top as the camera sees it: on the top, or down on the table (or the
+# side wall between). A pair of neighbouring pixels, one on the top and one on the table,
+# straddles the outline: where the two pixels' rays cross the top's plane, the outline lies
 # between, so the midpoint of the crossings samples it without bias, whatever the depth
 # noise (depth only labels the pixels). Where the camera faces a side of the platform it
 # also sees the side wall, and the wall pixels higher than half the step are labelled top:
 # that moves the observed outline towards the camera by half the step times the cotangent
-# of the ray's slope across the side, which is taken off.
-# (band, corner) per selection of the platform's points: wide while the hand-eye error
-# (up to max_correction_mm) may still put the outline far off, then tight. Each selection
-# is followed by a few Gauss-Newton steps on it.
+# of the ray's slope across the side, which is taken off (on the demo rig's static cameras
+# it would leave about 0.5 mm).
+#
+# (band, corner) per selection of the platform's pixels: samples this far off the outline,
+# and this near a corner (which side?), are left out; wide while the hand-eye error may
+# still put the outline far off, then tight. Each selection is followed by a few
+# Gauss-Newton steps on it.
 SELECTIONS = ((0.03, 0.03), (0.03, 0.03), (0.005, 0.004), (0.005, 0.004))
 PLATFORM_STEPS = 3
 PLANE_POINTS = 4000  # about this many points of the top, taken on a pixel grid, fit its plane
@@ -314,8 +323,9 @@ def level(points: np.ndarray, params: "CalibrateParams") -> np.ndarray:
     mode = edges[np.argmax(counts)] + 0.0005
     design = np.column_stack([points[:, :2] - center, np.ones(len(points))])
     fit = np.abs(points[:, 2] - mode) < params.platform_height
-    for _ in range(3):
-        plane = np.linalg.lstsq(design[fit], points[fit, 2], rcond=None)[0]
+    for _ in range(3):  # normal equations by einsum: no threaded BLAS sums, so bit-identical runs
+        plane = np.linalg.solve(np.einsum("ni,nj->ij", design[fit], design[fit]),
+                                np.einsum("ni,n->i", design[fit], points[fit, 2]))
         fit = np.abs(points[:, 2] - design @ plane) < params.platform_height / 2
     up = np.array([-plane[0], -plane[1], 1.0]) / np.hypot(np.hypot(plane[0], plane[1]), 1.0)
     axis = np.cross(up, [0.0, 0.0, 1.0])
@@ -345,10 +355,10 @@ def select_platform(depth: np.ndarray, rays: np.ndarray, points: np.ndarray, pos
     stride = max(1, int(np.sqrt(plane.sum() / PLANE_POINTS)))
     grid[::stride, ::stride] = True
     tops, tables = [], []
-    for a, b, before, after in (
-        ((slice(None), slice(1, -2)), (slice(None), slice(2, -1)), (slice(None), slice(0, -3)), (slice(None), slice(3, None))),
-        ((slice(1, -2), slice(None)), (slice(2, -1), slice(None)), (slice(0, -3), slice(None)), (slice(3, None), slice(None))),
-    ):
+    # Pixel i (a), its neighbour i + 1 (b), and their other neighbours i - 1 and i + 2, along
+    # rows, then along columns.
+    runs = [slice(1, -2), slice(2, -1), slice(0, -3), slice(3, None)]
+    for a, b, before, after in ([(slice(None), run) for run in runs], [(run, slice(None)) for run in runs]):
         steady = (label[before] == label[a]) & (label[after] == label[b])
         for up, down in ((a, b), (b, a)):
             pair = steady & (label[up] == TOP) & (label[down] == TABLE)
@@ -395,10 +405,10 @@ def fit_platform(block: dict, camera: str, params: "CalibrateParams") -> tuple[n
         window = slice(max(rows[0] - 2, 0), rows[-1] + 3), slice(max(cols[0] - 2, 0), cols[-1] + 3)
         depth, rays, points = depth[window], rays[window], points[window]
     center = np.array([*params.region.center, params.platform_z])
-    for band, corner in SELECTIONS:
+    for band, corner in SELECTIONS:  # the selection keeps the samples near the outline
         view = select_platform(depth, rays, points, correction @ pose, params, band, corner)
         for _ in range(PLATFORM_STEPS):
-            jtj, jtb, on_plane, on_outline = platform_equations(view, correction @ pose, center, params, band)
+            jtj, jtb, on_plane, on_outline = platform_equations(view, correction @ pose, center, params, np.inf)
             if on_plane < params.min_points or on_outline < params.min_outline_points:
                 raise StageError(
                     f"calibrate: camera {camera!r} sees {on_plane} points of the platform top and {on_outline} of "
@@ -578,13 +588,16 @@ def mean_transform(transforms: list[np.ndarray], center: np.ndarray) -> np.ndarr
     return out
 
 
-def place_block(views: dict[str, View], active: list[str], mesh_points, mesh_normals, params: CalibrateParams):
+def place_block(views: dict[str, View], active: list[str], mesh_points, mesh_normals, params: CalibrateParams,
+                together: bool = False):
     """The block's pose (block frame -> base) from no prior but that it stands upright on
     the platform, as its mesh is modelled (z up, bottom face at z = 0).
 
     Each yaw on a grid is judged by how well every camera, free to move a little, fits
     the mesh placed so: the merged cloud is too blurred by the calibration errors to tell
-    a small block's near-symmetric placements apart, but each single view is sharp."""
+    a small block's near-symmetric placements apart, but each single view is sharp.
+    `together`: the views agree already (the platform has placed them), so the merged
+    cloud is as sharp, and it is fitted as one, which is several times faster."""
     keep = first_per_voxel(mesh_points, params.coarse_voxel)
     coarse_points, coarse_normals = mesh_points[keep], mesh_normals[keep]
     coarse_spacing = surface_spacing(coarse_points)
@@ -592,6 +605,12 @@ def place_block(views: dict[str, View], active: list[str], mesh_points, mesh_nor
     # The bottom face is hidden, so the cloud's centre sits above the block's origin.
     origin = np.array([*np.median(merged[:, :2], axis=0), params.platform_z])
     tree = cKDTree(coarse_points)
+    # Screen with the views thinned to the mesh's coarse sampling: a placement is judged as
+    # well, several times faster.
+    thinned = {}
+    for c in active:
+        keep = first_per_voxel(views[c].points, params.coarse_voxel)
+        thinned[c] = View(views[c].points[keep], views[c].normals[keep], views[c].pose)
     best, best_score = None, -1.0
     for yaw in np.radians(np.arange(0.0, 360.0, params.yaw_step_deg)):
         pose = np.eye(4)
@@ -599,10 +618,13 @@ def place_block(views: dict[str, View], active: list[str], mesh_points, mesh_nor
         pose[:3, 3] = origin
         # Fit each view in the block's frame, so the mesh's kd-tree is built once.
         into_block = np.linalg.inv(pose)
+        moved = [thinned[c].moved(into_block) for c in active]
+        if together:
+            moved = [(np.concatenate([p for p, _ in moved]), np.concatenate([n for _, n in moved]))]
         total = sum(
-            icp(*views[c].moved(into_block), coarse_points, coarse_normals, np.eye(4), params.max_distances,
+            icp(points, point_normals, coarse_points, coarse_normals, np.eye(4), params.max_distances,
                 SCREEN_ITERATIONS, coarse_spacing, tree).fitness
-            for c in active
+            for points, point_normals in moved
         )
         if total > best_score:
             best, best_score = pose, total
@@ -639,7 +661,7 @@ def register_to_mesh(views: dict[str, View], active: list[str], reference: str, 
             for m in platform_equations(platform[camera], current @ views[camera].pose, about, params, band)[:2]
         )
 
-    block_pose = place_block(views, active, mesh_points, mesh_normals, params)
+    block_pose = place_block(views, active, mesh_points, mesh_normals, params, together=params.anchor == "platform")
     fits = {}
     for round_index in range(params.joint_rounds + 1):
         distances = params.max_distances if round_index == 0 else params.max_distances[-1:]

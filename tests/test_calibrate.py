@@ -110,7 +110,7 @@ def scene(tmp_path_factory):
 
 
 # The hand above the platform, pointing down, and the wrist camera's true and published
-# poses in the hand frame (published: off by 7 mm and 0.9° there).
+# poses in the hand frame (published: off by a 0.9° turn and a 7 mm shift there).
 HAND = np.array([[1.0, 0, 0, 0.5], [0, -1, 0, 0.0], [0, 0, -1, 0.4], [0, 0, 0, 1]])
 WRIST_TRUE = np.linalg.inv(HAND) @ look_at(np.array([0.55, 0.04, 0.30]), CENTER)
 WRIST_PUBLISHED = WRIST_TRUE @ np.linalg.inv(offset(7, 0.9, (1, 0, 0.2), (0.2, 1, -0.3)))
@@ -182,8 +182,9 @@ def test_icp_recovers_a_known_offset():
     target, faces = trimesh.sample.sample_surface(mesh, 6000, seed=np.random.default_rng(0))
     source, source_faces = trimesh.sample.sample_surface(mesh, 3000, seed=np.random.default_rng(1))
     center = np.array([0.0, 0.0, 0.02])
-    known = offset(3, 1.5)
-    known[:3, 3] += CENTER - center - known[:3, :3] @ (CENTER - center)  # the same turn, about the block's centre
+    known = np.eye(4)  # 1.5° about the block's centre, then 3 mm
+    known[:3, :3] = rotation(np.radians(1.5) * np.array([0.3, 0.5, 0.8]) / np.linalg.norm([0.3, 0.5, 0.8]))
+    known[:3, 3] = center - known[:3, :3] @ center + np.array([2.0, -2.0, 1.0]) / 1000
     away = np.linalg.inv(known)
     moved = source @ away[:3, :3].T + away[:3, 3]
     fit = icp(moved, mesh.face_normals[source_faces] @ away[:3, :3].T, target, mesh.face_normals[faces], np.eye(4),
@@ -199,7 +200,7 @@ def test_platform_fit_puts_each_camera_where_its_view_of_the_platform_says(scene
     for i in (0, 2):  # right, and off by 6 mm and 0.8°
         correction, view = fit_platform(block, f"cam{i}", params)
         mm, deg = error(correction @ block[f"cams/cam{i}/pose"] @ np.linalg.inv(true_poses[i]))
-        assert mm < 0.3 and deg < 0.1, (i, mm, deg)
+        assert mm < 0.3 and deg < 0.1, (i, mm, deg)  # about 0.7 mm without the side-wall correction
         assert len(view.plane) > 1000 and len(view.ray_top) > 200
         assert set(zip(view.axis.tolist(), view.sign.tolist())) == {(0, -1.0), (0, 1.0), (1, -1.0), (1, 1.0)}
 
@@ -213,7 +214,7 @@ def test_platform_anchor_recovers_every_camera_and_is_deterministic(all_off):
     for i, true in enumerate(true_poses):
         before = error(block[f"cams/{out['attrs']['cameras'][i]}/pose"] @ np.linalg.inv(true))
         mm, deg = error(out["refined_poses"][i] @ np.linalg.inv(true))
-        assert before[0] > 4 and mm < 0.5 and deg < 0.15, (i, before, mm, deg)
+        assert before[0] > 2.5 and mm < 0.5 and deg < 0.15, (i, before, mm, deg)
     mm, deg = error(np.asarray(out["attrs"]["block_pose"]) @ np.linalg.inv(block_pose))
     assert mm < 0.5 and deg < 0.2
     # Eye-in-hand: the correction holds in the hand frame, so at any other hand pose too.
