@@ -49,7 +49,9 @@ stages:
     function: stages.calibrate:calibrate
     partition: session
     inputs: {block: ingest_block, block_mesh: session.block_mesh}
-    params: {method: block_mesh}
+    # Register every camera to the block's known mesh; the platform square (its top plane
+    # and outline) fixes the absolute frame. Real rigs without a visible platform step: anchor: mean.
+    params: {method: block_mesh, anchor: platform}
   ingest:
     function: stages.ingest:ingest
     partition: state
@@ -84,13 +86,20 @@ stages:
     partition: state
     states_from: keyframes
     inputs: {cloud: outliers}
+  fps_mesh:
+    # The floor and mesh work on a denser 4096-point FPS of the surface: on the simulated rig
+    # it lifts completeness from ~75 % to >= 95 % and IoU from ~0.72 to 0.93-0.98 against the
+    # 1024-point shell the thesis meshed (benchmarks/fidelity.py --mesh-points).
+    function: stages.fps:fps_shell
+    partition: state
+    states_from: keyframes
+    inputs: {cloud: outliers}
+    params: {n_points: 4096}
   floor:
-    # The floor and mesh work on the 1024-point shell, as the thesis does: meshing the full
-    # cloud takes about 4x longer for no better volume.
     function: stages.floor:floor
     partition: state
     states_from: keyframes
-    inputs: {cloud: fps_shell}
+    inputs: {cloud: fps_mesh}
   mesh:
     function: stages.mesh:mesh
     partition: state
