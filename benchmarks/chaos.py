@@ -62,6 +62,7 @@ def main() -> None:
         out = subprocess.run(cli(p, "build", "-q", "--json", "-j", "2", *sets), capture_output=True, text=True)
         if out.returncode != 0:
             bad["rerun_failed"] += 1
+            print(f"trial {trial + 1:2d}: RERUN FAILED (exit {out.returncode}): {out.stdout[-800:]} {out.stderr[-1500:]}")
             continue
         res = json.loads(out.stdout)
         # A ref line the rerun appended for a (unit, key) already committed before the kill
