@@ -256,7 +256,7 @@ def status(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
     from rich.console import Console
     from rich.table import Table
 
-    console = Console()
+    console = Console(width=max(100, 30 + 5 * len(order)))  # the grid needs its columns even in a pipe
     words = ("fresh", "stale", "failed", "missing", "blocked")
     colors = {"fresh": "green", "stale": "yellow", "failed": "red", "missing": "magenta", "blocked": "red"}
     marks = {"fresh": "✓", "stale": "~", "failed": "✗", "missing": "?", "blocked": "-"}
@@ -271,7 +271,7 @@ def status(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
     console.print(t)
     # One compact row per partition: a mark per stage (its worst unit), numbered as above.
     g = Table(title="partitions (✓ fresh, ~ stale, ✗ failed, ? missing, - blocked; n = units not fresh)")
-    g.add_column("partition")
+    g.add_column("partition", no_wrap=True)
     for i, _ in enumerate(order, 1):
         g.add_column(str(i), justify="center")
     for row in sorted(cell):
