@@ -17,6 +17,7 @@ cache hit). A torn last line of a log is ignored on load, as Ninja does with .ni
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -165,9 +166,6 @@ class Store:
     # --- artifacts ------------------------------------------------------------------------
     def write_artifact(self, stage: str, key: str, result: dict, provenance: dict) -> str:
         """Write a stage result atomically; returns its output digest."""
-        import zarr
-        from zarr.storage import LocalStore
-
         arrays, attrs = split_result(result)
         hasher = OutputHasher()
         for name in sorted(arrays):
@@ -178,6 +176,20 @@ class Store:
         if final.exists():  # same key, same inputs: a previous build already committed it
             return digest
         tmp = self.staging / f"{stage}-{key[:12]}-{uuid.uuid4().hex[:8]}"
+        # The lock marks this staging dir as in use until we exit: a new build's clear_staging()
+        # must not delete it under a worker orphaned by a killed build (flock dies with us).
+        lock = open(f"{tmp}.lock", "w")
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            return self._write_staged(stage, key, arrays, attrs, provenance, digest, tmp, final)
+        finally:
+            os.unlink(f"{tmp}.lock")
+            lock.close()
+
+    def _write_staged(self, stage, key, arrays, attrs, provenance, digest, tmp: Path, final: Path) -> str:
+        import zarr
+        from zarr.storage import LocalStore
+
         try:
             g = zarr.open_group(store=LocalStore(str(tmp)), mode="w", zarr_format=3)
             for name in sorted(arrays):
@@ -239,11 +251,27 @@ class Store:
                         yield sd.name, kd.name
 
     def clear_staging(self) -> int:
+        """Remove what killed writers left in staging/, sparing dirs a live writer still locks."""
         n = 0
-        if self.staging.exists():
-            for p in self.staging.iterdir():
+        if not self.staging.exists():
+            return 0
+        for p in sorted(self.staging.iterdir()):
+            if p.suffix == ".lock":
+                continue
+            if _locked(p.with_name(p.name + ".lock")):
+                continue  # a live (maybe orphaned) worker is writing it; it renames or removes it itself
+            if p.is_dir():
                 shutil.rmtree(p, ignore_errors=True)
-                n += 1
+            else:
+                p.unlink(missing_ok=True)
+            n += 1
+        for lk in self.staging.glob("*.lock"):
+            try:  # old enough that no writer is between creating and locking it
+                stale = time.time() - lk.stat().st_mtime > 60 and not _locked(lk)
+            except FileNotFoundError:
+                continue
+            if stale:
+                lk.unlink(missing_ok=True)
         return n
 
     def remove_artifact(self, stage: str, key: str) -> None:
@@ -252,6 +280,18 @@ class Store:
         tmp = self.staging / f"gc-{stage}-{key}-{uuid.uuid4().hex[:6]}"
         os.rename(src, tmp)
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _locked(lock: Path) -> bool:
+    """Whether a live process holds this staging lock (flock is released when it dies)."""
+    try:
+        with open(lock) as f:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except FileNotFoundError:
+        return False
+    except BlockingIOError:
+        return True
+    return False
 
 
 def split_result(result: dict) -> tuple[dict[str, np.ndarray], dict]:

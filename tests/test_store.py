@@ -119,3 +119,18 @@ def test_store_as_a_file_url(engine_project):
     res, proj = run(engine_project)
     assert not res.failed and proj.store.root == engine_project.parent / "elsewhere.zarr"
     assert (engine_project.parent / "elsewhere.zarr" / "refs.log").exists()
+
+
+def test_clear_staging_spares_a_live_writer(tmp_path):
+    import fcntl
+
+    s = Store(tmp_path / "s.zarr")
+    live, dead = s.staging / "st-live", s.staging / "st-dead"
+    live.mkdir()
+    dead.mkdir()
+    (s.staging / "st-dead.lock").write_text("")  # its writer died: nobody holds it
+    with open(s.staging / "st-live.lock", "w") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)  # a writer orphaned by a killed build, still working
+        assert s.clear_staging() == 1
+        assert live.exists() and not dead.exists()
+    assert s.clear_staging() == 1 and not live.exists()
