@@ -524,8 +524,13 @@ def demo(dir: Path = typer.Argument(Path("demo"), help="Demo folder (default ./d
     else:
         err(f"{dir}/recordings exists: reusing it (delete it to simulate afresh)")
     shutil.copyfile(template, dir / "pipeline.yaml")
-    publish(pipeline=dir / "pipeline.yaml", name="dough", stage="publish", out=None, jobs=jobs,
-            scheduler="processes", json_out=False, quiet=False, no_wait=False)
+    try:
+        publish(pipeline=dir / "pipeline.yaml", name="dough", stage="publish", out=None, jobs=jobs,
+                scheduler="processes", json_out=False, quiet=False, no_wait=False)
+    finally:
+        p = dir / "pipeline.yaml"
+        typer.echo(f"next: doughbuild status -p {p} | doughbuild report -p {p} --out {dir / 'report'} | "
+                   f"doughbuild inspect {sorted(discover(load(p)).episodes)[0]} -p {p} --out {dir / 'inspect'}")
 
 
 @app.command()
