@@ -1,7 +1,7 @@
 """Learning benchmark: simulate a dataset big enough to learn from, build and publish it,
 then train on it and print the test figures, all in one run against a time budget.
 
-    python benchmarks/learn.py [--workdir /tmp/doughbuild-learn] [--episodes 40] [--budget-min 60]
+    python benchmarks/learn.py [--workdir /tmp/doughbuild-learn] [--episodes 55] [--budget-min 60]
 
 Phases (each one's wall time is printed, and the total against --budget-min):
   simulate  `doughbuild.rig.simulate(DIR, episodes=N, seed=S)` at the rig's default 320x240,
@@ -213,15 +213,16 @@ def train_dyn(args, ds_path, runs: Path, name: str, strategy: str, ae_run: Path 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/doughbuild-learn"))
-    ap.add_argument("--episodes", type=int, default=40)
+    ap.add_argument("--episodes", type=int, default=55,
+                    help="40 episodes give ~150 transitions (3.7 per episode); 55 give ~200")
     ap.add_argument("--seed", type=int, default=0, help="simulation seed")
     ap.add_argument("--resolution", help="WxH for the simulated cameras (default: the rig's 320x240)")
     ap.add_argument("--fps", type=float, help="image rate (default: the rig's 3 Hz)")
     ap.add_argument("--jobs", "-j", type=int, default=2)
     ap.add_argument("--budget-min", type=float, default=60.0, help="stated wall-time budget of the whole run")
     ap.add_argument("--encoder", default="pointnet", choices=("pointnet", "pointnet2", "point-transformer"))
-    ap.add_argument("--ae-steps", type=int, default=300)
-    ap.add_argument("--dyn-steps", type=int, default=400)
+    ap.add_argument("--ae-steps", type=int, default=800)
+    ap.add_argument("--dyn-steps", type=int, default=800)
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate (thesis: 1e-4 over many more steps)")
     ap.add_argument("--train-seed", type=int, default=0)
@@ -321,6 +322,8 @@ def main() -> None:
         print(f"  dynamics {k:18s} test CD {fmt(v['test'])}  = {v['ratio_to_no_change']:.2f}x no-change"
               f"  ({'BEATS' if v['beats_no_change'] else 'does NOT beat'} no-change)")
     print(f"  no-change CD(P_t, P_t+1)  {fmt(r['no_change'])}")
+    print(f"  {better} AE's own reconstruction of P_t+1 {fmt(r['ae_reconstruction_of_next'])} "
+          "(about the best a model on the frozen autoencoder can reach)")
     if r["resampling_floor"].get("available"):
         print(f"  resampling floor (P_t+1)  {fmt(r['resampling_floor'])}")
     print("phases: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in PHASES.items())

@@ -12,6 +12,9 @@ Learning (with --dataset PATH, a published dataset):
     beside the resampling floor
   - dynamics vs baselines: strategy B (and A) from each autoencoder, test CD beside the
     no-change baseline CD(P_t, P_t+1) and the resampling floor
+  Learning figures are of the last checkpoint: doughtrain's best.pt is chosen by the test
+  loss, so reporting it would select on the test split. benchmarks/learn.py runs the whole
+  simulate -> publish -> train comparison in one go.
 
     python benchmarks/train.py                        # speed only
     python benchmarks/train.py --dataset published/sim40 --ae-steps 3000 --dyn-steps 2000
@@ -105,7 +108,7 @@ def learning(dataset: str, out: Path, encoder: str, ae_steps: int, dyn_steps: in
         t = time.perf_counter()
         fit_autoencoder(ds.path, run, autoencoder_config(encoder, decoder, 256, ds.n_points, cloud), cfg, cloud,
                         resume=(run / "checkpoints" / "last.pt").exists())
-        m = evaluate_run(run, ds.path, device=device)
+        m = evaluate_run(run, ds.path, which="last", device=device)
         result["decoders"][decoder] = {"train_s": time.perf_counter() - t, "reconstruction": m["reconstruction"],
                                        "resampling_floor": m["resampling_floor"]}
         for strategy in strategies:
@@ -115,8 +118,8 @@ def learning(dataset: str, out: Path, encoder: str, ae_steps: int, dyn_steps: in
             fit_dynamics(ds.path, drun, strategy, "cd", autoencoder=None if strategy == "A" else run,
                          model_cfg=scratch, cloud=cloud if strategy == "A" else None, cfg=dcfg,
                          resume=(drun / "checkpoints" / "last.pt").exists())
-            dm = evaluate_run(drun, ds.path, device=device)
-            ro = rollout_run(drun, ds.path, device=device)
+            dm = evaluate_run(drun, ds.path, which="last", device=device)
+            ro = rollout_run(drun, ds.path, which="last", device=device)
             result["dynamics"][f"{strategy}-{decoder}"] = {
                 **{k: dm[k] for k in ("model", "no_change", "resampling_floor", "beats_no_change", "verdict")},
                 "rollout_cd_mm2": {m: [s["cd_mm2"] for s in ro["per_step"][m]] for m in ro["per_step"]}}
