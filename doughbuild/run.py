@@ -196,8 +196,8 @@ class DistributedExecutor:
 
 
 def make_executor(scheduler: str, jobs: int) -> Executor:
-    if scheduler in ("sync", "synchronous") or (scheduler == "threads" and jobs <= 1):
-        return SyncExecutor()
+    if scheduler in ("sync", "synchronous") or (scheduler in ("threads", "processes") and jobs <= 1):
+        return SyncExecutor()  # one job: run in this process, no pool to start
     if scheduler in ("threads", "processes"):
         return DaskLocalExecutor(scheduler, jobs)
     if scheduler.startswith(("tcp://", "tls://", "local-cluster")):

@@ -178,12 +178,11 @@ class Store:
         tmp = self.staging / f"{stage}-{key[:12]}-{uuid.uuid4().hex[:8]}"
         # The lock marks this staging dir as in use until we exit: a new build's clear_staging()
         # must not delete it under a worker orphaned by a killed build (flock dies with us).
-        lock = open(f"{tmp}.lock", "w")
-        fcntl.flock(lock, fcntl.LOCK_EX)
+        lock = _hold_lock(f"{tmp}.lock")
         try:
             return self._write_staged(stage, key, arrays, attrs, provenance, digest, tmp, final)
         finally:
-            os.unlink(f"{tmp}.lock")
+            Path(f"{tmp}.lock").unlink(missing_ok=True)
             lock.close()
 
     def _write_staged(self, stage, key, arrays, attrs, provenance, digest, tmp: Path, final: Path) -> str:
@@ -266,12 +265,12 @@ class Store:
                 p.unlink(missing_ok=True)
             n += 1
         for lk in self.staging.glob("*.lock"):
-            try:  # old enough that no writer is between creating and locking it
-                stale = time.time() - lk.stat().st_mtime > 60 and not _locked(lk)
-            except FileNotFoundError:
+            try:
+                with open(lk) as f:
+                    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    lk.unlink(missing_ok=True)  # while we hold it: see _hold_lock
+            except (BlockingIOError, FileNotFoundError):
                 continue
-            if stale:
-                lk.unlink(missing_ok=True)
         return n
 
     def remove_artifact(self, stage: str, key: str) -> None:
@@ -280,6 +279,20 @@ class Store:
         tmp = self.staging / f"gc-{stage}-{key}-{uuid.uuid4().hex[:6]}"
         os.rename(src, tmp)
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _hold_lock(path: str):
+    """Create and flock a lock file. If a cleaner unlinked it between our open and our flock,
+    the lock we hold is on a dead inode: retry until the path is the file we hold."""
+    while True:
+        f = open(path, "w")
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            if os.stat(path).st_ino == os.fstat(f.fileno()).st_ino:
+                return f
+        except FileNotFoundError:
+            pass
+        f.close()
 
 
 def _locked(lock: Path) -> bool:
