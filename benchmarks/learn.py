@@ -14,7 +14,8 @@ Phases (each one's wall time is printed, and the total against --budget-min):
   dynamics  strategy B (the better autoencoder frozen; Action-MLP + Global-MLP train) with
             the thesis' plain Global-MLP; test CD(prediction, P_t+1) beside the no-change
             baseline CD(P_t, P_t+1), the resampling floor, and the autoencoder's own
-            reconstruction of P_t+1 (the best any latent model on that autoencoder can do)
+            reconstruction of P_t+1 (a frozen-autoencoder model must get near it, and it
+            below CD(P_t, P_t+1), to beat the no-change baseline)
   extras    while the budget allows: B with a residual Global-MLP (z_t+1 = z_t + f(z_t, a)),
             strategy C (fine-tuned), strategy A (scratch) -- each is started only when its
             estimated time (from the measured step times) fits in what is left
@@ -255,7 +256,7 @@ def main() -> None:
         f"{d['states']} states, {d['transitions']} transitions ({d['train_transitions']} train / "
         f"{d['test_transitions']} test), {d['excluded']} excluded (whole episodes: {d['excluded_episodes'] or 'none'})")
 
-    runs = args.workdir / "runs"
+    runs = args.workdir / "runs" / ds_path.stem   # one folder per published version; reruns resume
     with phase("ae"):
         report["autoencoders"] = {}
         for decoder in ("mlp", "folding"):
@@ -288,8 +289,9 @@ def main() -> None:
     with phase("extras"):
         for extra in args.extras:
             strategy, residual = extra[0], extra.endswith("residual")
-            per_step = {"B": r["s_per_step"], "C": aes[better]["s_per_step"] * 1.1,
-                        "A": aes[better]["s_per_step"] * 1.2}[strategy]
+            # measured (55 episodes, 2 cores): C and A steps cost ~1.5x the AE step
+            per_step = {"B": r["s_per_step"], "C": aes[better]["s_per_step"] * 1.5,
+                        "A": aes[better]["s_per_step"] * 1.5}[strategy]
             estimate = per_step * args.dyn_steps + 60
             left = budget_s - (time.perf_counter() - T0)
             if estimate > left:
@@ -323,7 +325,7 @@ def main() -> None:
               f"  ({'BEATS' if v['beats_no_change'] else 'does NOT beat'} no-change)")
     print(f"  no-change CD(P_t, P_t+1)  {fmt(r['no_change'])}")
     print(f"  {better} AE's own reconstruction of P_t+1 {fmt(r['ae_reconstruction_of_next'])} "
-          "(about the best a model on the frozen autoencoder can reach)")
+          "(decoding the encoder's own latent of P_t+1; B and C must get near it to beat no-change)")
     if r["resampling_floor"].get("available"):
         print(f"  resampling floor (P_t+1)  {fmt(r['resampling_floor'])}")
     print("phases: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in PHASES.items())
