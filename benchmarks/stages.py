@@ -24,7 +24,6 @@ import open3d as o3d
 import point_cloud_utils as pcu
 import trimesh
 from scipy import ndimage
-from scipy.spatial import cKDTree
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # first: this file's own name would otherwise shadow the stages package

@@ -8,7 +8,6 @@ corrupt artifacts.
 from __future__ import annotations
 
 import json
-import sys
 import time
 from collections import Counter, defaultdict
 from pathlib import Path
