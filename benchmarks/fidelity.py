@@ -7,11 +7,12 @@ thesis's reference_camera), and the true extrinsics (the upper bound the geometr
 reach with perfect calibration).
 
     python benchmarks/fidelity.py [--workdir DIR] [--episodes 1] [--sessions 1] [--resolution 320x240]
-                                  [--mesh-points 1024]
+                                  [--mesh-points N] [--floor-inset M]
 
 It calls the stage functions directly (ingest_block, calibrate, ingest, merge ... mesh,
 with the parameters pipeline.yaml gives them); it does not read a built store.
---mesh-points shows what meshing a denser shell would give (a change to pipeline.yaml). It
+--mesh-points (pipeline.yaml: fps_mesh's 4096) and --floor-inset (FloorParams.inset) show
+what another setting would give. It
 simulates into DIR unless DIR already holds recordings. Key frames are the ground truth's
 state times: this measures the geometry, not key-frame detection.
 
@@ -141,14 +142,15 @@ def pose_errors(errors: list[np.ndarray], point: np.ndarray) -> tuple[np.ndarray
     return np.linalg.norm(moved - point, axis=1) * 1000, np.array([angle_deg(t) for t in errors]), spread
 
 
-def state_chain(ingested: dict, calibration: dict | None, recording_hsv, mesh_points: int) -> dict:
+def state_chain(ingested: dict, calibration: dict | None, recording_hsv, mesh_points: int,
+                floor_params: FloorParams) -> dict:
     """pipeline.yaml's state stages, merge to fps_volume; floor and mesh take an FPS of
-    `mesh_points` of the surface (pipeline.yaml: the 1024-point shell)."""
+    `mesh_points` of the surface (pipeline.yaml's fps_mesh)."""
     cloud = merge(ingested, MergeParams(), calibrate=calibration)
     surface = outliers(hsv_mask(crop(cloud, CropParams()), recording_hsv), OutlierParams())
     shell = fps_shell(surface, FpsParams())
     to_mesh = shell if mesh_points == FpsParams().n_points else fps_shell(surface, FpsParams(n_points=mesh_points))
-    floored = floor(to_mesh, FloorParams())
+    floored = floor(to_mesh, floor_params)
     surface_mesh = mesh(floored, MeshParams(), seed=1)
     dense = refine(inside_sample(surface_mesh, InsideParams(), seed=2), floored, RefineParams())
     return {"shell": shell, "mesh": surface_mesh, "dense": dense, "volume": fps_volume(dense, FpsParams())}
@@ -236,10 +238,14 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=1, help="episodes per session when simulating")
     parser.add_argument("--sessions", type=int, default=1, help="sessions when simulating")
     parser.add_argument("--resolution", default="320x240", help="camera WxH when simulating")
-    parser.add_argument("--mesh-points", type=int, default=FpsParams().n_points,
-                        help="floor and mesh an FPS of this many surface points (pipeline.yaml: the 1024-point "
-                        "shell); the shell scored for accuracy stays the 1024-point one")
+    pipeline = yaml.safe_load((REPO / "pipeline.yaml").read_text())
+    parser.add_argument("--mesh-points", type=int, default=pipeline["stages"]["fps_mesh"]["params"]["n_points"],
+                        help="floor and mesh an FPS of this many surface points (default: pipeline.yaml's fps_mesh); "
+                        "the shell scored for accuracy stays the 1024-point one")
+    parser.add_argument("--floor-inset", type=float, default=FloorParams().inset,
+                        help="floor points this far inside the shadow's outline, m (default: FloorParams')")
     args = parser.parse_args()
+    floor_params = FloorParams(inset=args.floor_inset)
     out = args.workdir
     if not (out / "recordings").exists():
         width, height = (int(v) for v in args.resolution.split("x"))
@@ -247,7 +253,7 @@ def main() -> None:
         rig.simulate(out, episodes=args.episodes, sessions=args.sessions, resolution=(width, height))
         print(f"simulated {args.sessions} session(s) of {args.episodes} episode(s) at {args.resolution} "
               f"in {time.perf_counter() - t:.0f} s")
-    recording = yaml.safe_load((REPO / "pipeline.yaml").read_text())["shared"]["recording"]
+    recording = pipeline["shared"]["recording"]
     hsv = HsvParams(low=tuple(rig.spec.DOUGH_HSV["lower"]), high=tuple(rig.spec.DOUGH_HSV["upper"]))
     rng = np.random.default_rng(0)
     names = [NO_CALIBRATE, *CALIBRATIONS, TRUE]
@@ -287,7 +293,7 @@ def main() -> None:
                     tally.add(name, "pose_deg", deg)
                     line = f"  {name:17s} {cameras_line(mm, deg)}"
                     try:
-                        result = state_chain(ingested, calibration, hsv, args.mesh_points)
+                        result = state_chain(ingested, calibration, hsv, args.mesh_points, floor_params)
                     except StageError as error:
                         tally.fail_state(name)
                         print(f"{line}  failed: {error}")

@@ -2,7 +2,10 @@
 subsetting that keeps the per-point arrays together, and the too-few-points failure.
 
 A cloud artifact holds `points` (N,3) float32 metres in the robot base frame and,
-until FPS, `colors` (N,3) uint8 RGB and `camera` (N,) int16 camera index."""
+until FPS, `colors` (N,3) uint8 RGB and `camera` (N,) int16 camera index; a cloud merged
+from cameras also holds `viewpoints` (C,3) float32, each camera's optical centre in the base
+frame, indexed by `camera` (it orients the surface normals for meshing). `camera` and
+`viewpoints` survive FPS and the floor, whose points have camera -1."""
 
 import numpy as np
 import open3d as o3d
@@ -12,6 +15,7 @@ from scipy.spatial import cKDTree
 from stages.errors import StageError
 
 PER_POINT = ("points", "colors", "camera")
+PER_CLOUD = ("viewpoints",)  # carried unchanged by any subset
 
 
 class StageParams(BaseModel):
@@ -31,17 +35,24 @@ def points_of(artifact: dict, step: str) -> np.ndarray:
 
 
 def subset(artifact: dict, keep: np.ndarray) -> dict:
-    """The per-point arrays of `artifact` restricted to `keep` (mask or indices), in order."""
-    return {name: np.ascontiguousarray(artifact[name][keep]) for name in PER_POINT if name in artifact}
+    """The per-point arrays of `artifact` restricted to `keep` (mask or indices), in order,
+    and its per-cloud arrays as they are."""
+    out = {name: np.ascontiguousarray(artifact[name][keep]) for name in PER_POINT if name in artifact}
+    out.update({name: np.asarray(artifact[name]) for name in PER_CLOUD if name in artifact})
+    return out
 
 
-def cloud_arrays(points: np.ndarray, colors: np.ndarray, camera: np.ndarray) -> dict:
+def cloud_arrays(points: np.ndarray, colors: np.ndarray, camera: np.ndarray,
+                 viewpoints: np.ndarray | None = None) -> dict:
     """The canonical dtypes of a cloud artifact."""
-    return {
+    out = {
         "points": np.ascontiguousarray(points, dtype=np.float32),
         "colors": np.ascontiguousarray(colors, dtype=np.uint8),
         "camera": np.ascontiguousarray(camera, dtype=np.int16),
     }
+    if viewpoints is not None:
+        out["viewpoints"] = np.ascontiguousarray(viewpoints, dtype=np.float32).reshape(-1, 3)
+    return out
 
 
 def require(step: str, kept: int, total: int, need: int) -> None:

@@ -5,13 +5,22 @@ shell instead of a cloud with a hole where the dough meets the platform.
 
 The footprint is an occupancy grid: the projected points marked on a fine grid, then a
 morphological closing bridges the gaps between neighbouring projections. Projected points
-alone would leave a sparse, hole-riddled floor. The grid's layout is `in_footprint`'s."""
+alone would leave a sparse, hole-riddled floor. The grid's layout is `in_footprint`'s.
+
+The shadow is larger than the dough's base: a squeezed dough bulges above the platform, its
+bottom edge is rounded and unseen (the cameras lose the lowest 5-15 mm of the sides), and
+depth noise spreads the outline. A floor laid to the shadow's edge makes the mesh drop a
+vertical wall from the widest bulge, which overestimated the volume by up to 15 % on the
+simulated rig. So the floor points cover the footprint shrunk by `inset`, and the mesh
+closes the unseen edge between them and the lowest seen points. `footprint` itself, which
+`refine` uses, stays the whole shadow."""
 
 import numpy as np
 from pydantic import Field
 from scipy import ndimage
 
 from stages.cloud import StageParams, disk, grid_cells, in_footprint, points_of, surface_spacing
+from stages.errors import StageError
 
 
 class FloorParams(StageParams):
@@ -24,6 +33,11 @@ class FloorParams(StageParams):
     )
     spacing: float | None = Field(
         None, gt=0, description="floor point spacing, m; None: matched to the surface's point density"
+    )
+    inset: float = Field(
+        0.004, ge=0,
+        description="lay the floor points this far inside the shadow's outline, m (the base is smaller than "
+        "the shadow of a bulging dough; benchmarks/fidelity.py measures it); 0: to the outline",
     )
 
 
@@ -43,11 +57,17 @@ def floor(cloud: dict, params: FloorParams) -> dict:
     points = points_of(cloud, "floor").astype(np.float64)
     step = params.spacing or surface_spacing(points)
     footprint, origin = footprint_of(points[:, :2], params.resolution, params.closing_radius or step)
-    # A lattice at the surface's spacing over the grid; its nodes in the footprint are the floor.
+    base = footprint
+    if params.inset > 0:
+        base = ndimage.binary_erosion(footprint, structure=disk(params.inset / params.resolution))
+        if not base.any():
+            raise StageError(f"floor: the footprint ({footprint.sum() * params.resolution**2 * 1e4:.1f} cm²) "
+                             f"vanishes when inset by {params.inset * 1000:g} mm")
+    # A lattice at the surface's spacing over the grid; its nodes in the base are the floor.
     extent = origin + np.asarray(footprint.shape) * params.resolution
     gx, gy = (np.arange(origin[k] + step / 2, extent[k], step) for k in range(2))
     lattice = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
-    lattice = lattice[in_footprint(footprint, origin, params.resolution, lattice)]
+    lattice = lattice[in_footprint(base, origin, params.resolution, lattice)]
     floor_points = np.column_stack([lattice, np.full(len(lattice), params.plane_z)]).astype(np.float32)
     attrs = {
         "points_in": len(points),
@@ -55,10 +75,16 @@ def floor(cloud: dict, params: FloorParams) -> dict:
         "floor_points": len(floor_points),
         "spacing_mm": step * 1000,
         "footprint_area_m2": float(footprint.sum() * params.resolution**2),
+        "floor_area_m2": float(base.sum() * params.resolution**2),
         # Far above zero means plane_z or the crop is off: the floor would float under the dough.
         "gap_to_plane_mm": float((points[:, 2].min() - params.plane_z) * 1000),
     }
+    out = {}
+    if "camera" in cloud and "viewpoints" in cloud:  # floor points were seen by no camera: -1
+        out["camera"] = np.concatenate([np.asarray(cloud["camera"], np.int16), np.full(len(floor_points), -1, np.int16)])
+        out["viewpoints"] = np.asarray(cloud["viewpoints"])
     return {
+        **out,
         "points": np.concatenate([np.asarray(cloud["points"], dtype=np.float32), floor_points]),
         "floor_points": floor_points,
         "footprint": footprint,

@@ -3,14 +3,15 @@ the camera-dependent density. `fps_shell` makes the shell state from the filtere
 surface; `fps_volume` the volumetric state from the refined inside samples.
 
 fpsample's kd-line bucket FPS with a fixed start index is deterministic and ~10x faster
-than Open3D's (which can also return fewer points than asked, Open3D #7350). Colours and
-camera indices end here; `index` points back into the input for review."""
+than Open3D's (which can also return fewer points than asked, Open3D #7350). Colours end
+here; camera indices and viewpoints go on (mesh orients normals by them); `index` points
+back into the input for review."""
 
 import fpsample
 import numpy as np
 from pydantic import Field
 
-from stages.cloud import StageParams, points_of
+from stages.cloud import PER_CLOUD, StageParams, points_of
 from stages.errors import StageError
 
 
@@ -45,7 +46,11 @@ def _sample(cloud: dict, params: FpsParams, step: str) -> dict:
     points = np.asarray(points_of(cloud, step), dtype=np.float32)
     index = farthest_points(points, params, step)
     attrs = {"points_in": len(points), "points_out": len(index)}
-    return {"points": np.ascontiguousarray(cloud["points"][index], dtype=np.float32), "index": index, "attrs": attrs}
+    out = {"points": np.ascontiguousarray(cloud["points"][index], dtype=np.float32), "index": index, "attrs": attrs}
+    if "camera" in cloud and "viewpoints" in cloud:
+        out["camera"] = np.ascontiguousarray(np.asarray(cloud["camera"])[index], dtype=np.int16)
+        out.update({name: np.asarray(cloud[name]) for name in PER_CLOUD if name in cloud})
+    return out
 
 
 def fps_shell(cloud: dict, params: FpsParams) -> dict:

@@ -99,10 +99,12 @@ def check_kinds(kinds: dict[str, str], depth_range: dict, step: str) -> None:
 def merge(ingest: dict, params: MergeParams, calibrate: dict | None = None) -> dict:
     kinds = camera_kinds(ingest, "merge")
     check_kinds(kinds, params.depth_range, "merge")
-    parts, per_camera, offered = [], {}, 0
+    parts, per_camera, offered, viewpoints = [], {}, 0, []
     for index, (camera, kind) in enumerate(kinds.items()):
         points, colors, readings = camera_points(ingest, camera, params.depth_range[kind], params.stride, "merge")
-        base = transform(refined_pose(ingest, camera, calibrate, "merge"), points)
+        pose = refined_pose(ingest, camera, calibrate, "merge")
+        viewpoints.append(pose[:3, 3])
+        base = transform(pose, points)
         parts.append((base, colors, np.full(len(base), index, dtype=np.int16)))
         per_camera[camera] = len(base)
         offered += readings
@@ -118,4 +120,4 @@ def merge(ingest: dict, params: MergeParams, calibrate: dict | None = None) -> d
         "points_per_camera": per_camera,
         "calibrated": calibrate is not None,
     }
-    return {**cloud_arrays(points, colors, camera_index), "attrs": attrs}
+    return {**cloud_arrays(points, colors, camera_index, np.array(viewpoints)), "attrs": attrs}

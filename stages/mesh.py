@@ -4,8 +4,14 @@ accepted by how well it agrees with the cloud, not by `is_watertight`: the insid
 downstream (generalized winding number) tolerates small holes, so what matters is that
 the surface lies on the cloud, the cloud lies on the surface, and it encloses a solid.
 
-Poisson needs outward normals: Open3D estimates them unoriented, so they are propagated
-consistently over the surface and the whole set is then flipped if most point inward.
+Poisson needs outward normals; Open3D estimates them unoriented. A cloud merged from
+cameras says which camera saw each point (`camera`, `viewpoints`): a surface seen from a
+camera faces it, so each normal is turned towards its camera, the floor's (camera -1)
+point down, and a neighbour vote weighted by how squarely each point was seen settles the
+grazing ones. Without cameras (a `pointcloud` source) the orientation is propagated over
+the surface (Open3D's tangent-plane graph) and the whole set flipped if most point inward;
+on squeezed, dented doughs that propagation flips whole regions, and Poisson then grows
+lobes far off the cloud (11 % of simulated states failed acceptance that way).
 Poisson runs with n_threads=1: with more it segfaults at random (Open3D #6828).
 
 Alpha shapes are computed here from scipy's Delaunay tetrahedra rather than by Open3D,
@@ -41,7 +47,12 @@ class MeshParams(StageParams):
         description="drop Poisson vertices below this density quantile; 0: keep all (trimming opens the surface)",
     )
     normal_neighbors: int = Field(30, ge=3, description="neighbours for normal estimation")
-    orient_neighbors: int = Field(15, ge=3, description="neighbours of the graph that propagates normal orientation")
+    orient_neighbors: int = Field(
+        15, ge=3, description="neighbours that vote on a normal's orientation (or, without cameras, propagate it)"
+    )
+    orient_by_camera: bool = Field(
+        True, description="turn normals towards the camera that saw each point, where the cloud says which"
+    )
     alphas: list[float] = Field(
         [0.01, 0.015, 0.02, 0.03], min_length=1, description="alpha values (m) tried in order"
     )
@@ -60,9 +71,34 @@ class MeshParams(StageParams):
     agreement_samples: int = Field(5000, ge=100, description="mesh surface samples for the mesh-to-cloud distance")
 
 
-def outward_normals(points: np.ndarray, params: MeshParams) -> o3d.geometry.PointCloud:
+def camera_oriented(points: np.ndarray, normals: np.ndarray, camera: np.ndarray, viewpoints: np.ndarray,
+                    neighbors: int, votes: int = 2) -> np.ndarray:
+    """Normals turned towards the camera that saw each point; floor points (camera -1) down."""
+    seen = camera >= 0
+    view = np.tile([0.0, 0.0, -1.0], (len(points), 1))
+    view[seen] = viewpoints[camera[seen]] - points[seen]
+    view /= np.linalg.norm(view, axis=1, keepdims=True)
+    cosine = np.einsum("ij,ij->i", normals, view)
+    normals = normals * np.where(cosine < 0, -1.0, 1.0)[:, None]
+    normals[~seen] = [0.0, 0.0, -1.0]
+    # A point seen at a grazing angle may get either sign from noise; its neighbours, weighted
+    # by how squarely they were seen, outvote it.
+    weight = np.where(seen, np.abs(cosine), 1.0)
+    _, near = cKDTree(points).query(points, k=min(neighbors, len(points)))
+    for _ in range(votes):
+        vote = np.einsum("ij,ikj->i", normals, normals[near] * weight[near][:, :, None])
+        normals = normals * np.where(vote < 0, -1.0, 1.0)[:, None]
+    return normals
+
+
+def outward_normals(points: np.ndarray, params: MeshParams, camera: np.ndarray | None = None,
+                    viewpoints: np.ndarray | None = None) -> o3d.geometry.PointCloud:
     pcd = o3d_cloud(points)
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(params.normal_neighbors))
+    if camera is not None and viewpoints is not None:
+        normals = camera_oriented(points, np.asarray(pcd.normals), camera, viewpoints, params.orient_neighbors)
+        pcd.normals = o3d.utility.Vector3dVector(normals)
+        return pcd
     pcd.orient_normals_consistent_tangent_plane(params.orient_neighbors)
     normals = np.asarray(pcd.normals)
     if np.mean(np.einsum("ij,ij->i", points - points.mean(axis=0), normals) > 0) < 0.5:
@@ -70,9 +106,10 @@ def outward_normals(points: np.ndarray, params: MeshParams) -> o3d.geometry.Poin
     return pcd
 
 
-def poisson(points: np.ndarray, params: MeshParams) -> tuple[np.ndarray, np.ndarray]:
+def poisson(points: np.ndarray, params: MeshParams, camera=None, viewpoints=None) -> tuple[np.ndarray, np.ndarray]:
     mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-        outward_normals(points, params), depth=params.poisson_depth, scale=params.poisson_scale, n_threads=1
+        outward_normals(points, params, camera, viewpoints),
+        depth=params.poisson_depth, scale=params.poisson_scale, n_threads=1,
     )
     if params.density_quantile > 0:
         densities = np.asarray(densities)
@@ -109,8 +146,13 @@ def alpha_shape(points: np.ndarray, alpha: float, tetrahedra: np.ndarray) -> tup
 
 
 def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Divergence-theorem volume: negative when the faces are wound inward."""
-    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    """Divergence-theorem volume: negative when the faces are wound inward.
+
+    Taken about the vertices' centroid: on a mesh with a small hole the sum is the volume of
+    the cone from the reference point over the hole off, and the dough sits half a metre
+    from the base frame's origin, where a 1 mm² hole in a Poisson mesh had cost 20 %."""
+    centre = vertices.mean(axis=0)
+    a, b, c = (vertices[faces[:, k]] - centre for k in range(3))
     return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6)
 
 
@@ -162,12 +204,12 @@ def rejection(metrics: dict, params: MeshParams, cloud_spacing: float) -> str | 
     return None
 
 
-def candidates(points: np.ndarray, params: MeshParams):
+def candidates(points: np.ndarray, params: MeshParams, camera=None, viewpoints=None):
     """(method, setting, vertices, faces) for every reconstruction, in the configured order."""
     tetrahedra = None
     for method in params.methods:
         if method == "poisson":
-            yield "poisson", params.poisson_depth, *poisson(points, params)
+            yield "poisson", params.poisson_depth, *poisson(points, params, camera, viewpoints)
             continue
         if tetrahedra is None:
             tetrahedra = Delaunay(points).simplices
@@ -175,12 +217,25 @@ def candidates(points: np.ndarray, params: MeshParams):
             yield "alpha", alpha, *alpha_shape(points, alpha, tetrahedra)
 
 
+def cameras_of(cloud: dict, count: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The per-point camera indices and the cameras' viewpoints, if the cloud has them."""
+    if "camera" not in cloud or "viewpoints" not in cloud:
+        return None, None
+    camera = np.asarray(cloud["camera"], dtype=np.int64)
+    viewpoints = np.asarray(cloud["viewpoints"], dtype=np.float64).reshape(-1, 3)
+    if camera.shape != (count,) or camera.max(initial=-1) >= len(viewpoints) or camera.min(initial=0) < -1:
+        raise StageError(f"mesh: 'camera' must be ({count},) indices into the {len(viewpoints)} viewpoints "
+                         f"or -1, got shape {camera.shape}, range [{camera.min(initial=0)}, {camera.max(initial=0)}]")
+    return camera, viewpoints
+
+
 def mesh(cloud: dict, params: MeshParams, seed: int = 0) -> dict:
     points = points_of(cloud, "mesh").astype(np.float64)
     cloud_spacing = surface_spacing(points)
+    camera, viewpoints = cameras_of(cloud, len(points)) if params.orient_by_camera else (None, None)
     attempts = []
     try:
-        for method, setting, vertices, faces in candidates(points, params):
+        for method, setting, vertices, faces in candidates(points, params, camera, viewpoints):
             if len(faces) < 4:
                 attempts.append({"method": method, "setting": setting, "rejected": f"{len(faces)} faces"})
                 continue
@@ -192,6 +247,7 @@ def mesh(cloud: dict, params: MeshParams, seed: int = 0) -> dict:
             attempts.append({"method": method, "setting": setting, "rejected": reason})
             if reason is None:
                 attrs = {"points_in": len(points), "points_out": len(vertices), "method": method, "setting": setting,
+                         "normals": "camera" if camera is not None else "propagated",
                          **metrics, "faces": len(faces), "cloud_spacing_mm": cloud_spacing * 1000, "attempts": attempts}
                 return {"vertices": vertices.astype(np.float32), "faces": faces.astype(np.int32), "attrs": attrs}
     except QhullError as error:

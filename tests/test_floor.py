@@ -1,8 +1,10 @@
 import fpsample
 import numpy as np
+import pytest
 from scipy.spatial import cKDTree
 
 from stages.cloud import in_footprint
+from stages.errors import StageError
 from stages.floor import FloorParams, floor
 
 # An L-shaped footprint: a 6 x 6 cm square with a 3 x 3 cm notch, area 27 cm².
@@ -33,7 +35,7 @@ def l_shell(spacing=0.0008, height=0.015, plane_z=0.003, seed=0):
 
 def test_fills_the_l_shaped_footprint():
     shell = l_shell()
-    out = floor(shell, FloorParams(plane_z=0.003))
+    out = floor(shell, FloorParams(plane_z=0.003, inset=0))
     area = out["attrs"]["footprint_area_m2"]
     assert abs(area - L_AREA) / L_AREA < 0.06
     grid, origin, res = out["footprint"], out["footprint_origin"], float(out["footprint_resolution"])
@@ -53,7 +55,7 @@ def test_fills_the_l_shaped_footprint():
 
 
 def test_no_gaps_in_the_floor():
-    out = floor(l_shell(), FloorParams(plane_z=0.003))
+    out = floor(l_shell(), FloorParams(plane_z=0.003, inset=0))
     # Every point of the true L is within about a spacing of a floor point.
     rng = np.random.default_rng(1)
     probes = rng.uniform(0.002, 0.058, size=(5000, 2))
@@ -65,3 +67,43 @@ def test_no_gaps_in_the_floor():
 def test_deterministic():
     a, b = floor(l_shell(), FloorParams()), floor(l_shell(), FloorParams())
     assert all(a[k].tobytes() == b[k].tobytes() for k in a if k != "attrs")
+
+
+def distance_to_l_outline(xy):
+    """Distance from points inside the L to its outline."""
+    x, y = xy[:, 0], xy[:, 1]
+    d = np.minimum.reduce([x, y, 0.06 - x, 0.06 - y])
+    # The notch's two edges, where the point is beside them.
+    d = np.where(y > 0.03, np.minimum(d, np.abs(0.03 - x)), d)
+    d = np.where(x > 0.03, np.minimum(d, np.abs(0.03 - y)), d)
+    return d
+
+
+def test_inset_keeps_the_floor_off_the_outline_and_the_footprint_whole():
+    shell = l_shell()
+    whole = floor(shell, FloorParams(inset=0))
+    out = floor(shell, FloorParams(inset=0.004))
+    # The footprint (refine's) is still the whole shadow; only the floor points move in.
+    assert out["footprint"].tobytes() == whole["footprint"].tobytes()
+    xy = out["floor_points"][:, :2].astype(np.float64)
+    assert in_l(xy).all() and distance_to_l_outline(xy).min() > 0.004 - 0.0015
+    # The inset base is the L eroded by 4 mm, measured on a fine grid.
+    g = np.stack(np.meshgrid(*(np.arange(0, 0.06, 0.0002),) * 2, indexing="ij"), axis=-1).reshape(-1, 2)
+    eroded = (in_l(g) & (distance_to_l_outline(g) >= 0.004)).mean() * 0.06**2
+    assert abs(out["attrs"]["floor_area_m2"] - eroded) / eroded < 0.08
+    spacing = out["attrs"]["spacing_mm"] / 1000
+    assert abs(len(xy) * spacing**2 - out["attrs"]["floor_area_m2"]) / eroded < 0.15
+
+
+def test_an_inset_that_empties_the_footprint_fails_with_the_sizes():
+    with pytest.raises(StageError, match="vanishes when inset by 40 mm"):
+        floor(l_shell(), FloorParams(inset=0.04))
+
+
+def test_floor_points_get_camera_minus_one():
+    shell = l_shell()
+    shell["camera"] = np.zeros(len(shell["points"]), np.int16)
+    shell["viewpoints"] = np.array([[0.03, 0.03, 0.5]], np.float32)
+    out = floor(shell, FloorParams())
+    assert out["camera"].tolist() == [0] * len(shell["points"]) + [-1] * len(out["floor_points"])
+    assert out["viewpoints"].tolist() == shell["viewpoints"].tolist()
