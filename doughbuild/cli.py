@@ -190,13 +190,14 @@ def _build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, pro
     """Plan, then build what is stale; the caller holds the lease. (result, early cutoffs)."""
     proj.store.reload_if_changed()  # another build may have committed while we waited
     proj.store.clear_staging()  # leftovers of a killed build; nothing references them
+    started = time.time()
     initial = proj.planner().plan()
     totals = Counter(d.stage for d in initial if d.status in ("stale", "pending"))
     if show_plan:
         err("\n".join(render_plan(initial)))
     if not totals:  # nothing stale: the plan already is the result
         res = BuildResult(fresh=sum(d.status == "fresh" for d in initial),
-                          skipped=[d for d in initial if d.status == "blocked"])
+                          skipped=[d for d in initial if d.status == "blocked"], seconds=time.time() - started)
     else:
         reporter = RichReporter(dict(totals), enabled=progress)
         executor = make_executor(scheduler, jobs)
@@ -231,10 +232,15 @@ def _print_build(res: BuildResult, json_out: bool, cutoff: int) -> None:
         typer.echo(f"  skipped {n}: {detail}")
 
 
+GRID_ALL_ROWS = 60
+
+
 @app.command()
 @_guard
 def status(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json"),
-           episodes: Optional[str] = typer.Option(None, "--episodes")):
+           episodes: Optional[str] = typer.Option(None, "--episodes"),
+           show_all: bool = typer.Option(False, "--all", help="List every partition, not only those with work left "
+                                         f"(the grid lists all anyway up to {GRID_ALL_ROWS} partitions).")):
     """Stage × episode: fresh, stale, failed or missing, with counts."""
     proj = Project(pipeline, episodes)
     decisions = proj.planner().plan()
@@ -273,7 +279,13 @@ def status(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
     g.add_column("partition", no_wrap=True)
     for i, _ in enumerate(order, 1):
         g.add_column(str(i), justify="center")
-    for row in sorted(cell):
+    # Past a screenful, only partitions with work left: 10,000 all-fresh rows hide the few that matter.
+    rows = sorted(cell)
+    if not show_all and len(rows) > GRID_ALL_ROWS:
+        all_fresh = {r for r in rows if all(c.keys() == {"fresh"} for c in cell[r].values())}
+        rows = [r for r in rows if r not in all_fresh]
+        g.caption = f"{len(all_fresh)} of {len(cell)} partitions are all fresh and not listed (--all lists them)"
+    for row in rows:
         vals = []
         for s in order:
             c = cell[row].get(s)

@@ -48,11 +48,9 @@ def digest_text(text: str) -> str:
 def stage_key(stage: str, partition: str, code: str, params_digest: str, inputs: dict[str, str]) -> str:
     # The partition is part of the key: a stage may read its partition name (e.g. the state
     # index), so two partitions with equal inputs are still different units.
-    h = xxhash.xxh3_128()
-    h.update(f"doughbuild-key/{KEY_FORMAT}\0{stage}\0{partition}\0{code}\0{params_digest}\0".encode())
-    for name in sorted(inputs):
-        h.update(f"{name}={inputs[name]}\0".encode())
-    return h.hexdigest()
+    text = f"doughbuild-key/{KEY_FORMAT}\0{stage}\0{partition}\0{code}\0{params_digest}\0" + \
+        "".join(f"{name}={inputs[name]}\0" for name in sorted(inputs))
+    return xxhash.xxh3_128_hexdigest(text.encode())
 
 
 def seed_from_key(key: str) -> int:

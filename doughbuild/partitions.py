@@ -14,6 +14,7 @@ import re
 from dataclasses import dataclass, field
 from fnmatch import fnmatchcase
 
+from .bulk import gc_paused
 from .config import FIELD_RE, Pipeline, SpecError
 
 
@@ -58,6 +59,7 @@ def _glob_to_re(s: str) -> str:
     return "".join(r)
 
 
+@gc_paused
 def discover(pipeline: Pipeline, episodes_glob: str | None = None) -> Partitions:
     root = str(pipeline.root)
     episodes: dict[str, Episode] = {}

@@ -25,6 +25,7 @@ from typing import Any
 import yaml
 from pydantic import ValidationError
 
+from .bulk import gc_paused
 from .config import Pipeline, SpecError, attrs_only_inputs, format_validation_error, stage_inputs
 from .keys import StatCache, canonical, combine, digest_text, stage_key
 from .partitions import Partitions, state_sort_key
@@ -55,7 +56,7 @@ class Reason:
         return f"{self.kind}: {self.detail}"
 
 
-@dataclass
+@dataclass(slots=True)  # 10^5 of them per plan: slots make them cheaper to create and read
 class Decision:
     stage: str
     scope: Scope
@@ -88,6 +89,9 @@ class _StageInfo:
     validate: Any                      # params dict -> canonical dict
     cache: dict = field(default_factory=dict)
 
+    def __post_init__(self):
+        self.sorted_inputs = sorted(self.inputs.items())
+
 
 class Planner:
     def __init__(self, pipeline: Pipeline, store: Store, parts: Partitions,
@@ -101,6 +105,7 @@ class Planner:
         self._stored: dict[str, set[str]] = {}  # stage -> keys in objects/, listed once per plan
         self._scopes: dict[str, tuple[list[Scope], list[Decision]]] = {}
         self.skipped_dataset = False
+        self._root_prefix = os.path.join(os.path.normpath(str(pipeline.root)), "")
         add_pythonpath(str((pipeline.root / d).resolve()) for d in pipeline.spec.pythonpath)
         overrides = [(o.match, o.set, f"overrides[{i}] (match '{o.match}', line {pipeline.line_of('overrides', i)})")
                      for i, o in enumerate(pipeline.spec.overrides)]
@@ -215,12 +220,14 @@ class Planner:
             out += self.plan_stage(stage)
         return out
 
+    @gc_paused
     def plan_stage(self, stage: str) -> list[Decision]:
         self.forget_scopes(stage)
         scopes, placeholders = self.scopes(stage)
         decisions = [self.decide(stage, sc) for sc in scopes] + placeholders
+        decided = self.decided
         for d in decisions:
-            self.decided[(stage, d.partition)] = d
+            decided[(stage, d.scope.name)] = d
         return decisions
 
     def _params_for(self, info: _StageInfo, scope: Scope) -> tuple[dict, str, dict]:
@@ -244,7 +251,7 @@ class Planner:
         params, pdigest, sources = self._params_for(info, scope)
         d = Decision(stage, scope, "stale", params=params, params_digest=pdigest, code=info.code, overrides=sources)
         pending = blocked = None
-        for arg, (kind, ref) in sorted(info.inputs.items()):
+        for arg, (kind, ref) in info.sorted_inputs:
             if kind == "stage":
                 dig, load, why = self._stage_input(ref, scope)
                 if why is not None:
@@ -257,8 +264,7 @@ class Planner:
                     dig, load = combine([("attrs-only", dig)]), load + (True,)
             else:
                 files = self._files(kind, ref, scope)
-                root = str(self.p.root)
-                dig = combine((os.path.relpath(f, root), self.statcache.digest(f)) for f in files)
+                dig = combine((self._relative(f), self.statcache.digest(f)) for f in files)
                 load = ("files", files)
             d.inputs[arg] = dig
             d.loads[arg] = load
@@ -274,6 +280,11 @@ class Planner:
         d.reason = self._reason(info, d, old)
         d.status = "fresh" if d.reason is None else "stale"
         return d
+
+    def _relative(self, path: str) -> str:
+        """`path` relative to the pipeline's folder (os.path.relpath costs 18 µs a call)."""
+        root = self._root_prefix
+        return path[len(root):] if path.startswith(root) else os.path.relpath(path, root)
 
     def _stage_input(self, up: str, scope: Scope):
         """(digest, load spec, blocking reason) for an upstream stage's output(s)."""

@@ -6,6 +6,8 @@ Layout (STORE = e.g. artifacts/store.zarr):
   STORE/staging/                   artifacts being written; renamed into objects/ when complete
   STORE/refs.log                   append-only JSON lines: (stage, partition) -> key, status
   STORE/tables.log                 append-only: digest -> parameters / code files (for `why` diffs)
+  STORE/refs.snapshot              a cache of the refs as of some length of refs.log (marshal);
+                                   only the log after that length is parsed. Derived, disposable
   STORE/statcache.json             source-file stat cache
   STORE/lock.json                  the build lease (lock.py)
 
@@ -19,12 +21,14 @@ from __future__ import annotations
 
 import fcntl
 import json
+import marshal
 import os
 import shutil
 import socket
 import time
 import uuid
 import warnings
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
@@ -32,9 +36,14 @@ from typing import Any, Iterator
 import numpy as np
 
 from . import __version__
+from .bulk import gc_paused
 from .keys import OutputHasher
 
 STORE_FORMAT = 1
+SNAPSHOT_FORMAT = 1
+# Parsing 120,000 JSON ref lines takes ~0.7 s, loading them from a snapshot ~0.2 s. A reader
+# that had to parse more than this many lines past the snapshot writes a new one.
+SNAPSHOT_AFTER_LINES = 2000
 
 warnings.filterwarnings("ignore", message=".*does not have a Zarr V3 specification.*")
 
@@ -63,6 +72,9 @@ class Ref:
     def to_json(self) -> str:
         d = {k: v for k, v in self.__dict__.items() if v not in (None, {}, "")}
         return json.dumps(d, separators=(",", ":"))
+
+
+REF_FIELDS = [f.name for f in dataclasses.fields(Ref)]
 
 
 def _local(path: str) -> Path:
@@ -130,19 +142,66 @@ class Store:
         if self._log_stamp() != getattr(self, "_loaded_stamp", None):
             self.reload()
 
+    @gc_paused
     def reload(self) -> None:
         self._loaded_stamp = self._log_stamp()
-        self.refs = {}
-        for d in _read_log(self.refs_path):
+        self.refs, offset = self._read_snapshot()
+        parsed = 0
+        for d in _read_log(self.refs_path, offset):
             try:
                 r = Ref(**d)
             except TypeError:
                 continue
             self.refs[(r.stage, r.partition)] = r
+            parsed += 1
+        if parsed > SNAPSHOT_AFTER_LINES:
+            self._write_snapshot()
         self.tables = {}
         for d in _read_log(self.tables_path):
             if "d" in d:
                 self.tables[d["d"]] = d.get("v")
+
+    # --- the refs snapshot: a cache of refs.log up to a byte offset ------------------------
+    @property
+    def snapshot_path(self) -> Path:
+        return self.root / "refs.snapshot"
+
+    def _read_snapshot(self) -> tuple[dict, int]:
+        """(refs, log offset they cover); ({}, 0) when there is no snapshot that fits the log."""
+        try:
+            snap = marshal.loads(self.snapshot_path.read_bytes())
+            if snap["format"] != SNAPSHOT_FORMAT or snap["fields"] != REF_FIELDS:
+                return {}, 0
+            offset, tail = snap["offset"], snap["tail"]
+            with open(self.refs_path, "rb") as f:  # the log it covers must still be a prefix of this one
+                f.seek(max(0, offset - len(tail)))
+                if f.read(len(tail)) != tail:
+                    return {}, 0
+            refs = {}
+            for row in snap["rows"]:
+                r = Ref(*row)
+                refs[(r.stage, r.partition)] = r
+            return refs, offset
+        except (OSError, EOFError, ValueError, TypeError, KeyError):
+            return {}, 0  # missing, torn or foreign: read the whole log
+
+    def _write_snapshot(self) -> None:
+        """Best effort: a read-only store or a full disk only costs the next reader a full parse."""
+        offset = self._loaded_stamp[0][0] if self._loaded_stamp[0] else 0
+        try:
+            with open(self.refs_path, "rb") as f:
+                data = f.read(offset)
+            offset = data.rfind(b"\n") + 1  # whole lines only: a torn last line is re-read later
+            if offset == 0:
+                return
+            snap = {"format": SNAPSHOT_FORMAT, "fields": REF_FIELDS, "offset": offset,
+                    "tail": data[max(0, offset - 256):offset],
+                    "rows": [tuple(getattr(r, k) for k in REF_FIELDS) for r in self.refs.values()]}
+            tmp = self.root / f".refs.snapshot.{uuid.uuid4().hex[:8]}"
+            tmp.write_bytes(marshal.dumps(snap))
+            os.replace(tmp, self.snapshot_path)
+        except OSError:
+            pass
 
     def commit_ref(self, ref: Ref) -> None:
         ref.time = ref.time or time.time()
@@ -159,6 +218,7 @@ class Store:
     def compact(self) -> None:
         """Rewrite the logs with only live lines (atomic replace)."""
         _rewrite(self.refs_path, (r.to_json() for r in self.refs.values()))
+        self.snapshot_path.unlink(missing_ok=True)  # it indexes the old log's bytes
         live = {r.params for r in self.refs.values()} | {r.code for r in self.refs.values()}
         _rewrite(self.tables_path, (json.dumps({"d": d, "v": v}, separators=(",", ":"))
                                     for d, v in self.tables.items() if d in live))
@@ -359,12 +419,17 @@ def _write_group_json(path: Path, attrs: dict) -> None:
     os.replace(tmp, path / "zarr.json")
 
 
-def _read_log(path: Path) -> Iterator[dict]:
-    if not path.exists():
+def _read_log(path: Path, offset: int = 0) -> Iterator[dict]:
+    try:
+        with open(path, "rb") as f:
+            f.seek(offset)
+            data = f.read()
+    except FileNotFoundError:
         return
-    data = path.read_bytes()
+    if not data.strip():
+        return
     try:  # fast path: the whole log as one JSON array (one parser call for 10^5 lines)
-        yield from json.loads(b"[" + b",".join(data.splitlines()) + b"]")
+        yield from json.loads(b"[" + data.rstrip(b"\n").replace(b"\n", b",") + b"]")
         return
     except ValueError:
         pass

@@ -134,3 +134,43 @@ def test_clear_staging_spares_a_live_writer(tmp_path):
         assert s.clear_staging() == 1
         assert live.exists() and not dead.exists()
     assert s.clear_staging() == 1 and not live.exists()
+
+
+def _refs(store):
+    return {k: r.to_json() for k, r in store.refs.items()}
+
+
+def test_refs_snapshot_covers_a_prefix_of_the_log_and_the_tail_is_still_read(tmp_path, monkeypatch):
+    import doughbuild.store as store_module
+    from doughbuild.store import Ref
+
+    monkeypatch.setattr(store_module, "SNAPSHOT_AFTER_LINES", 10)
+    s = Store(tmp_path / "s.zarr")
+    for i in range(30):
+        s.commit_ref(Ref(stage="a", partition=f"e{i % 20}", key=f"k{i}", status="ok", digest=f"d{i}",
+                         inputs={"x": "y"}, partitions=["0", "1"] if i % 3 else None))
+    first = Store(tmp_path / "s.zarr")  # parses 30 lines, so it writes the snapshot
+    assert s.snapshot_path.exists() and _refs(first) == _refs(s)
+    s.commit_ref(Ref(stage="a", partition="e3", key="newer", status="failed", error="boom"))
+    second = Store(tmp_path / "s.zarr")  # snapshot plus one line of tail
+    assert second.refs[("a", "e3")].key == "newer" and _refs(second) == _refs(s)
+    # A rewritten log (compaction, or a log replaced by hand) no longer matches the snapshot.
+    old_snapshot = s.snapshot_path.read_bytes()
+    s.compact()
+    assert not s.snapshot_path.exists()
+    (tmp_path / "s.zarr" / "refs.log").write_text(Ref(stage="b", partition="p", key="k", status="ok").to_json() + "\n")
+    s.snapshot_path.write_bytes(old_snapshot)  # the 31-line log's snapshot, beside the one-line log
+    assert list(Store(tmp_path / "s.zarr").refs) == [("b", "p")]
+
+
+def test_a_damaged_refs_snapshot_is_ignored(tmp_path, monkeypatch):
+    import doughbuild.store as store_module
+    from doughbuild.store import Ref
+
+    monkeypatch.setattr(store_module, "SNAPSHOT_AFTER_LINES", 1)
+    s = Store(tmp_path / "s.zarr")
+    for i in range(5):
+        s.commit_ref(Ref(stage="a", partition=f"e{i}", key=f"k{i}", status="ok"))
+    Store(tmp_path / "s.zarr")
+    s.snapshot_path.write_bytes(b"\x00garbage")
+    assert _refs(Store(tmp_path / "s.zarr")) == _refs(s)
