@@ -1,19 +1,22 @@
 """Scale: --jobs 2 against --jobs 1 on the demo, the distributed scheduler's overhead, and
 the planner and status over many episodes of recorded artifacts.
 
-    python benchmarks/scale.py [--demo DIR] [--scale-episodes 10000]
+    python benchmarks/scale.py [--demo DIR] [--skip-demo] [--scale-episodes 10000] [--scale-dir DIR]
 
 1. Speedup: the demo recordings (simulated into DIR if it has none) built from an empty
    store with `-j 1` and with `-j 2` (spawned processes). Target >= 1.7x on 2 cores.
 2. Distributed overhead: the same build with `--scheduler local-cluster:2`.
 3. Scale: N episodes x 12 cheap stand-in stages (benchmarks/engine_stages.py), built once
-   for real, then a warm no-op build and `status`. Targets: <= 2 s each at N = 10,000.
+   for real (about 17 min at N = 10,000 on 2 cores; --scale-dir keeps and reuses it), then a
+   warm no-op build, `status --json` and the status grid. Targets: <= 2 s each at N = 10,000.
+   --scale-episodes 0 skips it.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -53,6 +56,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=3, help="demo episodes to simulate if DIR is empty")
     ap.add_argument("--scale-episodes", type=int, default=10000)
     ap.add_argument("--skip-demo", action="store_true")
+    ap.add_argument("--scale-dir", type=Path, default=None, help="keep the scale project here (reused if built)")
     args = ap.parse_args()
     figures = {}
     if not args.skip_demo:
@@ -64,21 +68,73 @@ def main() -> None:
         t1, r1 = fresh_build(args.demo, "j1", "-j", "1")
         t2, r2 = fresh_build(args.demo, "j2", "-j", "2", "--scheduler", "processes")
         td, rd = fresh_build(args.demo, "lc", "-j", "2", "--scheduler", "local-cluster:2")
+        ceiling = parallel_ceiling(args.demo / "artifacts" / "store.zarr")
         print(f"demo ({r1['built']} units): -j 1 {t1:.1f} s, -j 2 {t2:.1f} s: speedup {t1 / t2:.2f}x (target >= 1.7x)")
+        print(f"  baseline, no engine: the mesh stage over the demo's states in 1 process, then in 2 at once: "
+              f"throughput x{ceiling:.2f} (this machine's ceiling for such work); engine efficiency "
+              f"{t1 / t2 / ceiling:.0%} of it")
         print(f"distributed local-cluster:2 {td:.1f} s: overhead over processes {100 * (td / t2 - 1):+.0f} %")
-        figures.update(j1_s=round(t1, 2), j2_s=round(t2, 2), speedup=round(t1 / t2, 2), distributed_s=round(td, 2))
+        figures.update(j1_s=round(t1, 2), j2_s=round(t2, 2), speedup=round(t1 / t2, 2), ceiling=round(ceiling, 2),
+                       distributed_s=round(td, 2))
 
-    work = Path(tempfile.mkdtemp(prefix="doughbuild-scale-"))
-    p = make_project(work, args.scale_episodes, 12)
-    t, r = timed(db(p, "build", "-q", "--json", "-j", "2"))
-    units = args.scale_episodes * 12
-    print(f"scale: {units} units built cold in {t:.0f} s ({1000 * t / units:.1f} ms/unit with 2 processes)")
-    noop = min(timed(db(p, "build", "-q", "--json"))[0] for _ in range(3))
-    status = min(timed(db(p, "status", "--json"))[0] for _ in range(3))
-    print(f"warm no-op build {noop:.2f} s (target <= 2 s); status {status:.2f} s (target <= 2 s); "
-          f"both include interpreter start-up")
-    figures.update(scale_units=units, cold_s=round(t, 1), noop_s=round(noop, 2), status_s=round(status, 2))
+    if args.scale_episodes > 0:
+        figures.update(scale(args.scale_episodes, args.scale_dir))
     print(json.dumps(figures))
+
+
+def scale(episodes: int, workdir: Path | None) -> dict:
+    work = workdir or Path(tempfile.mkdtemp(prefix="doughbuild-scale-"))
+    units = episodes * 12
+    p = work / "pipeline.yaml"
+    reuse = p.exists() and len(list((work / "rec" / "s0").iterdir())) == episodes
+    if not reuse:
+        p = make_project(work, episodes, 12)
+    t, r = timed(db(p, "build", "-q", "--json", "-j", "2"))
+    what = "checked (reused)" if reuse and r["built"] == 0 else "built cold"
+    print(f"scale: {units} units {what} in {t:.0f} s ({1000 * t / units:.1f} ms/unit with 2 processes)")
+    assert r["fresh"] + r["built"] == units, r
+    noop = [timed(db(p, "build", "-q", "--json"))[0] for _ in range(3)]
+    status = [timed(db(p, "status", "--json"))[0] for _ in range(3)]
+    grid = [timed_text(db(p, "status")) for _ in range(3)]
+    print(f"{units} units: warm no-op build {min(noop):.2f} s (worst of 3 {max(noop):.2f}); status --json "
+          f"{min(status):.2f} s ({max(status):.2f}); status grid {min(grid):.2f} s ({max(grid):.2f}); "
+          "targets <= 2 s; all include interpreter start-up")
+    return {"scale_units": units, "cold_s": round(t, 1) if what == "built cold" else None,
+            "noop_s": round(min(noop), 2), "status_s": round(min(status), 2), "status_grid_s": round(min(grid), 2)}
+
+
+MESH_WORKER = """
+import sys, time
+sys.path.insert(0, {repo!r})
+from doughbuild.store import Store
+from stages.mesh import MeshParams, mesh
+store = Store({store!r}, create=False)
+clouds = [store.read_artifact("floor", r.key) for (st, _), r in sorted(store.refs.items()) if st == "floor" and r.status == "ok"]
+t = time.perf_counter()
+for c in clouds:
+    mesh(c, MeshParams(), seed=1)
+print(time.perf_counter() - t)
+"""
+
+
+def parallel_ceiling(store: Path) -> float:
+    """Throughput of two processes running the same stage kernel at once over one alone.
+
+    Two cores do not give 2x on this kind of work when their caches and memory bandwidth are
+    shared: the engine's speedup is bounded by this, whatever its scheduling."""
+    code = MESH_WORKER.format(repo=str(REPO), store=str(store))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    run = [sys.executable, "-c", code]
+    alone = float(subprocess.run(run, capture_output=True, text=True, check=True, env=env).stdout)
+    pair = [subprocess.Popen(run, stdout=subprocess.PIPE, text=True, env=env) for _ in range(2)]
+    together = max(float(p.communicate()[0]) for p in pair)
+    return 2 * alone / together
+
+
+def timed_text(cmd: list[str]) -> float:
+    t = time.perf_counter()
+    subprocess.run(cmd, capture_output=True, text=True, check=True)
+    return time.perf_counter() - t
 
 
 if __name__ == "__main__":

@@ -200,7 +200,8 @@ def _build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, pro
                           skipped=[d for d in initial if d.status == "blocked"], seconds=time.time() - started)
     else:
         reporter = RichReporter(dict(totals), enabled=progress)
-        executor = make_executor(scheduler, jobs)
+        stage_modules = sorted({st.function.split(":")[0] for st in proj.pipeline.spec.stages.values()})
+        executor = make_executor(scheduler, jobs, preload=stage_modules)
         try:
             res = run_build(proj.planner(), executor, reporter)
         finally:

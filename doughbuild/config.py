@@ -94,7 +94,19 @@ class Pipeline:
         self.path = path
         self.root = path.parent
         self._lines = lines
-        self.order = _check_graph(spec, path, lines)
+        self.order, self.deps = _check_graph(spec, path, lines)
+
+    def levels(self) -> list[list[str]]:
+        """The stages in waves: each stage one past the deepest stage it reads, so no stage
+        reads another of its wave and a wave's units can all run at once (the runner's
+        unit of parallelism: calibrate runs beside ingest, fps_shell beside fps_mesh)."""
+        depth: dict[str, int] = {}
+        for name in self.order:  # dependencies come first
+            depth[name] = 1 + max((depth[d] for d in self.deps[name]), default=-1)
+        waves: list[list[str]] = [[] for _ in range(max(depth.values(), default=-1) + 1)]
+        for name in self.order:
+            waves[depth[name]].append(name)
+        return waves
 
     @property
     def store_path(self) -> str:
@@ -130,7 +142,7 @@ def attrs_only_inputs(st: StageSpec) -> set[str]:
     return {arg for arg, ref in st.inputs.items() if ref.endswith(ATTRS_ONLY)}
 
 
-def _check_graph(spec: PipelineSpec, path: Path, lines) -> list[str]:
+def _check_graph(spec: PipelineSpec, path: Path, lines) -> tuple[list[str], dict[str, list[str]]]:
     import difflib
 
     def near(name, pool):
@@ -188,7 +200,7 @@ def _check_graph(spec: PipelineSpec, path: Path, lines) -> list[str]:
 
     for n in spec.stages:
         visit(n, [])
-    return order
+    return order, deps
 
 
 # --- YAML with line numbers -------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""The runner: executes a plan stage by stage on a dask scheduler.
+"""The runner: executes a plan wave by wave on a dask scheduler.
 
 Each (stage, partition) unit is one task. Workers load their inputs from the store, call
 the stage function, and write the artifact themselves (staging + rename); only a small
@@ -126,14 +126,21 @@ class DaskLocalExecutor:
     """dask's threaded or multiprocessing scheduler. Process pools use spawn: Open3D's
     OpenMP deadlocks in forked children once the parent has used it."""
 
-    def __init__(self, kind: str, jobs: int):
+    def __init__(self, kind: str, jobs: int, preload: list[str] = ()):
         self.kind, self.jobs = kind, jobs
         self.pool = None
         if kind == "processes":
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor
 
-            self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+            from .workerenv import start_worker, threads_per_worker, warm_up
+
+            pythonpath = [p for p in sys.path if p and os.path.isdir(p)][:16]
+            self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                                            initializer=start_worker,
+                                            initargs=(threads_per_worker(jobs), pythonpath, list(preload)))
+            for _ in range(jobs):  # start every worker now: they import while the client plans
+                self.pool.submit(warm_up)
 
     def run(self, tasks, on_done):
         from dask.callbacks import Callback
@@ -195,11 +202,12 @@ class DistributedExecutor:
             self.cluster.close()
 
 
-def make_executor(scheduler: str, jobs: int) -> Executor:
+def make_executor(scheduler: str, jobs: int, preload: list[str] = ()) -> Executor:
+    """`preload`: modules a process worker imports when it starts (the stages' modules)."""
     if scheduler in ("sync", "synchronous") or (scheduler in ("threads", "processes") and jobs <= 1):
         return SyncExecutor()  # one job: run in this process, no pool to start
     if scheduler in ("threads", "processes"):
-        return DaskLocalExecutor(scheduler, jobs)
+        return DaskLocalExecutor(scheduler, jobs, preload)
     if scheduler.startswith(("tcp://", "tls://", "local-cluster")):
         return DistributedExecutor(scheduler, jobs)
     raise ValueError(f"--scheduler '{scheduler}': expected threads, processes, local-cluster:N or tcp://HOST:PORT")
@@ -231,32 +239,18 @@ class Reporter:
 
 
 def build(planner: Planner, executor: Executor, reporter: Reporter | None = None) -> BuildResult:
+    """Plan and run wave by wave (Pipeline.levels): a unit's key depends on its inputs'
+    output digests, so a stage is planned once every stage it reads has finished."""
     reporter = reporter or Reporter()
     store = planner.store
     res = BuildResult()
     t0 = time.time()
-    for stage in planner.p.order:
-        decisions = planner.plan_stage(stage)
-        todo: list[Decision] = []
-        for d in decisions:
-            if d.status == "fresh":
-                res.fresh += 1
-            elif d.status in ("blocked", "pending"):
-                res.skipped.append(d)
-            elif d.reason is not None and d.reason.kind == "corrupt":
-                store.remove_artifact(d.stage, d.key)  # never restore bytes that failed verify
-                planner.remember(d)
-                todo.append(d)
-            elif _restore(store, d):
-                planner.remember(d)
-                res.restored.append(d)
-            else:
-                planner.remember(d)
-                todo.append(d)
-        reporter.stage_started(stage, len(todo), len(decisions))
-        if not todo:
+    for wave in planner.p.levels():
+        by_key: dict[str, Decision] = {}
+        for stage in wave:
+            by_key.update((d.key, d) for d in _plan_stage(planner, stage, store, res, reporter))
+        if not by_key:
             continue
-        by_key = {d.key: d for d in todo}
 
         def on_done(task: dict, result: dict) -> None:
             d = by_key[task["key"]]
@@ -271,9 +265,33 @@ def build(planner: Planner, executor: Executor, reporter: Reporter | None = None
             (res.built.append(d) if ok else res.failed.append((d, result.get("error", "?"))))
             reporter.unit_done(d, result)
 
-        executor.run([make_task(planner, d) for d in todo], on_done)
+        executor.run([make_task(planner, d) for d in by_key.values()], on_done)
     res.seconds = time.time() - t0
     return res
+
+
+def _plan_stage(planner: Planner, stage: str, store: Store, res: BuildResult, reporter: Reporter) -> list[Decision]:
+    """Decide a stage's units; count the fresh, skip the blocked, restore run-cache hits.
+    Returns the units to run."""
+    decisions = planner.plan_stage(stage)
+    todo: list[Decision] = []
+    for d in decisions:
+        if d.status == "fresh":
+            res.fresh += 1
+        elif d.status in ("blocked", "pending"):
+            res.skipped.append(d)
+        elif d.reason is not None and d.reason.kind == "corrupt":
+            store.remove_artifact(d.stage, d.key)  # never restore bytes that failed verify
+            planner.remember(d)
+            todo.append(d)
+        elif _restore(store, d):
+            planner.remember(d)
+            res.restored.append(d)
+        else:
+            planner.remember(d)
+            todo.append(d)
+    reporter.stage_started(stage, len(todo), len(decisions))
+    return todo
 
 
 def _restore(store: Store, d: Decision) -> bool:
