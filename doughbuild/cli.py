@@ -245,13 +245,13 @@ def status(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
     """Stage × episode: fresh, stale, failed or missing, with counts."""
     proj = Project(pipeline, episodes)
     decisions = proj.planner().plan()
+    # One flat count over (row, stage, word), then folded: 10^5 nested-dict updates cost 0.3 s.
+    counts = Counter((d.scope.episode or d.scope.session or d.scope.name, d.stage, status_word(d)) for d in decisions)
     cell: dict[str, dict[str, Counter]] = defaultdict(lambda: defaultdict(Counter))
     totals: dict[str, Counter] = defaultdict(Counter)
-    for d in decisions:
-        st = status_word(d)
-        row = d.scope.episode or d.scope.session or d.partition
-        cell[row][d.stage][st] += 1
-        totals[d.stage][st] += 1
+    for (row, stage, word), n in counts.items():
+        cell[row][stage][word] = n
+        totals[stage][word] += n
     order = proj.pipeline.order
     flags = quality_flags(proj.store)
     if json_out:
@@ -310,10 +310,10 @@ def status(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
 def quality_flags(store: Store) -> list[dict]:
     """Flags raised by current artifacts (e.g. the qa stage); only flagged ones are opened."""
     out = []
-    for (stage, part), ref in sorted(store.refs.items()):
-        if ref.status == "ok" and ref.flags:
-            for f in store.provenance(stage, ref.key).get("metrics", {}).get("flags", []):
-                out.append({"stage": stage, "partition": part, **f})
+    flagged = sorted((sp, ref) for sp, ref in store.refs.items() if ref.status == "ok" and ref.flags)
+    for (stage, part), ref in flagged:  # sort the few flagged, not all 10^5 refs
+        for f in store.provenance(stage, ref.key).get("metrics", {}).get("flags", []):
+            out.append({"stage": stage, "partition": part, **f})
     return out
 
 
