@@ -132,8 +132,8 @@ def bare_outliers(cloud, p: OutlierParams):
     return cloud["points"][kept]
 
 
-def bare_fps(cloud):
-    return cloud["points"][fpsample.bucket_fps_kdline_sampling(cloud["points"], 1024, h=7, start_idx=0)]
+def bare_fps(cloud, n=1024):
+    return cloud["points"][fpsample.bucket_fps_kdline_sampling(cloud["points"], n, h=7, start_idx=0)]
 
 
 def bare_floor(cloud, p: FloorParams):
@@ -148,9 +148,14 @@ def bare_floor(cloud, p: FloorParams):
 
 
 def bare_mesh(cloud, p: MeshParams):
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud["points"].astype(np.float64)))
+    """Normals turned towards each point's camera (floor points down), then Poisson."""
+    points = cloud["points"].astype(np.float64)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(p.normal_neighbors))
-    pcd.orient_normals_consistent_tangent_plane(p.orient_neighbors)
+    camera = cloud["camera"].astype(np.int64)
+    view = np.where((camera >= 0)[:, None], cloud["viewpoints"][np.maximum(camera, 0)] - points, [0.0, 0.0, -1.0])
+    normals = np.asarray(pcd.normals)
+    pcd.normals = o3d.utility.Vector3dVector(normals * np.sign(np.einsum("ij,ij->i", normals, view))[:, None])
     return o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=p.poisson_depth, n_threads=1)
 
 
@@ -188,10 +193,13 @@ def main() -> None:
     cropped = row("crop", lambda: crop(merged, box), lambda: bare_crop(merged, box))
     masked = row("hsv_mask", lambda: hsv_mask(cropped, hsv), lambda: bare_hsv(cropped, hsv))
     clean = row("outliers", lambda: outliers(masked, out_p), lambda: bare_outliers(masked, out_p))
-    shell = row("fps_shell", lambda: fps_shell(clean, FpsParams()), lambda: bare_fps(clean))
-    floored = row("floor", lambda: floor(shell, floor_p), lambda: bare_floor(shell, floor_p), "+ the floor lattice")
+    row("fps_shell", lambda: fps_shell(clean, FpsParams()), lambda: bare_fps(clean))
+    # As pipeline.yaml chains them: the floor and mesh work on the 4096-point fps_mesh.
+    dense_shell = row("fps_mesh", lambda: fps_shell(clean, FpsParams(n_points=4096)), lambda: bare_fps(clean, 4096))
+    floored = row("floor", lambda: floor(dense_shell, floor_p), lambda: bare_floor(dense_shell, floor_p),
+                  "+ the floor lattice, the inset")
     surface = row("mesh", lambda: mesh(floored, mesh_p, seed=1), lambda: bare_mesh(floored, mesh_p),
-                  "+ validation: cloud<->mesh distances, edges, volume")
+                  "+ validation (cloud<->mesh distances, edges, volume), normals' neighbour vote")
     dense = row("inside_sample", lambda: inside_sample(surface, inside_p, seed=2),
                 lambda: bare_inside(surface, inside_p))
     refined = row("refine", lambda: refine(dense, floored, RefineParams()), lambda: bare_refine(dense, floored))

@@ -26,7 +26,6 @@ from typing import Literal
 import numpy as np
 import open3d as o3d
 import point_cloud_utils as pcu
-import trimesh
 from pydantic import Field
 from scipy.spatial import ConvexHull, Delaunay, QhullError, cKDTree
 
@@ -170,9 +169,9 @@ def assess(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, params: 
     """Agreement with the cloud and closedness, as JSON-able metrics (lengths in mm)."""
     to_mesh, _, _ = pcu.closest_points_on_mesh(points, vertices, faces.astype(np.int64))
     to_cloud, _ = cKDTree(points).query(surface_samples(vertices, faces, params.agreement_samples, rng))
-    tm = trimesh.Trimesh(vertices, faces, process=False)
-    edges = np.sort(tm.edges, axis=1)
-    _, edge_counts = np.unique(edges, axis=0, return_counts=True)
+    # Each undirected edge as one int64 (low * n + high): a 1-D unique is ~10x cheaper than rows.
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64), axis=1)
+    _, edge_counts = np.unique(edges[:, 0] * len(vertices) + edges[:, 1], return_counts=True)
     volume = signed_volume(vertices, faces)
     return {
         "cloud_to_mesh_mean_mm": float(np.mean(to_mesh) * 1000),
@@ -180,7 +179,7 @@ def assess(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, params: 
         "mesh_to_cloud_mean_mm": float(np.mean(to_cloud) * 1000),
         "mesh_to_cloud_p95_mm": float(np.quantile(to_cloud, 0.95) * 1000),
         "boundary_edge_fraction": float(np.mean(edge_counts == 1)),
-        "watertight": bool(tm.is_watertight),
+        "watertight": bool(np.all(edge_counts == 2)),  # trimesh's definition: every edge in two faces
         "volume_m3": volume,
         "solidity": volume / ConvexHull(vertices).volume,
     }
