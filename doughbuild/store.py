@@ -197,7 +197,7 @@ class Store:
             snap = {"format": SNAPSHOT_FORMAT, "fields": REF_FIELDS, "offset": offset,
                     "tail": data[max(0, offset - 256):offset],
                     "rows": [tuple(getattr(r, k) for k in REF_FIELDS) for r in self.refs.values()]}
-            tmp = self.root / f".refs.snapshot.{uuid.uuid4().hex[:8]}"
+            tmp = self.staging / f"refs.snapshot.{uuid.uuid4().hex[:8]}"  # a killed writer's leftover: clear_staging
             tmp.write_bytes(marshal.dumps(snap))
             os.replace(tmp, self.snapshot_path)
         except OSError:
