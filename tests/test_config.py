@@ -9,7 +9,6 @@ import pytest
 from doughbuild.cli import Project
 from doughbuild.config import SpecError, load
 
-from tests.conftest import write_engine_project
 
 
 def err(path) -> str:

@@ -1,6 +1,5 @@
 """publish: the ReplayBuffer-style layout, exclusions, split, versioning, readers."""
 
-import json
 import os
 
 import numpy as np

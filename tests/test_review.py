@@ -3,7 +3,6 @@
 import subprocess
 import sys
 
-import numpy as np
 
 from stages.publish import PublishParams, publish
 from tests.test_plan import built, run
