@@ -31,12 +31,10 @@ import itertools
 from typing import Literal, NamedTuple
 
 import numpy as np
-import open3d as o3d
-import trimesh
 from pydantic import Field
 from scipy.spatial import cKDTree
 
-from stages.cloud import StageParams, o3d_cloud, surface_spacing
+from stages.cloud import StageParams, o3d_cloud, open3d, surface_spacing
 from stages.crop import Box
 from stages.errors import StageError
 from stages.merge import DEPTH_RANGE, DEPTH_RANGE_HELP, camera_kinds, camera_points, check_kinds, first_per_voxel
@@ -215,7 +213,7 @@ def score(tree: cKDTree, source: np.ndarray, t: np.ndarray, cutoff: float) -> Re
 
 def normals(points: np.ndarray, radius: float) -> np.ndarray:
     pcd = o3d_cloud(points)
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
+    pcd.estimate_normals(open3d().geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
     return np.asarray(pcd.normals)
 
 
@@ -567,6 +565,8 @@ def register_to_reference(views: dict[str, View], active: list[str], reference: 
 
 
 def sample_block_mesh(path: str, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    import trimesh  # 0.5 s to import; see stages.cloud.open3d
+
     try:
         mesh = trimesh.load(path, force="mesh")
     except (OSError, ValueError) as error:

@@ -8,7 +8,6 @@ frame, indexed by `camera` (it orients the surface normals for meshing). `camera
 `viewpoints` survive FPS and the floor, whose points have camera -1."""
 
 import numpy as np
-import open3d as o3d
 from pydantic import BaseModel, ConfigDict
 from scipy.spatial import cKDTree
 
@@ -61,7 +60,17 @@ def require(step: str, kept: int, total: int, need: int) -> None:
         raise StageError(f"{step}: {kept} of {total} points kept, need ≥ {need}")
 
 
-def o3d_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+def open3d():
+    """Open3D, imported where a stage first runs it. Importing it (and trimesh) at module level
+    cost every planning command ~1.1 s: the planner imports each stage module for its
+    parameter model, though it never runs one."""
+    import open3d
+
+    return open3d
+
+
+def o3d_cloud(points: np.ndarray) -> "open3d.geometry.PointCloud":  # noqa: F821
+    o3d = open3d()
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
 
 

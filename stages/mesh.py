@@ -24,12 +24,11 @@ or the interior tetrahedra drop out and the shape is a hollow skin."""
 from typing import Literal
 
 import numpy as np
-import open3d as o3d
 import point_cloud_utils as pcu
 from pydantic import Field
 from scipy.spatial import ConvexHull, Delaunay, QhullError, cKDTree
 
-from stages.cloud import StageParams, o3d_cloud, points_of, surface_spacing
+from stages.cloud import StageParams, o3d_cloud, open3d, points_of, surface_spacing
 from stages.errors import StageError
 
 
@@ -91,7 +90,8 @@ def camera_oriented(points: np.ndarray, normals: np.ndarray, camera: np.ndarray,
 
 
 def outward_normals(points: np.ndarray, params: MeshParams, camera: np.ndarray | None = None,
-                    viewpoints: np.ndarray | None = None) -> o3d.geometry.PointCloud:
+                    viewpoints: np.ndarray | None = None) -> "open3d.geometry.PointCloud":  # noqa: F821
+    o3d = open3d()
     pcd = o3d_cloud(points)
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(params.normal_neighbors))
     if camera is not None and viewpoints is not None:
@@ -106,7 +106,7 @@ def outward_normals(points: np.ndarray, params: MeshParams, camera: np.ndarray |
 
 
 def poisson(points: np.ndarray, params: MeshParams, camera=None, viewpoints=None) -> tuple[np.ndarray, np.ndarray]:
-    mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+    mesh, densities = open3d().geometry.TriangleMesh.create_from_point_cloud_poisson(
         outward_normals(points, params, camera, viewpoints),
         depth=params.poisson_depth, scale=params.poisson_scale, n_threads=1,
     )

@@ -5,10 +5,9 @@ at `crop`; the camera index is unknown and recorded as 0."""
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 from pydantic import Field
 
-from stages.cloud import StageParams, cloud_arrays
+from stages.cloud import StageParams, cloud_arrays, open3d
 from stages.errors import StageError
 
 
@@ -43,7 +42,7 @@ def pointcloud(files: list[str], partition: dict, params: PointcloudParams) -> d
         raise StageError(f"pointcloud: {path} is not a .ply or .pcd file")
     if not Path(path).is_file():
         raise StageError(f"pointcloud: {path} does not exist")
-    pcd = o3d.io.read_point_cloud(path)
+    pcd = open3d().io.read_point_cloud(path)
     points = np.asarray(pcd.points)
     if len(points) < params.min_points:
         raise StageError(f"pointcloud: {path} holds {len(points)} points, need ≥ {params.min_points}")
