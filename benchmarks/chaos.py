@@ -46,7 +46,6 @@ def main() -> None:
     # Start from a completed build, so every trial has both finished and unfinished work.
     subprocess.run(cli(p, "build", "-q", "-j", "2"), check=True, capture_output=True)
     bad = {"rerun_failed": 0, "corrupt": 0, "staging_left": 0, "recomputed": 0}
-    killed_at = []
     for trial in range(args.trials):
         sets = ["--set", f"s05.step={trial + 1}"]
         proc = subprocess.Popen(cli(p, "build", "-q", "-j", "2", *sets), stdout=subprocess.DEVNULL,
@@ -55,7 +54,6 @@ def main() -> None:
         time.sleep(delay)
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-        killed_at.append(round(delay, 2))
         before = {k: r.key for k, r in Store(store_dir).refs.items() if r.status == "ok"}
         log = store_dir / "refs.log"
         offset = log.stat().st_size if log.exists() else 0  # a kill before the first commit

@@ -9,8 +9,11 @@ reach with perfect calibration).
     python benchmarks/fidelity.py [--workdir DIR] [--episodes 1] [--sessions 1] [--resolution 320x240]
                                   [--mesh-points N] [--floor-inset M]
 
-It calls the stage functions directly (ingest_block, calibrate, ingest, merge ... mesh,
-with the parameters pipeline.yaml gives them); it does not read a built store.
+It calls the stage functions directly (ingest_block, calibrate, ingest, merge ... mesh) with
+their default parameters, which pipeline.yaml leaves as they are for these stages, except:
+the rig's own dough HSV range (pipeline.yaml's default is wider), and a looser frame skew
+(0.2 s for states, any for the still block take), since key frames here are the ground
+truth's state times. It does not read a built store.
 --mesh-points (pipeline.yaml: fps_mesh's 4096) and --floor-inset (FloorParams.inset) show
 what another setting would give. It
 simulates into DIR unless DIR already holds recordings. Key frames are the ground truth's
@@ -156,7 +159,18 @@ def state_chain(ingested: dict, calibration: dict | None, recording_hsv, mesh_po
     return {"shell": shell, "mesh": surface_mesh, "dense": dense, "volume": fps_volume(dense, FpsParams())}
 
 
-def state_metrics(result: dict, truth, k: int, rng) -> dict[str, float]:
+def volumetric_reference(truth, k: int, rng) -> tuple[np.ndarray, float]:
+    """State k's true volumetric state (FPS of true inside samples) and its floor: the
+    Chamfer between two independent samplings. The same for every way of posing."""
+    vertices, faces = truth[f"mesh_vertices_{k}"].astype(np.float64), truth[f"mesh_faces_{k}"]
+    params = FpsParams()
+    true_dense = true_volume_sample(vertices, faces, rng)
+    true_state = true_dense[farthest_points(true_dense, params, "fidelity")]
+    other = true_volume_sample(vertices, faces, rng)
+    return true_state, chamfer_mm(other[farthest_points(other, params, "fidelity")], true_state)
+
+
+def state_metrics(result: dict, truth, k: int, rng, reference: tuple[np.ndarray, float]) -> dict[str, float]:
     surface = truth["surface_points"][k].astype(np.float64)
     vertices, faces = truth[f"mesh_vertices_{k}"].astype(np.float64), truth[f"mesh_faces_{k}"]
     shell = result["shell"]["points"].astype(np.float64)
@@ -166,10 +180,7 @@ def state_metrics(result: dict, truth, k: int, rng) -> dict[str, float]:
     probes = both.min(axis=0) + rng.random((200_000, 3)) * np.ptp(both, axis=0)
     a, b = inside(vertices, faces, probes), inside(ours_v, ours_f, probes)
     to_mesh, _, _ = pcu.closest_points_on_mesh(surface, ours_v, ours_f)
-    true_dense = true_volume_sample(vertices, faces, rng)
-    params = FpsParams()
-    true_state = true_dense[farthest_points(true_dense, params, "fidelity")]
-    other = true_volume_sample(vertices, faces, rng)
+    true_state, floor_chamfer = reference
     accuracy = cKDTree(surface).query(shell)[0]
     return {
         "accuracy_mm": float(accuracy.mean() * 1000),
@@ -178,7 +189,7 @@ def state_metrics(result: dict, truth, k: int, rng) -> dict[str, float]:
         "iou": float((a & b).sum() / (a | b).sum()),
         "volume_error_pct": float((result["mesh"]["attrs"]["volume_m3"] / truth["volume"][k] - 1) * 100),
         "volumetric_chamfer_mm": chamfer_mm(result["volume"]["points"].astype(np.float64), true_state),
-        "floor_chamfer_mm": chamfer_mm(other[farthest_points(other, params, "fidelity")], true_state),
+        "floor_chamfer_mm": floor_chamfer,
     }
 
 
@@ -283,6 +294,7 @@ def main() -> None:
                 ingested = ingest(bags, calibration_files, {"times": truth["state_times"]}, partition,
                                   IngestParams(recording=recording, max_skew=0.2))
                 dough = truth["surface_points"][k].astype(np.float64).mean(axis=0)
+                reference = volumetric_reference(truth, k, rng)
                 print(f"\n{episode_dir.name}/{k}: pose error at the dough's centroid, mm/degrees; the geometry "
                       "('!': misses its target)")
                 print(f"  {'':17s} {cameras}  {'accuracy (p90)':>15s} {'complete':>9s} {'IoU':>6s} "
@@ -298,7 +310,7 @@ def main() -> None:
                         tally.fail_state(name)
                         print(f"{line}  failed: {error}")
                         continue
-                    m = state_metrics(result, truth, k, rng)
+                    m = state_metrics(result, truth, k, rng, reference)
                     for target in STATE_TARGETS:
                         tally.add(name, target, m[target])
                     print(f"{line}  {state_line(m)}")

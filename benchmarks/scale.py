@@ -44,7 +44,7 @@ def db(p: Path, *args) -> list[str]:
     return [sys.executable, "-m", "doughbuild.cli", *args, "-p", str(p)]
 
 
-def fresh_build(demo: Path, name: str, *args) -> tuple[float, dict]:
+def fresh_build(demo: Path, *args) -> tuple[float, dict]:
     store = demo / "artifacts" / "store.zarr"
     shutil.rmtree(store, ignore_errors=True)
     return timed(db(demo / "pipeline.yaml", "build", "-q", "--json", *args))
@@ -65,9 +65,9 @@ def main() -> None:
 
             rig.simulate(args.demo, episodes=args.episodes)
         shutil.copyfile(REPO / "pipeline.yaml", args.demo / "pipeline.yaml")
-        t1, r1 = fresh_build(args.demo, "j1", "-j", "1")
-        t2, r2 = fresh_build(args.demo, "j2", "-j", "2", "--scheduler", "processes")
-        td, rd = fresh_build(args.demo, "lc", "-j", "2", "--scheduler", "local-cluster:2")
+        t1, r1 = fresh_build(args.demo, "-j", "1")
+        t2, r2 = fresh_build(args.demo, "-j", "2", "--scheduler", "processes")
+        td, rd = fresh_build(args.demo, "-j", "2", "--scheduler", "local-cluster:2")
         ceiling = parallel_ceiling(args.demo / "artifacts" / "store.zarr")
         print(f"demo ({r1['built']} units): -j 1 {t1:.1f} s, -j 2 {t2:.1f} s: speedup {t1 / t2:.2f}x (target >= 1.7x)")
         print(f"  baseline, no engine: the mesh stage over the demo's states in 1 process, then in 2 at once: "

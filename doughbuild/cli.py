@@ -200,8 +200,7 @@ def _build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, pro
                           skipped=[d for d in initial if d.status == "blocked"], seconds=time.time() - started)
     else:
         reporter = RichReporter(dict(totals), enabled=progress)
-        stage_modules = sorted({st.function.split(":")[0] for st in proj.pipeline.spec.stages.values()})
-        executor = make_executor(scheduler, jobs, preload=stage_modules)
+        executor = make_executor(scheduler, jobs)
         try:
             res = run_build(proj.planner(), executor, reporter)
         finally:

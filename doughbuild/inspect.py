@@ -58,8 +58,8 @@ def render_cloud(art: dict, title: str, out: Path, points_in: int | None = None,
     counts = f"{points_in} in → {n} out" if points_in is not None else f"{n} points"
     extra = ""
     m = art.get("attrs", {})
-    if "volume" in m:
-        extra = f", volume {m['volume'] * 1e6:.1f} cm³, watertight {m.get('watertight')}"
+    if "watertight" in m:  # the mesh's attrs
+        extra = f", volume {m['volume_m3'] * 1e6:.1f} cm³, watertight {m.get('watertight')}"
     fig.suptitle(f"{title}: {counts}{extra}", fontsize=10)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -111,17 +111,10 @@ def render_skew(skews: dict[str, dict[str, float]], title: str, out: Path) -> Pa
     return out
 
 
-def _art(store: Store, stage: str, part: str) -> dict | None:
-    ref = store.refs.get((stage, part))
-    if ref is None or ref.status != "ok":
-        return None
-    return store.read_artifact(stage, ref.key)
-
-
 def _hand_eye_only(store: Store, part: str, merge_fn, merge_params: dict | None) -> dict | None:
     """Panel a: the state merged with the hand-eye poses only, by re-running the merge
     function without the session's ICP correction (the store keeps only the corrected one)."""
-    ingest = _art(store, "ingest", part)
+    ingest = store.read_current("ingest", part)
     if ingest is None or merge_fn is None:
         return None
     kwargs = {"params": merge_fn.params_model.model_validate(merge_params or {})} if merge_fn.params_model else {}
@@ -132,10 +125,10 @@ def _hand_eye_only(store: Store, part: str, merge_fn, merge_params: dict | None)
 
 def inspect(store: Store, episode: str, out: Path, states: list[str] | None = None,
             stages: list[str] | None = None, merge_fn=None) -> list[Path]:
-    """merge_fn: the pipeline's merge stage (stageapi.StageFunction), for panel a."""
-    """Write the PNGs for one episode; returns their paths."""
+    """Write the PNGs for one episode; returns their paths. merge_fn: the pipeline's merge
+    stage (stageapi.StageFunction), for panel a."""
     written: list[Path] = []
-    kf = _art(store, "keyframes", episode)
+    kf = store.read_current("keyframes", episode)
     if kf is not None and (stages is None or "keyframes" in stages):
         written.append(render_width(kf, f"{episode}: finger width and key frames", out / f"{episode}_width.png"))
     all_states = sorted({p.split("/", 1)[1] for (s, p) in store.refs if p.startswith(episode + "/")},
@@ -161,7 +154,7 @@ def inspect(store: Store, episode: str, out: Path, states: list[str] | None = No
                     written.append(render_cloud(art, f"{part} merged, hand-eye poses (per camera)",
                                                 out / f"{episode}_{st}_a_merge_hand_eye.png", by_camera=True))
                 continue
-            art = _art(store, "merge" if stage == "calibrate" else stage, part)
+            art = store.read_current("merge" if stage == "calibrate" else stage, part)
             if stage == "calibrate":  # panel b: the stored merge, which has the ICP correction
                 if art is not None:
                     written.append(render_cloud(art, f"{part} merged after calibrate (per camera)",
@@ -173,6 +166,6 @@ def inspect(store: Store, episode: str, out: Path, states: list[str] | None = No
             n_in = art.get("attrs", {}).get("points_in", prev_n)
             label = chr(ord("a") + STRIP.index(stage))
             path = out / f"{episode}_{st}_{label}_{stage}.png"
-            written.append(render_cloud(art, f"{part} {stage}", path, n_in, by_camera=stage == "merge"))
+            written.append(render_cloud(art, f"{part} {stage}", path, n_in))
             prev_n = len(art.get("points", art.get("vertices", [])))
     return written

@@ -105,6 +105,7 @@ class Planner:
         self._stored: dict[str, set[str]] = {}  # stage -> keys in objects/, listed once per plan
         self._scopes: dict[str, tuple[list[Scope], list[Decision]]] = {}
         self.skipped_dataset = False
+        self._episode_scopes: list[Scope] | None = None  # the same for every episode-level stage
         self._root_prefix = os.path.join(os.path.normpath(str(pipeline.root)), "")
         add_pythonpath(str((pipeline.root / d).resolve()) for d in pipeline.spec.pythonpath)
         overrides = [(o.match, o.set, f"overrides[{i}] (match '{o.match}', line {pipeline.line_of('overrides', i)})")
@@ -177,7 +178,7 @@ class Planner:
         if info.level == "session":
             out = [Scope("session", s, session=s) for s in self.parts.sessions]
         elif info.level == "episode":
-            if not hasattr(self, "_episode_scopes"):  # the same for every episode-level stage
+            if self._episode_scopes is None:
                 self._episode_scopes = [Scope("episode", e, session=ep.session, episode=e)
                                         for e, ep in self.parts.episodes.items()]
             out = self._episode_scopes

@@ -25,13 +25,6 @@ def _esc(x) -> str:
     return html.escape(str(x))
 
 
-def _art(store: Store, stage: str, part: str):
-    ref = store.refs.get((stage, part))
-    if ref is None or ref.status != "ok":
-        return None
-    return store.read_artifact(stage, ref.key)
-
-
 def _sample(points: np.ndarray, colors: np.ndarray | None) -> dict:
     n = len(points)
     idx = np.linspace(0, n - 1, min(n, VIEW_POINTS)).astype(int) if n else np.zeros(0, int)
@@ -111,7 +104,7 @@ def write_report(store: Store, decisions, order: list[str], flags: list[dict], o
     thumbs = []
     for ep in episodes:
         if thumbnails:
-            kf = _art(store, "keyframes", ep)
+            kf = store.read_current("keyframes", ep)
             if kf is not None:
                 f = render_width(kf, f"{ep}: finger width", out / "img" / f"{ep}_width.png")
                 thumbs.append(f"<figure><img src='img/{f.name}' alt='{_esc(ep)} width'><figcaption>"
@@ -120,7 +113,7 @@ def write_report(store: Store, decisions, order: list[str], flags: list[dict], o
                         key=lambda p: (len(p), p))
         for part in states:
             for stage in VIEW_STAGES:
-                art = _art(store, stage, part)
+                art = store.read_current(stage, part)
                 if art is None or "points" not in art:
                     continue
                 clouds.setdefault(part, {})[stage] = _sample(art["points"], art.get("colors"))

@@ -126,21 +126,17 @@ class DaskLocalExecutor:
     """dask's threaded or multiprocessing scheduler. Process pools use spawn: Open3D's
     OpenMP deadlocks in forked children once the parent has used it."""
 
-    def __init__(self, kind: str, jobs: int, preload: list[str] = ()):
+    def __init__(self, kind: str, jobs: int):
         self.kind, self.jobs = kind, jobs
         self.pool = None
         if kind == "processes":
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor
 
-            from .workerenv import start_worker, threads_per_worker, warm_up
+            from .workerenv import limit_threads, threads_per_worker
 
-            pythonpath = [p for p in sys.path if p and os.path.isdir(p)][:16]
             self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                                            initializer=start_worker,
-                                            initargs=(threads_per_worker(jobs), pythonpath, list(preload)))
-            for _ in range(jobs):  # start every worker now: they import while the client plans
-                self.pool.submit(warm_up)
+                                            initializer=limit_threads, initargs=(threads_per_worker(jobs),))
 
     def run(self, tasks, on_done):
         from dask.callbacks import Callback
@@ -202,12 +198,11 @@ class DistributedExecutor:
             self.cluster.close()
 
 
-def make_executor(scheduler: str, jobs: int, preload: list[str] = ()) -> Executor:
-    """`preload`: modules a process worker imports when it starts (the stages' modules)."""
+def make_executor(scheduler: str, jobs: int) -> Executor:
     if scheduler in ("sync", "synchronous") or (scheduler in ("threads", "processes") and jobs <= 1):
         return SyncExecutor()  # one job: run in this process, no pool to start
     if scheduler in ("threads", "processes"):
-        return DaskLocalExecutor(scheduler, jobs, preload)
+        return DaskLocalExecutor(scheduler, jobs)
     if scheduler.startswith(("tcp://", "tls://", "local-cluster")):
         return DistributedExecutor(scheduler, jobs)
     raise ValueError(f"--scheduler '{scheduler}': expected threads, processes, local-cluster:N or tcp://HOST:PORT")
@@ -278,17 +273,17 @@ def _plan_stage(planner: Planner, stage: str, store: Store, res: BuildResult, re
     for d in decisions:
         if d.status == "fresh":
             res.fresh += 1
-        elif d.status in ("blocked", "pending"):
+            continue
+        if d.status in ("blocked", "pending"):
             res.skipped.append(d)
-        elif d.reason is not None and d.reason.kind == "corrupt":
+            continue
+        planner.remember(d)
+        if d.reason is not None and d.reason.kind == "corrupt":
             store.remove_artifact(d.stage, d.key)  # never restore bytes that failed verify
-            planner.remember(d)
             todo.append(d)
         elif _restore(store, d):
-            planner.remember(d)
             res.restored.append(d)
         else:
-            planner.remember(d)
             todo.append(d)
     reporter.stage_started(stage, len(todo), len(decisions))
     return todo

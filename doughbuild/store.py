@@ -28,8 +28,7 @@ import socket
 import time
 import uuid
 import warnings
-import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -74,7 +73,7 @@ class Ref:
         return json.dumps(d, separators=(",", ":"))
 
 
-REF_FIELDS = [f.name for f in dataclasses.fields(Ref)]
+REF_FIELDS = [f.name for f in fields(Ref)]
 
 
 def _local(path: str) -> Path:
@@ -146,8 +145,9 @@ class Store:
     def reload(self) -> None:
         self._loaded_stamp = self._log_stamp()
         self.refs, offset = self._read_snapshot()
+        tail = _read_bytes(self.refs_path, offset)
         parsed = 0
-        for d in _read_log(self.refs_path, offset):
+        for d in _parse_log(tail):
             try:
                 r = Ref(**d)
             except TypeError:
@@ -155,9 +155,9 @@ class Store:
             self.refs[(r.stage, r.partition)] = r
             parsed += 1
         if parsed > SNAPSHOT_AFTER_LINES:
-            self._write_snapshot()
+            self._write_snapshot(offset, tail)
         self.tables = {}
-        for d in _read_log(self.tables_path):
+        for d in _parse_log(_read_bytes(self.tables_path)):
             if "d" in d:
                 self.tables[d["d"]] = d.get("v")
 
@@ -185,17 +185,16 @@ class Store:
         except (OSError, EOFError, ValueError, TypeError, KeyError):
             return {}, 0  # missing, torn or foreign: read the whole log
 
-    def _write_snapshot(self) -> None:
-        """Best effort: a read-only store or a full disk only costs the next reader a full parse."""
-        offset = self._loaded_stamp[0][0] if self._loaded_stamp[0] else 0
+    def _write_snapshot(self, offset: int, tail: bytes) -> None:
+        """Snapshot the refs as loaded: the old snapshot's `offset` plus the `tail` of the log
+        parsed after it. Best effort: a read-only store or a full disk only costs the next
+        reader a full parse."""
+        end = tail.rfind(b"\n") + 1  # whole lines only: a torn last line is re-read later
+        if end == 0:
+            return
         try:
-            with open(self.refs_path, "rb") as f:
-                data = f.read(offset)
-            offset = data.rfind(b"\n") + 1  # whole lines only: a torn last line is re-read later
-            if offset == 0:
-                return
-            snap = {"format": SNAPSHOT_FORMAT, "fields": REF_FIELDS, "offset": offset,
-                    "tail": data[max(0, offset - 256):offset],
+            snap = {"format": SNAPSHOT_FORMAT, "fields": REF_FIELDS, "offset": offset + end,
+                    "tail": tail[max(0, end - 256):end],
                     "rows": [tuple(getattr(r, k) for k in REF_FIELDS) for r in self.refs.values()]}
             tmp = self.staging / f"refs.snapshot.{uuid.uuid4().hex[:8]}"  # a killed writer's leftover: clear_staging
             tmp.write_bytes(marshal.dumps(snap))
@@ -286,6 +285,13 @@ class Store:
         _walk(g, "", out)
         out["attrs"] = dict(g.attrs.get("metrics", {}))
         return out
+
+    def read_current(self, stage: str, partition: str) -> dict | None:
+        """The artifact the ref of (stage, partition) points at; None if it has no good one."""
+        ref = self.refs.get((stage, partition))
+        if ref is None or ref.status != "ok":
+            return None
+        return self.read_artifact(stage, ref.key)
 
     def provenance(self, stage: str, key: str) -> dict:
         meta = json.loads((self.artifact_path(stage, key) / "zarr.json").read_text())
@@ -419,13 +425,17 @@ def _write_group_json(path: Path, attrs: dict) -> None:
     os.replace(tmp, path / "zarr.json")
 
 
-def _read_log(path: Path, offset: int = 0) -> Iterator[dict]:
+def _read_bytes(path: Path, offset: int = 0) -> bytes:
+    """A log's bytes from `offset` on; none if it does not exist yet."""
     try:
         with open(path, "rb") as f:
             f.seek(offset)
-            data = f.read()
+            return f.read()
     except FileNotFoundError:
-        return
+        return b""
+
+
+def _parse_log(data: bytes) -> Iterator[dict]:
     if not data.strip():
         return
     try:  # fast path: the whole log as one JSON array (one parser call for 10^5 lines)

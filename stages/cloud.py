@@ -41,6 +41,17 @@ def subset(artifact: dict, keep: np.ndarray) -> dict:
     return out
 
 
+def cameras(artifact: dict, keep=slice(None), unseen: int = 0) -> dict:
+    """`camera` restricted to `keep` with `unseen` points of camera -1 appended (points no
+    camera saw, like the floor), plus the per-cloud arrays; {} unless the artifact says which
+    camera saw each point (has both `camera` and `viewpoints`). FPS and floor carry them on."""
+    if "camera" not in artifact or "viewpoints" not in artifact:
+        return {}
+    camera = np.asarray(artifact["camera"], dtype=np.int16)[keep]
+    return {"camera": np.concatenate([camera, np.full(unseen, -1, dtype=np.int16)]),
+            **{name: np.asarray(artifact[name]) for name in PER_CLOUD if name in artifact}}
+
+
 def cloud_arrays(points: np.ndarray, colors: np.ndarray, camera: np.ndarray,
                  viewpoints: np.ndarray | None = None) -> dict:
     """The canonical dtypes of a cloud artifact."""
@@ -74,12 +85,12 @@ def o3d_cloud(points: np.ndarray) -> "open3d.geometry.PointCloud":  # noqa: F821
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
 
 
-def surface_spacing(points: np.ndarray, k: int = 8) -> float:
+def surface_spacing(points: np.ndarray, k: int = 8, tree: cKDTree | None = None) -> float:
     """1/sqrt(points per area) of a surface cloud, from the radius holding k neighbours.
 
     Unlike the nearest-neighbour distance this reads the same for random and for evenly
     (FPS) sampled surfaces, so a lattice at this spacing matches the surface's density."""
-    distances, _ = cKDTree(points).query(points, k=k + 1)
+    distances, _ = (tree if tree is not None else cKDTree(points)).query(points, k=k + 1)
     return float(np.median(distances[:, k]) * np.sqrt(np.pi / k))
 
 

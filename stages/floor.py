@@ -19,7 +19,7 @@ import numpy as np
 from pydantic import Field
 from scipy import ndimage
 
-from stages.cloud import StageParams, disk, grid_cells, in_footprint, points_of, surface_spacing
+from stages.cloud import StageParams, cameras, disk, grid_cells, in_footprint, points_of, surface_spacing
 from stages.errors import StageError
 
 
@@ -79,12 +79,8 @@ def floor(cloud: dict, params: FloorParams) -> dict:
         # Far above zero means plane_z or the crop is off: the floor would float under the dough.
         "gap_to_plane_mm": float((points[:, 2].min() - params.plane_z) * 1000),
     }
-    out = {}
-    if "camera" in cloud and "viewpoints" in cloud:  # floor points were seen by no camera: -1
-        out["camera"] = np.concatenate([np.asarray(cloud["camera"], np.int16), np.full(len(floor_points), -1, np.int16)])
-        out["viewpoints"] = np.asarray(cloud["viewpoints"])
     return {
-        **out,
+        **cameras(cloud, unseen=len(floor_points)),  # floor points were seen by no camera: -1
         "points": np.concatenate([np.asarray(cloud["points"], dtype=np.float32), floor_points]),
         "floor_points": floor_points,
         "footprint": footprint,

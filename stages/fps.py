@@ -11,7 +11,7 @@ import fpsample
 import numpy as np
 from pydantic import Field
 
-from stages.cloud import PER_CLOUD, StageParams, points_of
+from stages.cloud import StageParams, cameras, points_of
 from stages.errors import StageError
 
 
@@ -46,11 +46,8 @@ def _sample(cloud: dict, params: FpsParams, step: str) -> dict:
     points = np.asarray(points_of(cloud, step), dtype=np.float32)
     index = farthest_points(points, params, step)
     attrs = {"points_in": len(points), "points_out": len(index)}
-    out = {"points": np.ascontiguousarray(cloud["points"][index], dtype=np.float32), "index": index, "attrs": attrs}
-    if "camera" in cloud and "viewpoints" in cloud:
-        out["camera"] = np.ascontiguousarray(np.asarray(cloud["camera"])[index], dtype=np.int16)
-        out.update({name: np.asarray(cloud[name]) for name in PER_CLOUD if name in cloud})
-    return out
+    return {"points": np.ascontiguousarray(cloud["points"][index], dtype=np.float32), "index": index,
+            **cameras(cloud, index), "attrs": attrs}
 
 
 def fps_shell(cloud: dict, params: FpsParams) -> dict:

@@ -94,7 +94,7 @@ def outward_normals(points: np.ndarray, params: MeshParams, camera: np.ndarray |
     o3d = open3d()
     pcd = o3d_cloud(points)
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(params.normal_neighbors))
-    if camera is not None and viewpoints is not None:
+    if camera is not None:  # cameras_of gives both or neither
         normals = camera_oriented(points, np.asarray(pcd.normals), camera, viewpoints, params.orient_neighbors)
         pcd.normals = o3d.utility.Vector3dVector(normals)
         return pcd
@@ -165,14 +165,15 @@ def surface_samples(vertices: np.ndarray, faces: np.ndarray, count: int, rng: np
     return np.einsum("ij,ijk->ik", weights, tri[pick])
 
 
-def assess(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, params: MeshParams, rng) -> dict:
-    """Agreement with the cloud and closedness, as JSON-able metrics (lengths in mm)."""
+def assess(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, params: MeshParams, rng,
+           tree: cKDTree, volume: float) -> dict:
+    """Agreement with the cloud (`tree` is the cloud's) and closedness, as JSON-able metrics
+    (lengths in mm); `volume` is the mesh's signed volume."""
     to_mesh, _, _ = pcu.closest_points_on_mesh(points, vertices, faces.astype(np.int64))
-    to_cloud, _ = cKDTree(points).query(surface_samples(vertices, faces, params.agreement_samples, rng))
+    to_cloud, _ = tree.query(surface_samples(vertices, faces, params.agreement_samples, rng))
     # Each undirected edge as one int64 (low * n + high): a 1-D unique is ~10x cheaper than rows.
     edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64), axis=1)
     _, edge_counts = np.unique(edges[:, 0] * len(vertices) + edges[:, 1], return_counts=True)
-    volume = signed_volume(vertices, faces)
     return {
         "cloud_to_mesh_mean_mm": float(np.mean(to_mesh) * 1000),
         "cloud_to_mesh_p95_mm": float(np.quantile(to_mesh, 0.95) * 1000),
@@ -230,7 +231,8 @@ def cameras_of(cloud: dict, count: int) -> tuple[np.ndarray | None, np.ndarray |
 
 def mesh(cloud: dict, params: MeshParams, seed: int = 0) -> dict:
     points = points_of(cloud, "mesh").astype(np.float64)
-    cloud_spacing = surface_spacing(points)
+    tree = cKDTree(points)  # one tree for the spacing and every attempt's agreement
+    cloud_spacing = surface_spacing(points, tree=tree)
     camera, viewpoints = cameras_of(cloud, len(points)) if params.orient_by_camera else (None, None)
     attempts = []
     try:
@@ -238,10 +240,11 @@ def mesh(cloud: dict, params: MeshParams, seed: int = 0) -> dict:
             if len(faces) < 4:
                 attempts.append({"method": method, "setting": setting, "rejected": f"{len(faces)} faces"})
                 continue
-            if signed_volume(vertices, faces) < 0:
-                faces = faces[:, ::-1]
+            volume = signed_volume(vertices, faces)
+            if volume < 0:
+                faces, volume = faces[:, ::-1], -volume
             # The same seed for every attempt, so an attempt's metrics don't depend on its place in the order.
-            metrics = assess(points, vertices, faces, params, np.random.default_rng(seed))
+            metrics = assess(points, vertices, faces, params, np.random.default_rng(seed), tree, volume)
             reason = rejection(metrics, params, cloud_spacing)
             attempts.append({"method": method, "setting": setting, "rejected": reason})
             if reason is None:
