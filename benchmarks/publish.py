@@ -76,7 +76,9 @@ def main():
             loaded_n = {k: f[k] for k in f.files}
         best_n = min(best_n, time.perf_counter() - t)
     nbytes = sum(v.nbytes for v in loaded.values())
-    assert len(loaded_n) == len(loaded)
+    # The round trip is exact: every published array reads back bit for bit.
+    bad = [k for k in arrays if loaded[k].dtype != arrays[k].dtype or loaded[k].tobytes() != arrays[k].tobytes()]
+    assert not bad and len(loaded_n) == len(arrays), f"arrays that do not read back exactly: {bad}"
     print(f"load whole dataset into RAM ({nbytes / 1e6:.0f} MB): zarr {best_z:.3f} s, np.load {best_n:.3f} s, "
           f"ratio {best_z / best_n:.2f}")
 

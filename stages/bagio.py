@@ -31,12 +31,11 @@ from stages.errors import StageError
 
 # Types for bags that carry no (or unparsable) message definitions. rosbags' Noetic store
 # has neither tf message; both are a list of TransformStamped.
+TF_TYPES = ("tf/msg/tfMessage", "tf2_msgs/msg/TFMessage")
 ROS1_STORE = get_typestore(Stores.ROS1_NOETIC)
-for _tf_type in ("tf/msg/tfMessage", "tf2_msgs/msg/TFMessage"):
+for _tf_type in TF_TYPES:
     ROS1_STORE.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", _tf_type))
 ROS2_STORE = get_typestore(Stores.ROS2_HUMBLE)
-
-TF_TYPES = ("tf/msg/tfMessage", "tf2_msgs/msg/TFMessage")
 JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
 # The key-frame pass reads robot-state messages by the thousand; rosbags' generic
 # deserializer builds ~10 objects per transform and costs several times the read itself.
