@@ -206,6 +206,7 @@ def _build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, pro
         finally:
             executor.close()
             reporter.close()
+        proj.store.clear_staging()  # what workers that died mid-write left (live writers' dirs are spared)
     proj.statcache.save()
     # Early cutoff: units that waited on an upstream rebuild and then turned out fresh.
     waited = {(d.stage, d.partition) for d in initial if d.status == "pending" and d.scope.state != "*"}
