@@ -140,7 +140,7 @@ def _refs(store):
 
 
 def test_refs_snapshot_covers_a_prefix_of_the_log_and_the_tail_is_still_read(tmp_path, monkeypatch):
-    import doughbuild.store as store_module
+    import doughbuild.store_local as store_module
     from doughbuild.store import Ref
 
     monkeypatch.setattr(store_module, "SNAPSHOT_AFTER_LINES", 10)
@@ -163,7 +163,7 @@ def test_refs_snapshot_covers_a_prefix_of_the_log_and_the_tail_is_still_read(tmp
 
 
 def test_a_damaged_refs_snapshot_is_ignored(tmp_path, monkeypatch):
-    import doughbuild.store as store_module
+    import doughbuild.store_local as store_module
     from doughbuild.store import Ref
 
     monkeypatch.setattr(store_module, "SNAPSHOT_AFTER_LINES", 1)
