@@ -23,7 +23,10 @@ shared:
       tcp_frame: panda_hand_tcp
     # pc2's clock runs 15 ms ahead of pc1 (the robot's); add this to bring it back.
     clock_offsets: {"pc2*.bag": -0.015}
-  platform: &platform {center: [0.5, 0.0], size: [0.15, 0.15], z_min: 0.0, z_max: 0.1}
+  # The platform, stated once: crop, floor, calibrate and publish all read it.
+  platform: &platform {center: [0.5, 0.0], size: [0.15, 0.15], top_z: 0.003, height: 0.003}
+  # The fingers (the simulated rig's 18 mm cylinders), published for dynamics models.
+  gripper: &gripper {finger_shape: cylinder, finger_radius: 0.009, finger_z_range: [-0.045, 0.010]}
 
 sources:
   recordings: {glob: "recordings/{session}/{episode}/*.bag"}
@@ -37,6 +40,7 @@ sessions:
 stages:
   keyframes:
     function: stages.keyframes:keyframes
+    view: {kind: width}
     partition: episode
     inputs: {bags: source.recordings}
     params: {recording: *recording}
@@ -47,13 +51,15 @@ stages:
     params: {recording: *recording, max_skew: 0.17}
   calibrate:
     function: stages.calibrate:calibrate
+    view: {kind: calibration}
     partition: session
     inputs: {block: ingest_block, block_mesh: session.block_mesh}
     # Register every camera to the block's known mesh; the platform square (its top plane
     # and outline) fixes the absolute frame. Real rigs without a visible platform step: anchor: mean.
-    params: {method: block_mesh, anchor: platform}
+    params: {method: block_mesh, anchor: platform, platform: *platform}
   ingest:
     function: stages.ingest:ingest
+    view: {kind: skew}
     partition: state
     states_from: keyframes
     inputs: {bags: source.recordings, calibration: session.calibration, keyframes: keyframes}
@@ -62,27 +68,32 @@ stages:
     params: {recording: *recording, max_skew: 0.17}
   merge:
     function: stages.merge:merge
+    view: {kind: cameras, without: [calibrate]}
     partition: state
     states_from: keyframes
     inputs: {ingest: ingest, calibrate: calibrate}
   crop:
     function: stages.crop:crop
+    view: {kind: cloud}
     partition: state
     states_from: keyframes
     inputs: {cloud: merge}
-    params: *platform
+    params: {platform: *platform, z_min: 0.0, z_max: 0.1}
   hsv_mask:
     function: stages.hsv_mask:hsv_mask
+    view: {kind: cloud}
     partition: state
     states_from: keyframes
     inputs: {cloud: crop}
   outliers:
     function: stages.outliers:outliers
+    view: {kind: cloud}
     partition: state
     states_from: keyframes
     inputs: {cloud: hsv_mask}
   fps_shell:
     function: stages.fps:fps_shell
+    view: {kind: cloud}
     partition: state
     states_from: keyframes
     inputs: {cloud: outliers}
@@ -97,26 +108,32 @@ stages:
     params: {n_points: 4096}
   floor:
     function: stages.floor:floor
+    view: {kind: cloud}
     partition: state
     states_from: keyframes
     inputs: {cloud: fps_mesh}
+    params: {platform: *platform}
   mesh:
     function: stages.mesh:mesh
+    view: {kind: mesh}
     partition: state
     states_from: keyframes
     inputs: {cloud: floor}
   inside_sample:
     function: stages.inside_sample:inside_sample
+    view: {kind: cloud}
     partition: state
     states_from: keyframes
     inputs: {mesh: mesh}
   refine:
     function: stages.refine:refine
+    view: {kind: cloud}
     partition: state
     states_from: keyframes
     inputs: {cloud: inside_sample, floor: floor}
   fps_volume:
     function: stages.fps:fps_volume
+    view: {kind: cloud, thumbnail: true}
     partition: state
     states_from: keyframes
     inputs: {cloud: refine}
@@ -129,5 +146,6 @@ stages:
     function: stages.publish:publish
     partition: dataset
     inputs: {keyframes: keyframes, shell: fps_shell, volumetric: fps_volume, dense: refine, qa: qa#attrs}
+    params: {platform: *platform, gripper: *gripper}
 
 overrides: []

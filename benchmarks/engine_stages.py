@@ -3,11 +3,11 @@
 import time
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
+
+from doughbuild.stage import StageParams
 
 
-class P(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class P(StageParams):
     step: int = 0
     busy: float = 0.0
 

@@ -51,10 +51,10 @@ from scipy.spatial import cKDTree
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from doughbuild import rig  # noqa: E402
+import doughrig as rig  # noqa: E402
 from stages.calibrate import CalibrateParams, angle_deg, calibrate  # noqa: E402
 from stages.crop import CropParams, crop  # noqa: E402
-from stages.errors import StageError  # noqa: E402
+from doughbuild.stage import StageError  # noqa: E402
 from stages.floor import FloorParams, floor  # noqa: E402
 from stages.fps import FpsParams, farthest_points, fps_shell, fps_volume  # noqa: E402
 from stages.hsv_mask import HsvParams, hsv_mask  # noqa: E402

@@ -83,7 +83,7 @@ def main() -> None:
     ap.add_argument("--workdir", type=Path, default=None)
     args = ap.parse_args()
 
-    from doughbuild.rig import simulate
+    from doughrig import simulate
     root = args.workdir or Path(tempfile.mkdtemp(prefix="ingest-bench-"))
     w, h = (int(x) for x in args.resolution.split("x"))
     wanted = {"seed": args.seed, "resolution": [w, h], "fps": args.fps}

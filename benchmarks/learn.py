@@ -4,7 +4,7 @@ then train on it and print the test figures, all in one run against a time budge
     python benchmarks/learn.py [--workdir /tmp/doughbuild-learn] [--episodes 55] [--budget-min 60]
 
 Phases (each one's wall time is printed, and the total against --budget-min):
-  simulate  `doughbuild.rig.simulate(DIR, episodes=N, seed=S)` at the rig's default 320x240,
+  simulate  `doughrig.simulate(DIR, episodes=N, seed=S)` at the rig's default 320x240,
             3 Hz (or --resolution / --fps); skipped when DIR/recordings exists
   publish   copy pipeline.yaml into DIR and `doughbuild publish -p DIR/pipeline.yaml -j J -q
             --json`: builds every stage; states that fail a stage are excluded (counted)
@@ -84,8 +84,8 @@ def simulate(workdir: Path, episodes: int, seed: int, resolution: str | None, fp
         n = sum(1 for p in rec.glob("*/*") if p.is_dir())
         say(f"{rec} exists ({n} episodes): simulation skipped")
         return {"skipped": True, "episodes": n}
-    from doughbuild.rig import DEFAULT_FPS, DEFAULT_RESOLUTION
-    from doughbuild.rig import simulate as rig_simulate
+    from doughrig import DEFAULT_FPS, DEFAULT_RESOLUTION
+    from doughrig import simulate as rig_simulate
     kw = {}
     if resolution:
         kw["resolution"] = tuple(int(x) for x in resolution.lower().split("x"))

@@ -13,7 +13,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from doughbuild.rig import DEFAULT_FPS, DEFAULT_RESOLUTION, simulate
+from doughrig import DEFAULT_FPS, DEFAULT_RESOLUTION, simulate
 
 BUDGET_S = 60.0
 BUDGET_BYTES = 500e6

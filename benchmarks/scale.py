@@ -61,7 +61,7 @@ def main() -> None:
     figures = {}
     if not args.skip_demo:
         if not (args.demo / "recordings").exists():
-            from doughbuild import rig
+            import doughrig as rig
 
             rig.simulate(args.demo, episodes=args.episodes)
         shutil.copyfile(REPO / "pipeline.yaml", args.demo / "pipeline.yaml")

@@ -28,8 +28,8 @@ from scipy import ndimage
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # first: this file's own name would otherwise shadow the stages package
 
-from stages.camera import deproject  # noqa: E402
-from stages.cloud import disk, grid_cells, surface_spacing  # noqa: E402
+from stages.lib.camera import deproject  # noqa: E402
+from stages.lib.cloud import disk, grid_cells, surface_spacing  # noqa: E402
 from stages.crop import CropParams, crop  # noqa: E402
 from stages.floor import FloorParams, floor  # noqa: E402
 from stages.fps import FpsParams, fps_shell, fps_volume  # noqa: E402
@@ -116,7 +116,7 @@ def bare_merge(art):
 
 
 def bare_crop(cloud, box: CropParams):
-    keep = box.contains(cloud["points"])
+    keep = box.platform.box(box.z_min, box.z_max).contains(cloud["points"])
     return cloud["points"][keep], cloud["colors"][keep], cloud["camera"][keep]
 
 

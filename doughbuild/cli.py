@@ -2,7 +2,7 @@
 
 Exit codes: 0 success; 1 some units failed (or a check found problems); 2 bad
 specification or usage; 3 the store is locked and --no-wait was given; 4 `verify` found
-corrupt artifacts.
+corrupt artifacts; 5 `bag` was given a damaged recording.
 """
 
 from __future__ import annotations
@@ -15,47 +15,24 @@ from typing import Optional
 
 import typer
 
-from .config import SpecError, json_schema, load
-from .keys import StatCache
-from .lock import Lease, LockBusy
+from .config import SpecError, UsageError, json_schema, load
+from .lock import LockBusy
 from .partitions import discover
-from .plan import Planner, status_word
-from .run import BuildResult, Reporter, build as run_build, make_executor
-from .store import Ref, Store, StoreError
+from .plan import Planner, render_plan, status_word
+from .project import Project, build_locked, can_write, quality_flags
+from .run import BuildResult, Reporter
+from .store import StoreError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="A make-like builder for dough-manipulation datasets. See README.md.")
 
-EXIT_FAILED, EXIT_SPEC, EXIT_LOCKED, EXIT_CORRUPT = 1, 2, 3, 4
+EXIT_FAILED, EXIT_SPEC, EXIT_LOCKED, EXIT_CORRUPT, EXIT_INPUT = 1, 2, 3, 4, 5
+BAG_SUMMARY = "stages.lib.bagio:bag_summary"
 PIPELINE_OPT = typer.Option(Path("pipeline.yaml"), "--pipeline", "-p", help="The pipeline file.")
 
 
 def err(msg: str) -> None:
     typer.echo(msg, err=True)
-
-
-class Project:
-    """A loaded pipeline with its store, partitions and a planner."""
-
-    def __init__(self, pipeline_path: Path, episodes: str | None = None, sets: list[str] | None = None):
-        self.pipeline = load(pipeline_path)
-        self.store = Store(self.pipeline.store_path)
-        self.statcache = StatCache(self.store.root / "statcache.json")
-        self.parts = discover(self.pipeline, episodes)
-        self.sets = sets or []
-        self.extra = review_overrides(self.pipeline)
-
-    def planner(self) -> Planner:
-        return Planner(self.pipeline, self.store, self.parts, self.sets, self.extra, self.statcache)
-
-    def lease(self, command: str) -> Lease:
-        return Lease(self.store.root, command)
-
-
-def review_overrides(pipeline) -> list:
-    from .review import overrides
-
-    return overrides(pipeline)
 
 
 def _guard(fn):
@@ -66,41 +43,16 @@ def _guard(fn):
     def wrapper(*a, **k):
         try:
             return fn(*a, **k)
-        except SpecError as e:
+        except (SpecError, UsageError, StoreError) as e:
             err(f"error: {e}")
             raise typer.Exit(EXIT_SPEC)
         except LockBusy as e:
             err(f"error: {e}")
             raise typer.Exit(EXIT_LOCKED)
-        except StoreError as e:
-            err(f"error: {e}")
-            raise typer.Exit(EXIT_SPEC)
-        except ValueError as e:
-            if "--" in str(e):
-                err(f"error: {e}")
-                raise typer.Exit(EXIT_SPEC)
-            raise
     return wrapper
 
 
 # --- rendering ----------------------------------------------------------------------------
-
-def render_plan(decisions, out=None) -> list[str]:
-    groups: Counter = Counter()
-    fresh = 0
-    for d in decisions:
-        if d.status == "fresh":
-            fresh += 1
-        else:
-            r = d.reason
-            groups[(d.stage, d.status, r.kind if r else "?", r.detail if r else "")] += 1
-    lines = []
-    for (stage, status, kind, detail), n in sorted(groups.items(), key=lambda kv: kv[0]):
-        verb = "skip" if status == "blocked" else "run if upstream output changes" if kind == "upstream" else "run"
-        lines.append(f"  {stage:<14} {n:>6} × {verb}  {kind}: {detail}")
-    lines.append(f"  {fresh} fresh")
-    return lines
-
 
 class RichReporter(Reporter):
     def __init__(self, totals: dict[str, int], enabled: bool):
@@ -161,7 +113,7 @@ def build(pipeline: Path = PIPELINE_OPT,
     if dry_run:
         planner = proj.planner()
         decisions = planner.plan()
-        if _can_write(proj):  # a dry run may save its hashes, unless a build owns the store now
+        if can_write(proj):  # a dry run may save its hashes, unless a build owns the store now
             proj.statcache.save()
         if json_out:
             typer.echo(json.dumps({"tasks": [{"stage": d.stage, "partition": d.partition, "status": d.status,
@@ -177,46 +129,13 @@ def build(pipeline: Path = PIPELINE_OPT,
     lease = proj.lease("build")
     lease.acquire(wait=not no_wait, say=err)
     try:
-        res, cutoff = _build_locked(proj, jobs, scheduler, show_plan=not json_out and not quiet,
-                                    progress=not quiet and not json_out)
+        res, cutoff = build_locked(proj, jobs, scheduler, show_plan=not json_out and not quiet,
+                                   progress=not quiet and not json_out, make_reporter=RichReporter, say=err)
     finally:
         lease.release()
     _print_build(res, json_out, cutoff)
     if res.failed:
         raise typer.Exit(EXIT_FAILED)
-
-
-def _build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, progress: bool):
-    """Plan, then build what is stale; the caller holds the lease. (result, early cutoffs)."""
-    proj.store.reload_if_changed()  # another build may have committed while we waited
-    proj.store.clear_staging()  # leftovers of a killed build; nothing references them
-    started = time.time()
-    initial = proj.planner().plan()
-    totals = Counter(d.stage for d in initial if d.status in ("stale", "pending"))
-    if show_plan:
-        err("\n".join(render_plan(initial)))
-    if not totals:  # nothing stale: the plan already is the result
-        res = BuildResult(fresh=sum(d.status == "fresh" for d in initial),
-                          skipped=[d for d in initial if d.status == "blocked"], seconds=time.time() - started)
-    else:
-        reporter = RichReporter(dict(totals), enabled=progress)
-        executor = make_executor(scheduler, jobs)
-        try:
-            res = run_build(proj.planner(), executor, reporter)
-        finally:
-            executor.close()
-            reporter.close()
-        proj.store.clear_staging()  # what workers that died mid-write left (live writers' dirs are spared)
-    proj.statcache.save()
-    # Early cutoff: units that waited on an upstream rebuild and then turned out fresh.
-    waited = {(d.stage, d.partition) for d in initial if d.status == "pending" and d.scope.state != "*"}
-    touched = {(d.stage, d.partition) for d in res.built + res.restored + res.skipped} | \
-        {(d.stage, d.partition) for d, _ in res.failed}
-    return res, len(waited - touched)
-
-
-def _can_write(proj) -> bool:
-    return not (proj.store.root / "lock.json").exists()
 
 
 def _print_build(res: BuildResult, json_out: bool, cutoff: int) -> None:
@@ -307,16 +226,6 @@ def status(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
             console.print(f"  ... and {len(flags) - 30} more (--json lists all)")
 
 
-def quality_flags(store: Store) -> list[dict]:
-    """Flags raised by current artifacts (e.g. the qa stage); only flagged ones are opened."""
-    out = []
-    flagged = sorted((sp, ref) for sp, ref in store.refs.items() if ref.status == "ok" and ref.flags)
-    for (stage, part), ref in flagged:  # sort the few flagged, not all 10^5 refs
-        for f in store.provenance(stage, ref.key).get("metrics", {}).get("flags", []):
-            out.append({"stage": stage, "partition": part, **f})
-    return out
-
-
 @app.command()
 @_guard
 def why(episode: str = typer.Argument(..., help="Episode name (or EPISODE/STATE)."),
@@ -330,11 +239,9 @@ def why(episode: str = typer.Argument(..., help="Episode name (or EPISODE/STATE)
         import difflib
 
         near = difflib.get_close_matches(ep, list(proj.parts.episodes), n=3)
-        err(f"error: no episode '{ep}' in {proj.pipeline.path}" + (f"; did you mean {near}?" if near else ""))
-        raise typer.Exit(EXIT_SPEC)
+        raise UsageError(f"no episode '{ep}' in {proj.pipeline.path}" + (f"; did you mean {near}?" if near else ""))
     if stage and stage not in proj.pipeline.spec.stages:
-        err(f"error: no stage '{stage}'; stages are {proj.pipeline.order}")
-        raise typer.Exit(EXIT_SPEC)
+        raise UsageError(f"no stage '{stage}'; stages are {proj.pipeline.order}")
     session = proj.parts.session_of(ep)
     rows = []
     for d in proj.planner().plan():
@@ -379,7 +286,7 @@ def verify(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
                 problem = f"unreadable: {type(e).__name__}: {e}"
             if problem:
                 bad.append({"stage": stage, "partition": part, "key": ref.key, "problem": problem})
-                proj.store.commit_ref(Ref(**{**ref.__dict__, "status": "corrupt", "error": problem, "time": 0.0}))
+                proj.store.commit_ref(ref.as_corrupt(problem))
     finally:
         lease.release()
     if json_out:
@@ -436,13 +343,13 @@ def publish(pipeline: Path = PIPELINE_OPT, name: str = typer.Option("dough", "--
     from .publish import export, lineage
 
     if stage not in load(pipeline).spec.stages:
-        err(f"error: no stage '{stage}' in {pipeline}")
-        raise typer.Exit(EXIT_SPEC)
+        raise UsageError(f"no stage '{stage}' in {pipeline}")
     proj = Project(pipeline)
     lease = proj.lease("publish")
     lease.acquire(wait=not no_wait, say=err)
     try:
-        res, _ = _build_locked(proj, jobs, scheduler, show_plan=False, progress=not quiet and not json_out)
+        res, _ = build_locked(proj, jobs, scheduler, show_plan=False, progress=not quiet and not json_out,
+                              make_reporter=RichReporter, say=err)
         ref = proj.store.refs.get((stage, "all"))
         if ref is None or ref.status != "ok":
             why = ref.error if ref is not None else "it was not built"
@@ -463,17 +370,21 @@ def publish(pipeline: Path = PIPELINE_OPT, name: str = typer.Option("dough", "--
 
 
 @app.command()
+@_guard
 def bag(file: Path = typer.Argument(..., help="A ROS1 .bag file or ROS2 bag folder."),
         json_out: bool = typer.Option(False, "--json")):
     """Topics, types, message counts and time range of a bag (to write the recording section)."""
-    from stages.bagio import bag_summary
-    from stages.errors import StageError
+    from .stage import StageError
+    from .stageapi import import_function
 
+    if not file.exists():
+        raise UsageError(f"{file}: no such file or folder")
+    bag_summary = import_function(BAG_SUMMARY)  # a stage helper: the engine knows stages only by reference
     try:
         info = bag_summary(file)
     except StageError as e:
         err(f"error: {e}")
-        raise typer.Exit(EXIT_SPEC)
+        raise typer.Exit(EXIT_INPUT)
     if json_out:
         typer.echo(json.dumps(info, default=str))
         return
@@ -486,6 +397,7 @@ def bag(file: Path = typer.Argument(..., help="A ROS1 .bag file or ROS2 bag fold
 
 
 @app.command()
+@_guard
 def simulate(outdir: Path = typer.Argument(..., help="Where recordings/, calibration/ and ground_truth/ go."),
              episodes: int = typer.Option(3, "--episodes"), sessions: int = typer.Option(1, "--sessions"),
              seed: int = typer.Option(0, "--seed"),
@@ -499,15 +411,14 @@ def simulate(outdir: Path = typer.Argument(..., help="Where recordings/, calibra
 
 
 def _simulate(outdir, episodes, sessions, seed, resolution, fps, quiet=False) -> dict:
-    from . import rig
+    import doughrig as rig
 
     kw = {}
     if resolution:
         try:
             w, h = (int(x) for x in resolution.lower().split("x"))
         except ValueError:
-            err(f"error: --resolution '{resolution}': expected WxH, e.g. 320x240")
-            raise typer.Exit(EXIT_SPEC)
+            raise UsageError(f"--resolution '{resolution}': expected WxH, e.g. 320x240")
         kw["resolution"] = (w, h)
     if fps:
         kw["fps"] = fps
@@ -519,6 +430,7 @@ def _simulate(outdir, episodes, sessions, seed, resolution, fps, quiet=False) ->
 
 
 @app.command()
+@_guard
 def demo(dir: Path = typer.Argument(Path("demo"), help="Demo folder (default ./demo)."),
          episodes: int = typer.Option(3, "--episodes"), jobs: int = typer.Option(2, "--jobs", "-j"),
          seed: int = typer.Option(0, "--seed"), resolution: Optional[str] = typer.Option(None, "--resolution"),
@@ -526,10 +438,7 @@ def demo(dir: Path = typer.Argument(Path("demo"), help="Demo folder (default ./d
     """Simulate recordings into DIR, write DIR/pipeline.yaml, build every stage and publish."""
     import shutil
 
-    template = Path(__file__).resolve().parents[1] / "pipeline.yaml"
-    if not template.exists():
-        err(f"error: the demo needs the project's pipeline.yaml (looked in {template.parent})")
-        raise typer.Exit(EXIT_SPEC)
+    template = Path(__file__).with_name("demo.yaml")  # package data: a copy of the repo's pipeline.yaml
     dir.mkdir(parents=True, exist_ok=True)
     if not (dir / "recordings").exists():
         _simulate(dir, episodes, 1, seed, resolution, fps)
@@ -557,16 +466,13 @@ def review(target: str = typer.Argument(..., help="EPISODE or EPISODE/STATE"),
     from .plan import _parse_sets
 
     if decision not in (None, "accept", "reject"):
-        err(f"error: decision '{decision}': expected accept or reject")
-        raise typer.Exit(EXIT_SPEC)
+        raise UsageError(f"decision '{decision}': expected accept or reject")
     if decision is None and not set_:
-        err("error: give accept, reject or at least one --set")
-        raise typer.Exit(EXIT_SPEC)
+        raise UsageError("give accept, reject or at least one --set")
     proj = Project(pipeline)
     ep = target.split("/")[0]
     if ep not in proj.parts.episodes:
-        err(f"error: no episode '{ep}' in {proj.pipeline.path}")
-        raise typer.Exit(EXIT_SPEC)
+        raise UsageError(f"no episode '{ep}' in {proj.pipeline.path}")
     patch = {k: v for d in _parse_sets(set_, proj.pipeline) for k, v in d.items()}
     if patch:  # validate before writing, so reviews.yaml never holds a patch the build rejects
         Planner(proj.pipeline, proj.store, proj.parts, [], proj.extra + [(target, patch, f"review --set ({target})")])
@@ -592,14 +498,15 @@ def inspect(episode: str = typer.Argument(..., help="Episode name."),
 
     proj = Project(pipeline)
     if episode not in proj.parts.episodes:
-        err(f"error: no episode '{episode}' in {proj.pipeline.path}")
-        raise typer.Exit(EXIT_SPEC)
+        raise UsageError(f"no episode '{episode}' in {proj.pipeline.path}")
     if stage and stage not in proj.pipeline.spec.stages:
-        err(f"error: no stage '{stage}'; stages are {proj.pipeline.order}")
-        raise typer.Exit(EXIT_SPEC)
-    merge = proj.pipeline.spec.stages.get("merge")
-    files = render(proj.store, episode, out, [state] if state else None, None if (all_ or not stage) else [stage],
-                   merge_fn=describe(merge.function) if merge else None)
+        raise UsageError(f"no stage '{stage}'; stages are {proj.pipeline.order}")
+    specs = proj.pipeline.spec.stages
+    views = {st: specs[st].view for st in proj.pipeline.order if specs[st].view is not None}
+    inputs = {st: dict(specs[st].inputs) for st in views}
+    functions = {st: describe(specs[st].function) for st, v in views.items() if v.without}
+    files = render(proj.store, episode, out, views, inputs, [state] if state else None,
+                   None if (all_ or not stage) else [stage], functions)
     if json_out:
         typer.echo(json.dumps([str(f) for f in files]))
     else:
@@ -620,7 +527,9 @@ def report(out: Path = typer.Option(Path("report"), "--out", help="Folder for in
 
     proj = Project(pipeline)
     decisions = proj.planner().plan()
-    page = write_report(proj.store, decisions, proj.pipeline.order, quality_flags(proj.store), out, thumbnails)
+    specs = proj.pipeline.spec.stages
+    views = {st: specs[st].view for st in proj.pipeline.order if specs[st].view is not None}
+    page = write_report(proj.store, decisions, proj.pipeline.order, views, quality_flags(proj.store), out, thumbnails)
     typer.echo(f"wrote {page}")
 
 

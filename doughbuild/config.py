@@ -13,12 +13,15 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-LEVELS = ("session", "episode", "state", "dataset")
 FIELD_RE = re.compile(r"\{([A-Za-z_][A-Za-z0-9_]*)\}")
 
 
 class SpecError(Exception):
     """A specification error found at load time. The message is complete; print it as is."""
+
+
+class UsageError(Exception):
+    """A command's arguments cannot work (an unknown episode, stage or scheduler): exit 2."""
 
 
 class _Strict(BaseModel):
@@ -52,6 +55,20 @@ class SessionsSpec(_Strict):
                                    description="name -> pattern, e.g. calibration: 'calibration/{session}/*.yaml'")
 
 
+class ViewSpec(_Strict):
+    """How reviewer tools (`inspect`, `report`) show a stage's artifacts; presentation only,
+    not part of any key. The engine knows the array conventions, not the stages."""
+
+    kind: Literal["cloud", "cameras", "mesh", "width", "skew", "calibration"] = Field(description=(
+        "cloud: `points` top and side views; cameras: the same coloured by `camera`; mesh: `vertices`/`faces`; "
+        "width: a finger-width trace (`width_t`, `width`, `grasp_start`, `grasp_end`, `times`); "
+        "skew: the `skew` metric per state; calibration: the `per_camera` metrics table"))
+    without: list[str] = Field(default_factory=list, description=(
+        "cameras: also show the stage re-run with these optional inputs left out (merge without calibrate: "
+        "the hand-eye poses)"))
+    thumbnail: bool = Field(default=False, description="report: a thumbnail of this stage per state")
+
+
 class StageSpec(_Strict):
     function: str = Field(description="'module:function', e.g. 'stages.crop:crop'")
     partition: Literal["session", "episode", "state", "dataset"] = Field(
@@ -65,6 +82,7 @@ class StageSpec(_Strict):
         "pattern has a {state} field."))
     version: str | None = Field(default=None, description=(
         "Explicit code version. When set, the code digest is this string and source edits are ignored."))
+    view: ViewSpec | None = Field(default=None, description="How `inspect` and `report` show this stage.")
 
 
 class OverrideSpec(_Strict):

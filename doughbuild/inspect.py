@@ -1,8 +1,10 @@
 """Reviewer pictures of stored artifacts, rendered offscreen with matplotlib (no display).
 
-Knows the array conventions of the stages (`points`/`colors`/`camera` clouds, `vertices`/
-`faces` meshes, the keyframes trace, ingest skews) but nothing of how they were made.
-It reads the store through its refs only; it never builds anything.
+Knows the array conventions (`points`/`colors`/`camera` clouds, `vertices`/`faces` meshes,
+a finger-width trace, a `skew` metric) but no stage by name: each stage declares its `view`
+in pipeline.yaml, and the panels follow the pipeline's order. It reads the store through
+its refs only; the one thing it runs is a `cameras` view's `without` re-run of a stage
+function (the hand-eye merge), which it never stores.
 """
 
 from __future__ import annotations
@@ -11,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .partitions import state_sort_key
 from .store import Store
 
-# The thesis figure 4.1 strip, panels a-k, in order; stages missing from a pipeline are skipped.
-STRIP = ["merge", "calibrate", "crop", "hsv_mask", "outliers", "fps_shell", "floor", "mesh", "inside_sample",
-         "refine", "fps_volume"]
+# Views drawn once per state, as the thesis figure 4.1 strip (panels a, b, ...).
+STATE_VIEWS = ("cameras", "cloud", "mesh")
 CAMERA_COLORS = np.array([[0.89, 0.10, 0.11], [0.22, 0.49, 0.72], [0.30, 0.69, 0.29], [0.60, 0.31, 0.64],
                           [1.00, 0.50, 0.00], [0.65, 0.34, 0.16], [0.97, 0.51, 0.75], [0.5, 0.5, 0.5]])
 MAX_POINTS = 20000  # plotting more only slows the review down
@@ -94,7 +96,7 @@ def render_width(kf: dict, title: str, out: Path) -> Path:
 def render_skew(skews: dict[str, dict[str, float]], title: str, out: Path) -> Path:
     """Camera frame skew (ms) per state."""
     plt = _plt()
-    states = sorted(skews, key=lambda s: int(s) if s.isdigit() else s)
+    states = state_names(skews)
     cams = sorted({c for s in states for c in skews[s]})
     fig, ax = plt.subplots(figsize=(9, 3), dpi=90)
     w = 0.8 / max(1, len(cams))
@@ -111,61 +113,76 @@ def render_skew(skews: dict[str, dict[str, float]], title: str, out: Path) -> Pa
     return out
 
 
-def _hand_eye_only(store: Store, part: str, merge_fn, merge_params: dict | None) -> dict | None:
-    """Panel a: the state merged with the hand-eye poses only, by re-running the merge
-    function without the session's ICP correction (the store keeps only the corrected one)."""
-    ingest = store.read_current("ingest", part)
-    if ingest is None or merge_fn is None:
+def state_names(names) -> list[str]:
+    return sorted(names, key=state_sort_key)
+
+
+def _without(store: Store, stage: str, part: str, fn, inputs: dict[str, str], params: dict | None,
+             left_out: list[str]) -> dict | None:
+    """The stage re-run with the optional inputs in `left_out` missing (e.g. merge without
+    calibrate: the hand-eye poses); its other inputs are read from their current artifacts."""
+    if fn is None:
         return None
-    kwargs = {"params": merge_fn.params_model.model_validate(merge_params or {})} if merge_fn.params_model else {}
-    for name in merge_fn.inputs:  # the ingest input by position, every other input left out
-        kwargs[name] = ingest if name == merge_fn.inputs[0] else None
-    return merge_fn.func(**kwargs)
+    kwargs = {"params": fn.params_model.model_validate(params or {})} if fn.params_model else {}
+    for arg in fn.inputs:
+        if arg in left_out or inputs.get(arg, "").split("#")[0] in left_out:
+            if arg not in fn.optional:
+                return None
+            continue
+        up = inputs.get(arg)
+        if up is None or "." in up:
+            return None
+        art = store.read_current(up.split("#")[0], part)
+        if art is None:
+            return None
+        kwargs[arg] = art
+    return fn.func(**kwargs)
 
 
-def inspect(store: Store, episode: str, out: Path, states: list[str] | None = None,
-            stages: list[str] | None = None, merge_fn=None) -> list[Path]:
-    """Write the PNGs for one episode; returns their paths. merge_fn: the pipeline's merge
-    stage (stageapi.StageFunction), for panel a."""
+def inspect(store: Store, episode: str, out: Path, views: dict, inputs: dict[str, dict[str, str]],
+            states: list[str] | None = None, stages: list[str] | None = None, functions: dict | None = None) -> list[Path]:
+    """Write the PNGs for one episode; returns their paths. views: stage -> its ViewSpec, in
+    pipeline order; inputs: stage -> its wired inputs; functions: stage -> StageFunction for
+    the stages whose view re-runs them (`without`)."""
+    functions = functions or {}
+    shown = [st for st in views if stages is None or st in stages]
     written: list[Path] = []
-    kf = store.read_current("keyframes", episode)
-    if kf is not None and (stages is None or "keyframes" in stages):
-        written.append(render_width(kf, f"{episode}: finger width and key frames", out / f"{episode}_width.png"))
-    all_states = sorted({p.split("/", 1)[1] for (s, p) in store.refs if p.startswith(episode + "/")},
-                        key=lambda s: int(s) if s.isdigit() else s)
-    skews = {}
-    for st in all_states:
-        ref = store.refs.get(("ingest", f"{episode}/{st}"))
-        if ref is not None and ref.status == "ok":
-            prov = store.provenance("ingest", ref.key)
-            skews[st] = prov.get("metrics", {}).get("skew", {})
-    if skews and (stages is None or "ingest" in stages):
-        written.append(render_skew(skews, f"{episode}: camera skew per state", out / f"{episode}_skew.png"))
+    for stage in shown:
+        if views[stage].kind == "width":
+            kf = store.read_current(stage, episode)
+            if kf is not None:
+                written.append(render_width(kf, f"{episode}: finger width and key frames", out / f"{episode}_width.png"))
+    all_states = state_names({p.split("/", 1)[1] for (s, p) in store.refs if p.startswith(episode + "/")})
+    for stage in shown:
+        if views[stage].kind != "skew":
+            continue
+        skews = {}
+        for st in all_states:
+            ref = store.refs.get((stage, f"{episode}/{st}"))
+            if ref is not None and ref.status == "ok":
+                skews[st] = store.provenance(stage, ref.key).get("metrics", {}).get("skew", {})
+        if skews:
+            written.append(render_skew(skews, f"{episode}: camera skew per state", out / f"{episode}_skew.png"))
+    panels = [st for st in shown if views[st].kind in STATE_VIEWS]
     for st in states or all_states:
         part = f"{episode}/{st}"
         prev_n = None
-        for stage in STRIP:
-            if stages is not None and stage not in stages:
-                continue
-            if stage == "merge":  # panel a: before calibrate
-                ref = store.refs.get(("merge", part))
-                art = _hand_eye_only(store, part, merge_fn, store.tables.get(ref.params) if ref else None)
+        letter = iter("abcdefghijklmnopqrstuvwxyz")
+        for stage in panels:
+            view = views[stage]
+            if view.without:
+                ref = store.refs.get((stage, part))
+                art = _without(store, stage, part, functions.get(stage), inputs.get(stage, {}),
+                               store.tables.get(ref.params) if ref else None, view.without)
                 if art is not None:
-                    written.append(render_cloud(art, f"{part} merged, hand-eye poses (per camera)",
-                                                out / f"{episode}_{st}_a_merge_hand_eye.png", by_camera=True))
-                continue
-            art = store.read_current("merge" if stage == "calibrate" else stage, part)
-            if stage == "calibrate":  # panel b: the stored merge, which has the ICP correction
-                if art is not None:
-                    written.append(render_cloud(art, f"{part} merged after calibrate (per camera)",
-                                                out / f"{episode}_{st}_b_calibrated.png", by_camera=True))
-                    prev_n = len(art["points"])
-                continue
+                    name = f"{episode}_{st}_{next(letter)}_{stage}_without_{'_'.join(view.without)}.png"
+                    written.append(render_cloud(art, f"{part} {stage} without {', '.join(view.without)} (per camera)",
+                                                out / name, by_camera=True))
+            art = store.read_current(stage, part)
             if art is None or ("points" not in art and "vertices" not in art):
                 continue
             n_in = art.get("attrs", {}).get("points_in", prev_n)
-            label = chr(ord("a") + STRIP.index(stage))
-            path = out / f"{episode}_{st}_{label}_{stage}.png"
-            written.append(render_cloud(art, f"{part} {stage}", path, n_in))
+            path = out / f"{episode}_{st}_{next(letter)}_{stage}.png"
+            written.append(render_cloud(art, f"{part} {stage}", path, n_in, by_camera=view.kind == "cameras"))
             prev_n = len(art.get("points", art.get("vertices", [])))
     return written

@@ -115,8 +115,3 @@ class Lease:
             except FileNotFoundError:
                 pass
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.release()

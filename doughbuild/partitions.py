@@ -96,5 +96,10 @@ def discover(pipeline: Pipeline, episodes_glob: str | None = None) -> Partitions
     return Partitions(dict(sorted(episodes.items())), dict(sorted(sessions.items())), bool(episodes_glob))
 
 
-def state_sort_key(s: str):
-    return (0, int(s), "") if s.isdigit() else (1, 0, s)
+def state_sort_key(s: str) -> list:
+    """The one order of state names: natural, so 2 before 10, and names that mix digits and
+    words ("g2_after") compare their digit runs as numbers."""
+    return [(0, int(t), "") if t.isdigit() else (1, 0, t) for t in _RUNS.findall(s)]
+
+
+_RUNS = re.compile(r"\d+|\D+")

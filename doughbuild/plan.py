@@ -18,7 +18,8 @@ The planner reads refs and tables from the store and never runs a stage. The run
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from collections import Counter
+from dataclasses import dataclass, field, replace
 from fnmatch import fnmatchcase
 from typing import Any
 
@@ -56,6 +57,26 @@ class Reason:
         return f"{self.kind}: {self.detail}"
 
 
+@dataclass(frozen=True, slots=True)
+class Load:
+    """How a worker gets one input: source files, one upstream artifact, or a fan-in of
+    upstream artifacts (with the partitions left out and why). `attrs_only` passes only
+    the upstream metrics (a `STAGE#attrs` input)."""
+
+    kind: str                                      # files | artifact | fanin
+    files: tuple[str, ...] = ()
+    artifacts: dict[str, tuple[str, str]] = field(default_factory=dict)  # partition -> (stage, key)
+    excluded: dict[str, str] = field(default_factory=dict)
+    attrs_only: bool = False
+
+    def keys(self) -> object:
+        """What provenance records of this input: file names, or stage/key per partition."""
+        if self.kind == "files":
+            return [os.path.basename(f) for f in self.files]
+        named = {n: f"{s}/{k}" for n, (s, k) in self.artifacts.items()}
+        return next(iter(named.values())) if self.kind == "artifact" else named
+
+
 @dataclass(slots=True)  # 10^5 of them per plan: slots make them cheaper to create and read
 class Decision:
     stage: str
@@ -67,7 +88,7 @@ class Decision:
     params_digest: str = ""
     code: str = ""
     inputs: dict[str, str] = field(default_factory=dict)
-    loads: dict[str, Any] = field(default_factory=dict)
+    loads: dict[str, Load] = field(default_factory=dict)
     overrides: dict[str, str] = field(default_factory=dict)
 
     @property
@@ -262,11 +283,11 @@ class Planner:
                         blocked = blocked or why
                     continue
                 if arg in info.attrs_only:  # a different view of the same bytes: a different input
-                    dig, load = combine([("attrs-only", dig)]), load + (True,)
+                    dig, load = combine([("attrs-only", dig)]), replace(load, attrs_only=True)
             else:
                 files = self._files(kind, ref, scope)
                 dig = combine((self._relative(f), self.statcache.digest(f)) for f in files)
-                load = ("files", files)
+                load = Load("files", files=tuple(files))
             d.inputs[arg] = dig
             d.loads[arg] = load
         old = self.store.refs.get((stage, scope.name))
@@ -297,7 +318,7 @@ class Planner:
             if isinstance(got, Reason):
                 return None, None, got
             ref = got
-            return ref.digest, ("artifact", up, ref.key), None
+            return ref.digest, Load("artifact", artifacts={part: (up, ref.key)}), None
         # fan-in: every partition of the finer upstream stage inside this scope
         scopes, placeholders = self.scopes(up)
         inside = [s for s in scopes if _within(s, scope)]
@@ -317,7 +338,7 @@ class Planner:
             if _within(ph.scope, scope):
                 excluded[ph.scope.name] = ph.reason.detail if ph.reason else "blocked"
         dig = combine([(n, v[2]) for n, v in items.items()] + [(n, "excluded") for n in excluded])
-        return dig, ("fanin", {n: (v[0], v[1]) for n, v in items.items()}, excluded), None
+        return dig, Load("fanin", artifacts={n: (v[0], v[1]) for n, v in items.items()}, excluded=excluded), None
 
     def _one(self, up: str, part: str):
         d = self.decided.get((up, part))
@@ -506,3 +527,20 @@ def _short(v) -> str:
 
 def _first_line(s: str | None) -> str:
     return (s or "").strip().splitlines()[0] if s else "(no message)"
+
+
+def render_plan(decisions) -> list[str]:
+    groups: Counter = Counter()
+    fresh = 0
+    for d in decisions:
+        if d.status == "fresh":
+            fresh += 1
+        else:
+            r = d.reason
+            groups[(d.stage, d.status, r.kind if r else "?", r.detail if r else "")] += 1
+    lines = []
+    for (stage, status, kind, detail), n in sorted(groups.items(), key=lambda kv: kv[0]):
+        verb = "skip" if status == "blocked" else "run if upstream output changes" if kind == "upstream" else "run"
+        lines.append(f"  {stage:<14} {n:>6} × {verb}  {kind}: {detail}")
+    lines.append(f"  {fresh} fresh")
+    return lines

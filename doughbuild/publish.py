@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
 import uuid
 from pathlib import Path
@@ -94,14 +93,3 @@ def lineage(store: Store, pipeline, stage: str) -> dict:
                 sources.setdefault(part, {})[f"{kind}.{name}"] = ref.inputs[arg]
     return {"pipeline_digest": digest_text(canonical(pipeline.spec.model_dump(mode="json"))),
             "stage_keys": keys, "source_digests": sources}
-
-
-def gc_versions(dest: Path, keep: int) -> list[Path]:
-    """Drop all but the newest `keep` versions (never the one `latest` names)."""
-    cur = latest(dest)
-    vs = versions(dest)
-    drop = [dest / f"v{v}.zarr" for v in vs[:-keep]] if keep > 0 else []
-    drop = [p for p in drop if p != cur]
-    for p in drop:
-        shutil.rmtree(p)
-    return drop

@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from .inspect import render_cloud, render_width
+from .partitions import state_sort_key
 from .plan import status_word
 from .store import Store
 
-VIEW_STAGES = ("merge", "crop", "hsv_mask", "outliers", "fps_shell", "floor", "refine", "fps_volume")
 VIEW_POINTS = 4000  # per cloud in the 3-D viewer; enough to judge a shape, small enough to load fast
 
 
@@ -35,8 +35,12 @@ def _sample(points: np.ndarray, colors: np.ndarray | None) -> dict:
     return out
 
 
-def write_report(store: Store, decisions, order: list[str], flags: list[dict], out: Path,
+def write_report(store: Store, decisions, order: list[str], views: dict, flags: list[dict], out: Path,
                  thumbnails: bool = True) -> Path:
+    """views: stage -> its declared ViewSpec (pipeline.yaml); stages without one are listed
+    in the grid and timings only."""
+    kinds = {st: v.kind for st, v in views.items()}
+    cloud_stages = [st for st in order if kinds.get(st) in ("cloud", "cameras")]
     out.mkdir(parents=True, exist_ok=True)
     (out / "img").mkdir(exist_ok=True)
     rows: dict[str, dict[str, list]] = defaultdict(lambda: defaultdict(list))
@@ -86,7 +90,7 @@ def write_report(store: Store, decisions, order: list[str], flags: list[dict], o
     calib = ["<table id='calibration'><tr><th>session</th><th>camera</th><th>correction mm</th>"
              "<th>correction °</th><th>fitness</th><th>RMSE mm</th></tr>"]
     for (stage, part), ref in sorted(store.refs.items()):
-        if stage == "calibrate" and ref.status == "ok":
+        if kinds.get(stage) == "calibration" and ref.status == "ok":
             per = store.provenance(stage, ref.key).get("metrics", {}).get("per_camera", {})
             for cam, c in sorted(per.items()):
                 vals = [part, cam] + [_fmt(c.get(k)) for k in ("correction_mm", "correction_deg", "fitness", "rmse_mm")]
@@ -103,23 +107,23 @@ def write_report(store: Store, decisions, order: list[str], flags: list[dict], o
     clouds: dict[str, dict[str, dict]] = {}
     thumbs = []
     for ep in episodes:
-        if thumbnails:
-            kf = store.read_current("keyframes", ep)
+        for stage in (st for st in order if thumbnails and kinds.get(st) == "width"):
+            kf = store.read_current(stage, ep)
             if kf is not None:
                 f = render_width(kf, f"{ep}: finger width", out / "img" / f"{ep}_width.png")
                 thumbs.append(f"<figure><img src='img/{f.name}' alt='{_esc(ep)} width'><figcaption>"
                               f"{_esc(ep)}</figcaption></figure>")
         states = sorted({d.scope.name for v in rows[ep].values() for d in v if d.scope.state not in (None, "*")},
-                        key=lambda p: (len(p), p))
+                        key=lambda p: state_sort_key(p.split("/", 1)[1]))
         for part in states:
-            for stage in VIEW_STAGES:
+            for stage in cloud_stages:
                 art = store.read_current(stage, part)
                 if art is None or "points" not in art:
                     continue
                 clouds.setdefault(part, {})[stage] = _sample(art["points"], art.get("colors"))
-                if thumbnails and stage == "fps_volume":
-                    name = f"{part.replace('/', '_')}_volumetric.png"
-                    render_cloud(art, f"{part} volumetric", out / "img" / name)
+                if thumbnails and views[stage].thumbnail:
+                    name = f"{part.replace('/', '_')}_{stage}.png"
+                    render_cloud(art, f"{part} {stage}", out / "img" / name)
                     thumbs.append(f"<figure><img src='img/{name}' alt='{_esc(part)}'><figcaption>{_esc(part)}"
                                   f"</figcaption></figure>")
     (out / "data.js").write_text("window.DOUGH_CLOUDS = " + json.dumps(clouds, separators=(",", ":")) + ";\n")

@@ -15,6 +15,7 @@ import traceback
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
+from .config import UsageError
 from .keys import seed_from_key
 from .plan import Decision, Planner
 from .stageapi import add_pythonpath, describe
@@ -30,16 +31,8 @@ def make_task(planner: Planner, d: Decision) -> dict:
             "pythonpath": [p for p in sys.path if p and os.path.isdir(p)][:16],
             "provenance": {"stage": d.stage, "partition": d.partition, "key": d.key, "params": d.params,
                            "code_digest": d.code, "input_digests": d.inputs,
-                           "input_keys": {a: _load_keys(v) for a, v in d.loads.items()},
+                           "input_keys": {a: v.keys() for a, v in d.loads.items()},
                            "overrides": d.overrides}}
-
-
-def _load_keys(load) -> object:
-    if load[0] == "artifact":
-        return f"{load[1]}/{load[2]}"
-    if load[0] == "fanin":
-        return {n: f"{s}/{k}" for n, (s, k) in load[1].items()}
-    return [os.path.basename(f) for f in load[1]]
 
 
 def execute(task: dict) -> dict:
@@ -52,13 +45,14 @@ def execute(task: dict) -> dict:
         desc = describe(task["function"])
         kwargs, excluded = {}, {}
         for arg, load in task["loads"].items():
-            if load[0] == "files":
-                kwargs[arg] = list(load[1])
-            elif load[0] == "artifact":
-                kwargs[arg] = _read(store, load[1], load[2], attrs_only=len(load) > 3)
+            if load.kind == "files":
+                kwargs[arg] = list(load.files)
+            elif load.kind == "artifact":
+                (stage, key), = load.artifacts.values()
+                kwargs[arg] = _read(store, stage, key, load.attrs_only)
             else:
-                kwargs[arg] = {n: _read(store, s, k, attrs_only=len(load) > 3) for n, (s, k) in load[1].items()}
-                excluded[arg] = dict(load[2])
+                kwargs[arg] = {n: _read(store, s, k, load.attrs_only) for n, (s, k) in load.artifacts.items()}
+                excluded[arg] = dict(load.excluded)
         if desc.params_model is not None:
             kwargs["params"] = desc.params_model.model_validate(task["params"])
         if desc.wants_partition:
@@ -91,8 +85,7 @@ def _read(store: Store, stage: str, key: str, attrs_only: bool) -> dict:
 
 
 def format_error(e: BaseException) -> str:
-    from stages.errors import StageError  # the one engine→stages touch: how to print a stage's own error
-
+    from .stage import StageError
     from .store import StoreError
 
     if isinstance(e, StageError):
@@ -205,7 +198,7 @@ def make_executor(scheduler: str, jobs: int) -> Executor:
         return DaskLocalExecutor(scheduler, jobs)
     if scheduler.startswith(("tcp://", "tls://", "local-cluster")):
         return DistributedExecutor(scheduler, jobs)
-    raise ValueError(f"--scheduler '{scheduler}': expected threads, processes, local-cluster:N or tcp://HOST:PORT")
+    raise UsageError(f"--scheduler '{scheduler}': expected threads, processes, local-cluster:N or tcp://HOST:PORT")
 
 
 # --- the build loop -----------------------------------------------------------------------
@@ -250,12 +243,9 @@ def build(planner: Planner, executor: Executor, reporter: Reporter | None = None
         def on_done(task: dict, result: dict) -> None:
             d = by_key[task["key"]]
             ok = result.get("status") == "ok"
-            store.commit_ref(Ref(stage=d.stage, partition=d.partition, key=d.key,
-                                 status="ok" if ok else "failed", digest=result.get("digest"),
-                                 code=d.code, params=d.params_digest, inputs=d.inputs, overrides=d.overrides,
-                                 partitions=result.get("partitions"), error=result.get("error"),
-                                 flags=result.get("flags") or None,
-                                 seconds=round(result.get("seconds", 0.0), 4)))
+            store.commit_ref(Ref.of(d, "ok" if ok else "failed", digest=result.get("digest"),
+                                    partitions=result.get("partitions"), flags=result.get("flags"),
+                                    error=result.get("error"), seconds=result.get("seconds", 0.0)))
             d.status = "fresh" if ok else "failed"
             (res.built.append(d) if ok else res.failed.append((d, result.get("error", "?"))))
             reporter.unit_done(d, result)
@@ -299,11 +289,8 @@ def _restore(store: Store, d: Decision) -> bool:
     except (KeyError, ValueError, OSError):
         return False
     metrics = prov.get("metrics", {})
-    parts = metrics.get("partitions")
-    flags = metrics.get("flags")
-    store.commit_ref(Ref(stage=d.stage, partition=d.partition, key=d.key, status="ok", digest=digest, code=d.code,
-                         params=d.params_digest, inputs=d.inputs, overrides=d.overrides,
-                         partitions=[str(p) for p in parts] if parts is not None else None,
-                         flags=len(flags) if isinstance(flags, list) and flags else None))
+    parts, flags = metrics.get("partitions"), metrics.get("flags")
+    store.commit_ref(Ref.of(d, "ok", digest=digest, partitions=parts, flags=flags))
     d.status = "fresh"
     return True
+

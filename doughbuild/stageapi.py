@@ -1,10 +1,8 @@
 """The stage API: how the engine finds, describes and calls a stage function.
 
-A stage is a plain function. Its named parameters are its inputs; a parameter called
-`params` is annotated with a pydantic model; optional `partition` and `seed` parameters
-receive the partition names and a seed derived from the stage key; a fan-in stage may
-take `excluded`, {input: {partition: why}} for upstream partitions that failed. It returns a dict of
-name -> numpy array, plus an optional "attrs" dict of JSON-able metrics.
+What a stage may take and return is in `doughbuild.stage` (the one module stages import).
+This module imports a stage function by its `module:function` reference, reads its
+signature (inputs, the `params` model, the reserved arguments) and computes its code digest.
 
 Code digest rule: the xxh3-128 of the source file of the function's module, plus the
 source of every module *inside the same top-level package* that it imports, transitively
@@ -28,7 +26,8 @@ from pathlib import Path
 import xxhash
 from pydantic import BaseModel
 
-RESERVED = {"params", "partition", "seed", "excluded"}
+from .stage import RESERVED
+
 
 
 class StageLoadError(Exception):
@@ -67,11 +66,16 @@ def describe(ref: str) -> StageFunction:
     sig = inspect.signature(fn)
     try:
         hints = typing.get_type_hints(fn)
-    except Exception:
-        hints = {}
+    except Exception as e:  # e.g. a NameError in an annotation: say so, not "must be annotated"
+        raise StageLoadError(f"'{ref}': cannot resolve its annotations: {type(e).__name__}: {e}") from None
     model = hints.get("params")
-    if "params" in sig.parameters and not (isinstance(model, type) and issubclass(model, BaseModel)):
-        raise StageLoadError(f"'{ref}': the 'params' argument must be annotated with a pydantic model")
+    if "params" in sig.parameters:
+        if not (isinstance(model, type) and issubclass(model, BaseModel)):
+            raise StageLoadError(f"'{ref}': the 'params' argument must be annotated with a pydantic model "
+                                 "(derive it from doughbuild.stage.StageParams)")
+        if model.model_config.get("extra") != "forbid":
+            raise StageLoadError(f"'{ref}': params model {model.__name__} allows unknown keys; derive it from "
+                                 "doughbuild.stage.StageParams so a misspelt parameter is an error")
     names = tuple(n for n in sig.parameters if n not in RESERVED)
     optional = frozenset(n for n in names if sig.parameters[n].default is not inspect.Parameter.empty)
     return StageFunction(fn, model if "params" in sig.parameters else None, names, optional,

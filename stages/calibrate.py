@@ -11,11 +11,11 @@ Methods:
   placed mesh; rounds of (re-place the mesh on the merged cloud, re-register every
   camera) refine jointly. The block's true shape replaces a camera's partial view as the
   target. What fixes the frame is the anchor:
-  - platform (default): the platform, a raised square of known place and size (region)
-    whose top is the plane z = platform_z. On the simulated rig every camera, the wrist
+  - platform (default): the platform, a raised square of known place and size (`platform`)
+    whose top is the plane z = platform.top_z. On the simulated rig every camera, the wrist
     cameras too, sees all of it, and a camera's view of it alone fixes its pose: the
     top's plane gives height and tilt, the outline (where the top gives way to the table
-    platform_height below) gives x, y and yaw. Each camera is first fitted to the
+    platform.height below) gives x, y and yaw. Each camera is first fitted to the
     platform, then to block and platform together, so no camera's error is shared out
     to the others, and the frame is the robot's own. On the demo rig this leaves about
     0.1 mm and 0.1° (at most 0.4 mm: a side seen parallel to a pixel row gives only its
@@ -23,9 +23,8 @@ Methods:
   - reference or mean: the reference camera, or the cameras' mean, keeps its hand-eye
     pose; their average hand-eye error (about 3–5 mm at the platform) then remains.
 
-ICP is a point-to-plane Gauss-Newton in numpy on scipy's kd-tree rather than Open3D's:
-Open3D sums its normal equations across OpenMP threads in completion order, so its
-results can differ in the last bits from run to run, and outputs must be bit-identical."""
+ICP (`stages.lib.icp`) is a point-to-plane Gauss-Newton in numpy, for bit-identical
+outputs; the platform datum is `stages.lib.datum`."""
 
 import itertools
 from typing import Literal, NamedTuple
@@ -34,11 +33,12 @@ import numpy as np
 from pydantic import Field
 from scipy.spatial import cKDTree
 
-from stages.cloud import StageParams, o3d_cloud, open3d, surface_spacing
-from stages.crop import Box
-from stages.errors import StageError
-from stages.merge import DEPTH_RANGE, DEPTH_RANGE_HELP, camera_kinds, camera_points, check_kinds, first_per_voxel
-from stages.merge import transform
+from doughbuild.stage import StageError, StageParams
+from stages.lib.cloud import surface_spacing
+from stages.lib.datum import SELECTIONS, PlatformView, fit_platform, platform_equations, platform_stats
+from stages.lib.depth import DEPTH_RANGE, DEPTH_RANGE_HELP, camera_kinds, camera_points, check_kinds, first_per_voxel, transform
+from stages.lib.icp import SCREEN_ITERATIONS, Registration, icp, normals, rotation, score
+from stages.lib.platform import Platform
 
 
 class CalibrateParams(StageParams):
@@ -49,17 +49,11 @@ class CalibrateParams(StageParams):
         None,
         description="reference camera for reference_camera; None: the static camera that agrees best with the others",
     )
-    region: Box = Field(
-        Box(z_min=-0.02, z_max=0.1),
-        description="where the block stands: the platform square (anchor platform: its outline, exactly), from "
-        "below the platform (a miscalibrated camera sees it off its true height) to above the block but below "
-        "the hovering gripper",
-    )
-    platform_z: float = Field(
-        0.003, description="height of the platform top, m, where each camera's platform plane is sought"
-    )
-    platform_height: float = Field(
-        0.003, gt=0, description="anchor platform: how far the platform top stands above the table around it, m"
+    platform: Platform = Field(Platform(), description="the platform (pipeline.yaml shared.platform)")
+    region_z: tuple[float, float] = Field(
+        (-0.02, 0.1),
+        description="where the block stands, over the platform square: from below the platform top (a "
+        "miscalibrated camera sees it off its true height) to above the block but below the hovering gripper, m",
     )
     platform_weight: float = Field(
         1.0, gt=0, description="anchor platform: weight of a platform residual against a block residual"
@@ -100,333 +94,6 @@ class CalibrateParams(StageParams):
         200, ge=3, description="fail when a calibrated camera sees fewer block points (anchor platform: or points of "
         "the platform top)"
     )
-
-
-COMPATIBLE = np.cos(np.radians(30))  # |cos| of the largest angle between paired normals
-MAX_TURN = np.radians(0.5)  # largest rotation of one ICP iteration
-SCREEN_ITERATIONS = 10  # ICP iterations per cut-off when screening starts or placements
-
-
-class Registration(NamedTuple):
-    transform: np.ndarray
-    fitness: float
-    rmse: float
-
-
-def rotation(omega: np.ndarray) -> np.ndarray:
-    """Rodrigues: the rotation by |omega| radians about omega."""
-    angle = np.linalg.norm(omega)
-    if angle < 1e-15:
-        return np.eye(3)
-    k = omega / angle
-    cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
-
-
-def damped(jtj: np.ndarray, damping: float = 1e-3) -> np.ndarray:
-    """Normal equations with a little Tikhonov damping, scaled per block (rotation, translation).
-
-    Views that overlap only on a plane leave in-plane motion unconstrained; undamped,
-    noise then drives huge steps along those directions instead of none."""
-    out = jtj.copy()
-    out[:3, :3] += damping * np.trace(jtj[:3, :3]) / 3 * np.eye(3)
-    out[3:, 3:] += damping * np.trace(jtj[3:, 3:]) / 3 * np.eye(3)
-    return out
-
-
-def icp(source, source_normals, target, target_normals, init, distances, iterations, spacing,
-        tree=None, prior=None) -> Registration:
-    """Point-to-plane ICP of source onto target, coarse to fine over the distance cut-offs.
-
-    The coarse cut-offs solve for translation only: at the block, a camera's small turn
-    error shows as a shift, and letting wrong early pairs turn the view can lock it into
-    a minimum degrees away; the finest cut-off solves for all six degrees of freedom.
-
-    Views overlap only partly, and two kinds of pair bias the fit there, so both are
-    dropped: pairs whose normals differ by more than 30° (a wall point matched to the
-    other view's top face), and pairs whose offset along the surface exceeds the target's
-    point spacing, or half the cut-off while that is larger (a point beyond the edge of
-    the other view, pulled towards that edge). `tree`, the target's kd-tree, saves
-    rebuilding it for repeated registrations to one target. `prior(current, center)`
-    returns more normal equations (J'J, J'b about `center`) to add at every iteration:
-    the platform's constraints on the same camera."""
-    tree = cKDTree(target) if tree is None else tree
-    current = init.copy()
-    for cutoff in distances:
-        for _ in range(iterations):
-            moved = transform(current, source)
-            dist, idx = tree.query(moved, distance_upper_bound=cutoff)
-            hit = np.flatnonzero(np.isfinite(dist))
-            turned = source_normals[hit] @ current[:3, :3].T
-            hit = hit[np.abs(np.einsum("ij,ij->i", turned, target_normals[idx[hit]])) > COMPATIBLE]
-            along = np.einsum("ij,ij->i", target[idx[hit]] - moved[hit], target_normals[idx[hit]])
-            hit = hit[dist[hit] ** 2 - along**2 < max(spacing, cutoff / 2) ** 2]
-            if len(hit) < 6:
-                break
-            p, q, n = moved[hit], target[idx[hit]], target_normals[idx[hit]]
-            # Linearise about the source centroid: rotations about a far origin (the robot
-            # base) would couple with translation and condition the 6x6 system badly.
-            center = p.mean(axis=0)
-            jtj, jtb = normal_equations(p, n, np.einsum("ij,ij->i", q - p, n), center)
-            if prior is not None:
-                more = prior(current, center)
-                jtj, jtb = jtj + more[0], jtb + more[1]
-            jtj = damped(jtj)
-            x = np.zeros(6)
-            if cutoff == distances[-1]:
-                x = np.linalg.solve(jtj, jtb)
-            else:
-                x[3:] = np.linalg.solve(jtj[3:, 3:], jtb[3:])
-            # A trust region: wrong pairs early on can ask for a big turn that no later
-            # iteration undoes; small steps let the pairs improve first.
-            turn, shift = np.linalg.norm(x[:3]), np.linalg.norm(x[3:])
-            x *= min(1.0, MAX_TURN / max(turn, 1e-15), cutoff / 2 / max(shift, 1e-15))
-            current = step_transform(x, center) @ current
-            if np.linalg.norm(x) < 1e-7:  # 0.1 µm, 0.1 µrad
-                break
-    return score(tree, source, current, distances[-1])
-
-
-def normal_equations(points, normals, b, center) -> tuple[np.ndarray, np.ndarray]:
-    """J'J and J'b of point-to-plane residuals: moving `points` by a small turn omega about
-    `center` and a shift t changes their distance along `normals` by (p - c) x n . omega +
-    n . t, which should equal b."""
-    a = np.hstack([np.cross(points - center, normals), normals])
-    return np.einsum("ni,nj->ij", a, a), np.einsum("ni,n->i", a, b)
-
-
-def step_transform(x: np.ndarray, center: np.ndarray) -> np.ndarray:
-    """The rigid transform of a Gauss-Newton step: turn x[:3] about `center`, shift x[3:]."""
-    step = np.eye(4)
-    step[:3, :3] = rotation(x[:3])
-    step[:3, 3] = center + x[3:] - step[:3, :3] @ center
-    return step
-
-
-def score(tree: cKDTree, source: np.ndarray, t: np.ndarray, cutoff: float) -> Registration:
-    """Fitness (share of source points with a target point within cutoff) and their RMSE."""
-    dist, _ = tree.query(transform(t, source), distance_upper_bound=cutoff)
-    hit = np.isfinite(dist)
-    rmse = float(np.sqrt(np.mean(dist[hit] ** 2))) if hit.any() else None
-    return Registration(t, float(hit.mean()), rmse)
-
-
-def normals(points: np.ndarray, radius: float) -> np.ndarray:
-    pcd = o3d_cloud(points)
-    pcd.estimate_normals(open3d().geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=30))
-    return np.asarray(pcd.normals)
-
-
-# The platform datum (anchor platform). A camera's pixels are labelled by their height
-# above the platform top as the camera sees it: on the top, or down on the table (or the
-# side wall between). A pair of neighbouring pixels, one on the top and one on the table,
-# straddles the outline: where the two pixels' rays cross the top's plane, the outline lies
-# between, so the midpoint of the crossings samples it without bias, whatever the depth
-# noise (depth only labels the pixels). Where the camera faces a side of the platform it
-# also sees the side wall, and the wall pixels higher than half the step are labelled top:
-# that moves the observed outline towards the camera by half the step times the cotangent
-# of the ray's slope across the side, which is taken off (on the demo rig's static cameras
-# it would leave about 0.5 mm).
-#
-# (band, corner) per selection of the platform's pixels: samples this far off the outline,
-# and this near a corner (which side?), are left out; wide while the hand-eye error may
-# still put the outline far off, then tight. Each selection is followed by a few
-# Gauss-Newton steps on it.
-SELECTIONS = ((0.03, 0.03), (0.03, 0.03), (0.005, 0.004), (0.005, 0.004))
-PLATFORM_STEPS = 3
-PLANE_POINTS = 4000  # about this many points of the top, taken on a pixel grid, fit its plane
-PLANE_MARGIN = 0.008  # m: top points used for the plane lie this far inside the outline
-LEVEL_MARGIN = 0.02  # m: the first levelling uses points this far inside, whatever the xy error
-TOP, TABLE = 1, 2  # pixel labels
-
-
-class PlatformView(NamedTuple):
-    """One camera's view of the platform, in its optical frame: points on the top clear of
-    its edges, and the rays (z = 1) of pixel pairs straddling the outline, `ray_top` seeing
-    the top and `ray_table` the table; each pair's outline side is x (axis 0) or y (axis 1)
-    = centre + sign * half size."""
-
-    plane: np.ndarray
-    ray_top: np.ndarray
-    ray_table: np.ndarray
-    axis: np.ndarray
-    sign: np.ndarray
-
-
-def image_rays(shape: tuple[int, int], K: np.ndarray) -> np.ndarray:
-    """(H, W, 3) camera-frame rays through the pixel centres, scaled to z = 1."""
-    v, u = np.mgrid[0 : shape[0], 0 : shape[1]]
-    return np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones(shape)], axis=-1)
-
-
-def on_top(pose: np.ndarray, rays: np.ndarray, top: float) -> tuple[np.ndarray, np.ndarray]:
-    """Where camera-frame rays cross the plane z = top (base frame), and their base-frame directions."""
-    directions = rays @ pose[:3, :3].T
-    with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to the plane never cross it
-        reach = (top - pose[2, 3]) / directions[..., 2]
-    reach[~(reach > 0)] = np.nan  # nor do rays that point away from it
-    return pose[:3, 3] + directions * reach[..., None], directions
-
-
-def outline_residuals(view: PlatformView, pose: np.ndarray, params: "CalibrateParams"):
-    """Per outline sample: the midpoint of the pair's crossings, the outward normal of its side
-    made to move with the crossing (a camera motion slides the crossing along its ray), and
-    its signed distance from the side, corrected for the side wall, m."""
-    crossing_top, direction = on_top(pose, view.ray_top, params.platform_z)
-    crossing_table, direction_table = on_top(pose, view.ray_table, params.platform_z)
-    mid, direction = (crossing_top + crossing_table) / 2, (direction + direction_table) / 2
-    rows = np.arange(len(mid))
-    normal = np.zeros_like(mid)
-    normal[rows, view.axis] = view.sign
-    across = direction[rows, view.axis] * view.sign  # < 0: the ray runs inwards, the wall is in view
-    slope = across / np.abs(direction[:, 2])
-    wall = np.where(across < 0, params.platform_height / 2 * slope, 0.0)
-    center, half = np.asarray(params.region.center), np.asarray(params.region.size) / 2
-    residual = (mid[rows, view.axis] - center[view.axis]) * view.sign - half[view.axis] + wall
-    moving = normal.copy()
-    moving[:, 2] -= across / direction[:, 2]
-    return mid, moving, residual
-
-
-def platform_equations(view: PlatformView, pose: np.ndarray, center: np.ndarray, params: "CalibrateParams",
-                       band: float) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """Normal equations of the platform residuals at `pose` about `center` (the top's points
-    off z = platform_z, the outline samples off their sides), samples off by more than half
-    the step or `band` left out; and how many of each were used."""
-    plane = transform(pose, view.plane)
-    height = plane[:, 2] - params.platform_z
-    on = np.abs(height) < params.platform_height / 2
-    up = np.broadcast_to([0.0, 0.0, 1.0], plane[on].shape)
-    jtj, jtb = normal_equations(plane[on], up, -height[on], center)
-    mid, moving, residual = outline_residuals(view, pose, params)
-    near = np.abs(residual) < band
-    more = normal_equations(mid[near], moving[near], -residual[near], center)
-    return jtj + more[0], jtb + more[1], int(on.sum()), int(near.sum())
-
-
-def level(points: np.ndarray, params: "CalibrateParams") -> np.ndarray:
-    """The correction that lays the camera's view of the platform top (base frame, hand-eye
-    pose) flat onto z = platform_z: a turn about the platform centre and a lift.
-
-    The top is the commonest height well inside the outline (the block covers less of it);
-    its plane is then fitted by trimmed least squares."""
-    center, half = np.asarray(params.region.center), np.asarray(params.region.size) / 2
-    window = params.max_correction_mm / 1000
-    inner = np.all(np.abs(points[:, :2] - center) < half - LEVEL_MARGIN, axis=1)
-    points = points[inner & (np.abs(points[:, 2] - params.platform_z) < window)]
-    if len(points) < 50:
-        return np.eye(4)
-    counts, edges = np.histogram(points[:, 2], bins=max(1, int(np.ceil(2 * window / 0.001))),
-                                 range=(params.platform_z - window, params.platform_z + window))
-    mode = edges[np.argmax(counts)] + 0.0005
-    design = np.column_stack([points[:, :2] - center, np.ones(len(points))])
-    fit = np.abs(points[:, 2] - mode) < params.platform_height
-    for _ in range(3):  # normal equations by einsum: no threaded BLAS sums, so bit-identical runs
-        plane = np.linalg.solve(np.einsum("ni,nj->ij", design[fit], design[fit]),
-                                np.einsum("ni,n->i", design[fit], points[fit, 2]))
-        fit = np.abs(points[:, 2] - design @ plane) < params.platform_height / 2
-    up = np.array([-plane[0], -plane[1], 1.0]) / np.hypot(np.hypot(plane[0], plane[1]), 1.0)
-    axis = np.cross(up, [0.0, 0.0, 1.0])
-    out = np.eye(4)
-    out[:3, :3] = rotation(axis / max(np.linalg.norm(axis), 1e-15) * np.arcsin(min(np.linalg.norm(axis), 1.0)))
-    pivot = np.array([*center, plane[2]])
-    out[:3, 3] = np.array([*center, params.platform_z]) - out[:3, :3] @ pivot
-    return out
-
-
-def select_platform(depth: np.ndarray, rays: np.ndarray, points: np.ndarray, pose: np.ndarray,
-                    params: "CalibrateParams", band: float, corner: float) -> PlatformView:
-    """The top's points and the outline's pixel pairs as the camera sees them at `pose`
-    (`points`: the pixels' camera-frame points, 0 where `depth` is).
-
-    A pair counts only where each pixel has the same label as its other neighbour along the
-    pair's direction too, so a single pixel of depth noise makes no outline."""
-    base = transform(pose, points)
-    height = base[..., 2] - params.platform_z
-    split = params.platform_height / 2
-    label = np.zeros(depth.shape, np.int8)
-    label[(depth > 0) & (np.abs(height) < split)] = TOP
-    label[(depth > 0) & (height <= -split) & (height > -params.platform_height - split)] = TABLE
-    center, half = np.asarray(params.region.center), np.asarray(params.region.size) / 2
-    plane = (label == TOP) & np.all(np.abs(base[..., :2] - center) < half - PLANE_MARGIN, axis=-1)
-    grid = np.zeros(depth.shape, bool)
-    stride = max(1, int(np.sqrt(plane.sum() / PLANE_POINTS)))
-    grid[::stride, ::stride] = True
-    tops, tables = [], []
-    # Pixel i (a), its neighbour i + 1 (b), and their other neighbours i - 1 and i + 2, along
-    # rows, then along columns.
-    runs = [slice(1, -2), slice(2, -1), slice(0, -3), slice(3, None)]
-    for a, b, before, after in ([(slice(None), run) for run in runs], [(run, slice(None)) for run in runs]):
-        steady = (label[before] == label[a]) & (label[after] == label[b])
-        for up, down in ((a, b), (b, a)):
-            pair = steady & (label[up] == TOP) & (label[down] == TABLE)
-            tops.append(rays[up][pair])
-            tables.append(rays[down][pair])
-    ray_top, ray_table = np.concatenate(tops), np.concatenate(tables)
-    crossing_top, _ = on_top(pose, ray_top, params.platform_z)
-    crossing_table, _ = on_top(pose, ray_table, params.platform_z)
-    offset = (crossing_top + crossing_table)[:, :2] / 2 - center
-    outside = np.abs(offset) - half
-    axis = np.argmax(outside, axis=1)
-    rows = np.arange(len(axis))
-    spacing = float(np.median(np.linalg.norm(crossing_top - crossing_table, axis=1))) if len(axis) else 0.0
-    keep = (np.abs(outside[rows, axis]) < max(band, 2 * spacing)) & (outside[rows, 1 - axis] < -corner)
-    return PlatformView(points[plane & grid], ray_top[keep], ray_table[keep], axis[keep],
-                        np.sign(offset[rows, axis])[keep])
-
-
-def fit_platform(block: dict, camera: str, params: "CalibrateParams") -> tuple[np.ndarray, PlatformView]:
-    """The correction (base frame) that puts the camera's view of the platform where the
-    platform is, from its view alone: levelled, then Gauss-Newton on the top's points and
-    the outline's samples, selected afresh a few times as the pose improves."""
-    prefix = f"cams/{camera}/"
-    if prefix + "depth" not in block:
-        raise StageError(
-            f"calibrate: anchor platform needs depth images, and camera {camera!r} has none "
-            f"(only {prefix}points); use anchor: mean, or list the camera under skip"
-        )
-    low, high = params.depth_range[camera_kinds(block, "calibrate")[camera]]
-    depth = np.asarray(block[prefix + "depth"], dtype=np.float64)[:: params.stride, :: params.stride]
-    depth = np.where((depth >= low) & (depth <= high), depth, 0.0)
-    K = np.diag([1 / params.stride, 1 / params.stride, 1.0]) @ np.asarray(block[prefix + "K"], dtype=np.float64)
-    rays = image_rays(depth.shape, K)
-    points = rays * depth[..., None]
-    pose = np.asarray(block[prefix + "pose"], dtype=np.float64)
-    correction = level(transform(pose, points[depth > 0]), params)
-    # Only the pixels whose rays cross the top near the platform can matter: crop to them.
-    crossing, _ = on_top(correction @ pose, rays, params.platform_z)
-    reach = np.asarray(params.region.size) / 2 + SELECTIONS[0][0] + 0.01
-    with np.errstate(invalid="ignore"):
-        near = (depth > 0) & np.all(np.abs(crossing[..., :2] - np.asarray(params.region.center)) < reach, axis=-1)
-    if near.any():
-        rows, cols = np.flatnonzero(near.any(axis=1)), np.flatnonzero(near.any(axis=0))
-        window = slice(max(rows[0] - 2, 0), rows[-1] + 3), slice(max(cols[0] - 2, 0), cols[-1] + 3)
-        depth, rays, points = depth[window], rays[window], points[window]
-    center = np.array([*params.region.center, params.platform_z])
-    for band, corner in SELECTIONS:  # the selection keeps the samples near the outline
-        view = select_platform(depth, rays, points, correction @ pose, params, band, corner)
-        for _ in range(PLATFORM_STEPS):
-            jtj, jtb, on_plane, on_outline = platform_equations(view, correction @ pose, center, params, np.inf)
-            if on_plane < params.min_points or on_outline < params.min_outline_points:
-                raise StageError(
-                    f"calibrate: camera {camera!r} sees {on_plane} points of the platform top and {on_outline} of "
-                    f"its outline, need ≥ {params.min_points} and ≥ {params.min_outline_points}; check platform_z, "
-                    "platform_height and region (centre, size) against the block recording, use anchor: mean, "
-                    "or list the camera under skip"
-                )
-            correction = step_transform(np.linalg.solve(damped(jtj), jtb), center) @ correction
-    return correction, view
-
-
-def platform_stats(view: PlatformView, pose: np.ndarray, params: "CalibrateParams") -> dict:
-    plane = transform(pose, view.plane)[:, 2] - params.platform_z
-    _, _, outline = outline_residuals(view, pose, params)
-    return {
-        "platform_points": len(plane),
-        "platform_rmse_mm": float(np.sqrt(np.mean(plane**2)) * 1000),
-        "outline_points": len(outline),
-        "outline_rmse_mm": float(np.sqrt(np.mean(outline**2)) * 1000),
-    }
 
 
 def register(view: "View", target, target_normals, params: "CalibrateParams", spacing: float) -> Registration:
@@ -486,24 +153,24 @@ def above_platform(points: np.ndarray, platform_z: float, margin: float) -> np.n
 def block_views(block: dict, params: CalibrateParams, starts: dict[str, np.ndarray]) -> dict[str, View]:
     """Per camera: its block points (at its hand-eye pose moved by its start correction,
     cropped to the region, voxelised)."""
-    kinds = camera_kinds(block, "calibrate")
-    check_kinds(kinds, params.depth_range, "calibrate")
+    kinds = camera_kinds(block)
+    check_kinds(kinds, params.depth_range)
     unknown = [c for c in params.skip if c not in kinds]
     if unknown:
-        raise StageError(f"calibrate: skip names unknown cameras {unknown} (cameras: {list(kinds)})")
+        raise StageError(f"skip names unknown cameras {unknown} (cameras: {list(kinds)})")
     views = {}
     for camera, kind in kinds.items():
-        points, _, _ = camera_points(block, camera, params.depth_range[kind], params.stride, "calibrate")
+        points, _, _ = camera_points(block, camera, params.depth_range[kind], params.stride)
         pose = starts.get(camera, np.eye(4)) @ np.asarray(block[f"cams/{camera}/pose"], dtype=np.float64)
         base = transform(pose, points)
-        base = base[params.region.contains(base)]
-        base = above_platform(base, params.platform_z, params.platform_margin)
+        base = base[params.platform.box(*params.region_z).contains(base)]
+        base = above_platform(base, params.platform.top_z, params.platform_margin)
         base = base[first_per_voxel(base, params.voxel)]
         if camera not in params.skip and len(base) < params.min_points:
             raise StageError(
-                f"calibrate: camera {camera!r} sees {len(base)} block points in the region, "
+                f"camera {camera!r} sees {len(base)} block points in the region, "
                 f"need ≥ {params.min_points}; "
-                "check region, or list the camera under skip"
+                "check platform and region_z, or list the camera under skip"
             )
         facing = normals(base, 3 * params.voxel)
         facing[np.einsum("ij,ij->i", facing, pose[:3, 3] - base) < 0] *= -1
@@ -515,7 +182,7 @@ def pick_reference(views: dict[str, View], kinds: dict[str, str], active: list[s
     """The static camera whose block points lie closest to the other cameras' points."""
     if params.reference is not None:
         if params.reference not in active:
-            raise StageError(f"calibrate: reference {params.reference!r} is not a calibrated camera ({active})")
+            raise StageError(f"reference {params.reference!r} is not a calibrated camera ({active})")
         return params.reference
     candidates = [c for c in active if kinds[c] == "static"] or active
     agreement = {}
@@ -565,14 +232,14 @@ def register_to_reference(views: dict[str, View], active: list[str], reference: 
 
 
 def sample_block_mesh(path: str, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    import trimesh  # 0.5 s to import; see stages.cloud.open3d
+    import trimesh  # 0.5 s to import; see stages.lib.cloud.open3d
 
     try:
         mesh = trimesh.load(path, force="mesh")
     except (OSError, ValueError) as error:
-        raise StageError(f"calibrate: cannot read block mesh {path}: {error}") from error
+        raise StageError(f"cannot read block mesh {path}: {error}") from error
     if len(mesh.faces) == 0:
-        raise StageError(f"calibrate: block mesh {path} has no faces")
+        raise StageError(f"block mesh {path} has no faces")
     points, faces = trimesh.sample.sample_surface(mesh, count, seed=rng)
     return np.asarray(points, dtype=np.float64), np.asarray(mesh.face_normals[faces], dtype=np.float64)
 
@@ -603,7 +270,7 @@ def place_block(views: dict[str, View], active: list[str], mesh_points, mesh_nor
     coarse_spacing = surface_spacing(coarse_points)
     merged = np.concatenate([views[c].points for c in active])
     # The bottom face is hidden, so the cloud's centre sits above the block's origin.
-    origin = np.array([*np.median(merged[:, :2], axis=0), params.platform_z])
+    origin = np.array([*np.median(merged[:, :2], axis=0), params.platform.top_z])
     tree = cKDTree(coarse_points)
     # Screen with the views thinned to the mesh's coarse sampling: a placement is judged as
     # well, several times faster.
@@ -645,7 +312,7 @@ def register_to_mesh(views: dict[str, View], active: list[str], reference: str, 
     its hand-eye pose."""
     mesh_points, mesh_normals = sample_block_mesh(mesh_path, params.mesh_points, rng)
     mesh_spacing = surface_spacing(mesh_points)
-    center = np.array([*params.region.center, params.platform_z])
+    center = np.array([*params.platform.center, params.platform.top_z])
     corrections = {c: np.eye(4) for c in active}
 
     def merged() -> tuple[np.ndarray, np.ndarray]:
@@ -695,11 +362,11 @@ def angle_deg(t: np.ndarray) -> float:
 
 
 def calibrate(block: dict, block_mesh: list[str], params: CalibrateParams, seed: int = 0) -> dict:
-    kinds = camera_kinds(block, "calibrate")
+    kinds = camera_kinds(block)
     attrs = {"method": params.method, "cameras": list(kinds)}
     if params.method == "block_mesh" and not block_mesh:
-        raise StageError("calibrate: method block_mesh needs the block's mesh as source block_mesh[0]")
-    check_kinds(kinds, params.depth_range, "calibrate")
+        raise StageError("method block_mesh needs the block's mesh as source block_mesh[0]")
+    check_kinds(kinds, params.depth_range)
     platform, starts = {}, {}
     if params.method == "block_mesh" and params.anchor == "platform":
         for camera in kinds:
@@ -718,7 +385,7 @@ def calibrate(block: dict, block_mesh: list[str], params: CalibrateParams, seed:
     fits = {c: fit._replace(transform=fit.transform @ starts.get(c, np.eye(4))) for c, fit in fits.items()}
     # Corrections are reported at the platform centre: a rotation about the far-away base
     # origin would otherwise read as a large translation.
-    center = np.array([*params.region.center, (params.region.z_min + params.region.z_max) / 2])
+    center = np.array([*params.platform.center, sum(params.region_z) / 2])
     corrections, corrections_cam, refined, per_camera = [], [], [], {}
     for camera, (points, _, _) in views.items():
         pose = np.asarray(block[f"cams/{camera}/pose"], dtype=np.float64)
@@ -745,8 +412,8 @@ def calibrate(block: dict, block_mesh: list[str], params: CalibrateParams, seed:
     }
     if implausible:
         raise StageError(
-            f"calibrate: implausible corrections (mm, degrees) {implausible}, limits {params.max_correction_mm:g} mm, "
-            f"{params.max_correction_deg:g}°; check region and platform_z against the block recording, "
+            f"implausible corrections (mm, degrees) {implausible}, limits {params.max_correction_mm:g} mm, "
+            f"{params.max_correction_deg:g}°; check platform and region_z against the block recording, "
             "or list the camera under skip"
         )
     attrs.update(per_camera=per_camera, points_in=sum(len(v.points) for v in views.values()),

@@ -19,14 +19,14 @@ import numpy as np
 from pydantic import Field
 from scipy import ndimage
 
-from stages.cloud import StageParams, cameras, disk, grid_cells, in_footprint, points_of, surface_spacing
-from stages.errors import StageError
+from doughbuild.stage import StageParams
+from stages.lib.platform import Platform
+from stages.lib.cloud import cameras, disk, grid_cells, in_footprint, points_of, surface_spacing
+from doughbuild.stage import StageError
 
 
 class FloorParams(StageParams):
-    plane_z: float = Field(
-        0.003, description="height of the platform top, m (thesis rig: a 3 mm platform on the table)"
-    )
+    platform: Platform = Field(Platform(), description="the platform (pipeline.yaml shared.platform); the floor lies on its top")
     resolution: float = Field(0.0005, gt=0, description="footprint grid cell, m")
     closing_radius: float | None = Field(
         None, gt=0, description="closing radius that bridges gaps between projected points, m; None: the point spacing"
@@ -54,21 +54,21 @@ def footprint_of(xy: np.ndarray, resolution: float, closing_radius: float) -> tu
 
 
 def floor(cloud: dict, params: FloorParams) -> dict:
-    points = points_of(cloud, "floor").astype(np.float64)
+    points = points_of(cloud).astype(np.float64)
     step = params.spacing or surface_spacing(points)
     footprint, origin = footprint_of(points[:, :2], params.resolution, params.closing_radius or step)
     base = footprint
     if params.inset > 0:
         base = ndimage.binary_erosion(footprint, structure=disk(params.inset / params.resolution))
         if not base.any():
-            raise StageError(f"floor: the footprint ({footprint.sum() * params.resolution**2 * 1e4:.1f} cm²) "
+            raise StageError(f"the footprint ({footprint.sum() * params.resolution**2 * 1e4:.1f} cm²) "
                              f"vanishes when inset by {params.inset * 1000:g} mm")
     # A lattice at the surface's spacing over the grid; its nodes in the base are the floor.
     extent = origin + np.asarray(footprint.shape) * params.resolution
     gx, gy = (np.arange(origin[k] + step / 2, extent[k], step) for k in range(2))
     lattice = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1).reshape(-1, 2)
     lattice = lattice[in_footprint(base, origin, params.resolution, lattice)]
-    floor_points = np.column_stack([lattice, np.full(len(lattice), params.plane_z)]).astype(np.float32)
+    floor_points = np.column_stack([lattice, np.full(len(lattice), params.platform.top_z)]).astype(np.float32)
     attrs = {
         "points_in": len(points),
         "points_out": len(points) + len(floor_points),
@@ -76,8 +76,8 @@ def floor(cloud: dict, params: FloorParams) -> dict:
         "spacing_mm": step * 1000,
         "footprint_area_m2": float(footprint.sum() * params.resolution**2),
         "floor_area_m2": float(base.sum() * params.resolution**2),
-        # Far above zero means plane_z or the crop is off: the floor would float under the dough.
-        "gap_to_plane_mm": float((points[:, 2].min() - params.plane_z) * 1000),
+        # Far above zero means the platform's top_z or the crop is off: the floor would float under the dough.
+        "gap_to_plane_mm": float((points[:, 2].min() - params.platform.top_z) * 1000),
     }
     return {
         **cameras(cloud, unseen=len(floor_points)),  # floor points were seen by no camera: -1

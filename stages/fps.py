@@ -11,8 +11,9 @@ import fpsample
 import numpy as np
 from pydantic import Field
 
-from stages.cloud import StageParams, cameras, points_of
-from stages.errors import StageError
+from doughbuild.stage import StageParams
+from stages.lib.cloud import cameras, points_of
+from doughbuild.stage import StageError
 
 
 class FpsParams(StageParams):
@@ -25,11 +26,11 @@ class FpsParams(StageParams):
     )
 
 
-def farthest_points(points: np.ndarray, params: FpsParams, step: str) -> np.ndarray:
+def farthest_points(points: np.ndarray, params: FpsParams) -> np.ndarray:
     if len(points) < params.n_points:
-        raise StageError(f"{step}: {len(points)} points, need ≥ {params.n_points}")
+        raise StageError(f"{len(points)} points, need ≥ {params.n_points}")
     if params.start_index >= len(points):
-        raise StageError(f"{step}: start_index {params.start_index} beyond the {len(points)} input points")
+        raise StageError(f"start_index {params.start_index} beyond the {len(points)} input points")
     index = fpsample.bucket_fps_kdline_sampling(
         points, params.n_points, h=params.bucket_height, start_idx=params.start_index
     )
@@ -38,21 +39,21 @@ def farthest_points(points: np.ndarray, params: FpsParams, step: str) -> np.ndar
     # checking the 1024 picked rows is far cheaper than deduplicating the input.
     distinct = len(np.unique(points[index], axis=0))
     if distinct < params.n_points:
-        raise StageError(f"{step}: only {distinct} distinct points among {len(points)}, need ≥ {params.n_points}")
+        raise StageError(f"only {distinct} distinct points among {len(points)}, need ≥ {params.n_points}")
     return index
 
 
-def _sample(cloud: dict, params: FpsParams, step: str) -> dict:
-    points = np.asarray(points_of(cloud, step), dtype=np.float32)
-    index = farthest_points(points, params, step)
+def _sample(cloud: dict, params: FpsParams) -> dict:
+    points = np.asarray(points_of(cloud), dtype=np.float32)
+    index = farthest_points(points, params)
     attrs = {"points_in": len(points), "points_out": len(index)}
     return {"points": np.ascontiguousarray(cloud["points"][index], dtype=np.float32), "index": index,
             **cameras(cloud, index), "attrs": attrs}
 
 
 def fps_shell(cloud: dict, params: FpsParams) -> dict:
-    return _sample(cloud, params, "fps_shell")
+    return _sample(cloud, params)
 
 
 def fps_volume(cloud: dict, params: FpsParams) -> dict:
-    return _sample(cloud, params, "fps_volume")
+    return _sample(cloud, params)

@@ -6,8 +6,9 @@ import cv2
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
-from stages.cloud import StageParams, require, subset
-from stages.errors import StageError
+from doughbuild.stage import StageParams
+from stages.lib.cloud import require, subset
+from doughbuild.stage import StageError
 
 
 class HsvParams(StageParams):
@@ -48,8 +49,8 @@ def hsv_keep(hsv: np.ndarray, low: tuple[int, int, int], high: tuple[int, int, i
 
 def hsv_mask(cloud: dict, params: HsvParams) -> dict:
     if "colors" not in cloud:
-        raise StageError("hsv_mask: input has no 'colors' array; colour masking needs RGB per point")
+        raise StageError("input has no 'colors' array; colour masking needs RGB per point")
     colors = np.asarray(cloud["colors"])
     keep = hsv_keep(hsv_of(colors), params.low, params.high)
-    require("hsv_mask", int(keep.sum()), len(colors), params.min_points)
+    require(int(keep.sum()), len(colors), params.min_points)
     return {**subset(cloud, keep), "attrs": {"points_in": len(colors), "points_out": int(keep.sum())}}

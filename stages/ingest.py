@@ -14,21 +14,22 @@ with its eye-in-hand calibration. The session-level ICP correction is a later st
 from __future__ import annotations
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from stages.bagio import Message, Recording, TfBuffer, context_of, stamp_of
-from stages.calibfile import HandEyeCalibration, find_calibration
-from stages.camera import decode_color, decode_depth, decode_pointcloud, intrinsics
-from stages.errors import StageError
-from stages.recording import CameraSpec, RecordingSpec
+from doughbuild.stage import StageParams
+
+from stages.lib.bagio import Message, Recording, TfBuffer, context_of, stamp_of
+from stages.lib.calibfile import HandEyeCalibration, find_calibration
+from stages.lib.camera import decode_color, decode_depth, decode_pointcloud, intrinsics
+from doughbuild.stage import StageError
+from stages.lib.recording import CameraSpec, RecordingSpec
 
 # /tf read around the chosen frames: enough samples on both sides to interpolate even when
 # tf record times lag their stamps.
 TF_READ_MARGIN_S = 0.5
 
 
-class IngestParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class IngestParams(StageParams):
 
     recording: RecordingSpec = Field(default_factory=RecordingSpec, description="the recording description")
     max_skew: float = Field(0.05, gt=0, description="largest allowed |frame stamp - key-frame time| (s); "

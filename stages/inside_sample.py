@@ -8,8 +8,9 @@ import numpy as np
 import point_cloud_utils as pcu
 from pydantic import Field
 
-from stages.cloud import StageParams, require
-from stages.errors import StageError
+from doughbuild.stage import StageParams
+from stages.lib.cloud import require
+from doughbuild.stage import StageError
 
 
 class InsideParams(StageParams):
@@ -22,12 +23,12 @@ def inside_sample(mesh: dict, params: InsideParams, seed: int = 0) -> dict:
     vertices = np.asarray(mesh["vertices"], dtype=np.float64)
     faces = np.asarray(mesh["faces"], dtype=np.int64)
     if len(faces) == 0:
-        raise StageError("inside_sample: the mesh has no faces")
+        raise StageError("the mesh has no faces")
     low, high = vertices.min(axis=0), vertices.max(axis=0)
     samples = low + np.random.default_rng(seed).random((params.n_samples, 3)) * (high - low)
     winding = pcu.triangle_soup_fast_winding_number(vertices, faces, samples)
     keep = winding > params.threshold
-    require("inside_sample", int(keep.sum()), params.n_samples, params.min_points)
+    require(int(keep.sum()), params.n_samples, params.min_points)
     attrs = {
         "points_in": params.n_samples,
         "points_out": int(keep.sum()),

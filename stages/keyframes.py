@@ -27,11 +27,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from stages.bagio import Recording, TfBuffer, context_of
-from stages.errors import StageError
-from stages.recording import RecordingSpec, RobotSpec
+from doughbuild.stage import StageParams
+
+from stages.lib.bagio import Recording, TfBuffer, context_of
+from doughbuild.stage import StageError
+from stages.lib.recording import RecordingSpec, RobotSpec
 
 # Width changes below this are not motion even on noise-free data (encoder resolution).
 WIDTH_RESOLUTION_M = 1e-6
@@ -41,8 +43,7 @@ MAD_TO_SIGMA = 1.4826
 REST_SIGMAS = 4.0
 
 
-class KeyframeParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class KeyframeParams(StageParams):
 
     recording: RecordingSpec = Field(default_factory=RecordingSpec, description="the recording description")
     smooth_window: float = Field(0.05, gt=0, description="moving-average window (s) for width and hand position before differentiating")

@@ -28,8 +28,9 @@ import point_cloud_utils as pcu
 from pydantic import Field
 from scipy.spatial import ConvexHull, Delaunay, QhullError, cKDTree
 
-from stages.cloud import StageParams, o3d_cloud, open3d, points_of, surface_spacing
-from stages.errors import StageError
+from doughbuild.stage import StageParams
+from stages.lib.cloud import o3d_cloud, open3d, points_of, surface_spacing
+from doughbuild.stage import StageError
 
 
 class MeshParams(StageParams):
@@ -224,13 +225,13 @@ def cameras_of(cloud: dict, count: int) -> tuple[np.ndarray | None, np.ndarray |
     camera = np.asarray(cloud["camera"], dtype=np.int64)
     viewpoints = np.asarray(cloud["viewpoints"], dtype=np.float64).reshape(-1, 3)
     if camera.shape != (count,) or camera.max(initial=-1) >= len(viewpoints) or camera.min(initial=0) < -1:
-        raise StageError(f"mesh: 'camera' must be ({count},) indices into the {len(viewpoints)} viewpoints "
+        raise StageError(f"'camera' must be ({count},) indices into the {len(viewpoints)} viewpoints "
                          f"or -1, got shape {camera.shape}, range [{camera.min(initial=0)}, {camera.max(initial=0)}]")
     return camera, viewpoints
 
 
 def mesh(cloud: dict, params: MeshParams, seed: int = 0) -> dict:
-    points = points_of(cloud, "mesh").astype(np.float64)
+    points = points_of(cloud).astype(np.float64)
     tree = cKDTree(points)  # one tree for the spacing and every attempt's agreement
     cloud_spacing = surface_spacing(points, tree=tree)
     camera, viewpoints = cameras_of(cloud, len(points)) if params.orient_by_camera else (None, None)
@@ -253,6 +254,6 @@ def mesh(cloud: dict, params: MeshParams, seed: int = 0) -> dict:
                          **metrics, "faces": len(faces), "cloud_spacing_mm": cloud_spacing * 1000, "attempts": attempts}
                 return {"vertices": vertices.astype(np.float32), "faces": faces.astype(np.int32), "attrs": attrs}
     except QhullError as error:
-        raise StageError(f"mesh: Delaunay of {len(points)} points failed: {error}") from error
+        raise StageError(f"Delaunay of {len(points)} points failed: {error}") from error
     tried = "; ".join(f"{a['method']} {a['setting']}: {a['rejected']}" for a in attempts)
-    raise StageError(f"mesh: no reconstruction of {len(points)} points accepted ({tried})")
+    raise StageError(f"no reconstruction of {len(points)} points accepted ({tried})")

@@ -5,7 +5,8 @@ setting: it eats the sparse lower edges of the dough next to the platform."""
 import numpy as np
 from pydantic import Field
 
-from stages.cloud import StageParams, o3d_cloud, points_of, require, subset
+from doughbuild.stage import StageParams
+from stages.lib.cloud import o3d_cloud, points_of, require, subset
 
 
 class OutlierParams(StageParams):
@@ -31,9 +32,9 @@ def outlier_keep(points: np.ndarray, params: OutlierParams) -> tuple[np.ndarray,
 
 
 def outliers(cloud: dict, params: OutlierParams) -> dict:
-    points = points_of(cloud, "outliers")
-    require("outliers", len(points), len(points), params.nb_neighbors + 1)
+    points = points_of(cloud)
+    require(len(points), len(points), params.nb_neighbors + 1)
     kept, after_statistical = outlier_keep(points, params)
-    require("outliers", len(kept), len(points), params.min_points)
+    require(len(kept), len(points), params.min_points)
     attrs = {"points_in": len(points), "points_out": len(kept), "after_statistical": after_statistical}
     return {**subset(cloud, kept), "attrs": attrs}

@@ -7,8 +7,9 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field
 
-from stages.cloud import StageParams, cloud_arrays, open3d
-from stages.errors import StageError
+from doughbuild.stage import StageParams
+from stages.lib.cloud import cloud_arrays, open3d
+from doughbuild.stage import StageError
 
 
 class PointcloudParams(StageParams):
@@ -28,26 +29,26 @@ def pick(files: list[str], partition: dict, filename: str) -> str:
         wanted = filename.format(**partition)
     except KeyError as error:
         raise StageError(
-            f"pointcloud: filename {filename!r} uses {error}, not in partition {sorted(partition)}"
+            f"filename {filename!r} uses {error}, not in partition {sorted(partition)}"
         ) from error
     matches = [f for f in files if Path(f).as_posix().endswith("/" + wanted) or Path(f).as_posix() == wanted]
     if len(matches) != 1:
-        raise StageError(f"pointcloud: {len(matches)} of {len(files)} files end with {wanted!r}, need exactly 1")
+        raise StageError(f"{len(matches)} of {len(files)} files end with {wanted!r}, need exactly 1")
     return matches[0]
 
 
 def pointcloud(files: list[str], partition: dict, params: PointcloudParams) -> dict:
     path = pick(files, partition, params.filename)
     if Path(path).suffix.lower() not in (".ply", ".pcd"):
-        raise StageError(f"pointcloud: {path} is not a .ply or .pcd file")
+        raise StageError(f"{path} is not a .ply or .pcd file")
     if not Path(path).is_file():
-        raise StageError(f"pointcloud: {path} does not exist")
+        raise StageError(f"{path} does not exist")
     pcd = open3d().io.read_point_cloud(path)
     points = np.asarray(pcd.points)
     if len(points) < params.min_points:
-        raise StageError(f"pointcloud: {path} holds {len(points)} points, need ≥ {params.min_points}")
+        raise StageError(f"{path} holds {len(points)} points, need ≥ {params.min_points}")
     if not pcd.has_colors():
-        raise StageError(f"pointcloud: {path} has no colours; the HSV mask needs RGB per point")
+        raise StageError(f"{path} has no colours; the HSV mask needs RGB per point")
     # Open3D scales 8-bit colours to [0, 1]; rounding recovers the stored bytes exactly.
     colors = np.round(np.asarray(pcd.colors) * 255)
     attrs = {"points_in": len(points), "points_out": len(points), "file": path}

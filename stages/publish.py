@@ -12,25 +12,36 @@ from typing import Literal
 
 import numpy as np
 import xxhash
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from .errors import StageError
+from doughbuild.stage import StageParams
+from stages.lib.dataset import ACTION_LAYOUT, ARRAYS, GRIPPER_FRAME, SCHEMA_VERSION
+from stages.lib.platform import Platform
 
-ACTION_LAYOUT = ["tcp_x", "tcp_y", "tcp_z", "r00", "r10", "r20", "r01", "r11", "r21",
-                 "width_before", "width_min"]
-SCHEMA_VERSION = 1
+from doughbuild.stage import StageError
 
 
-class PublishParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+
+class Gripper(StageParams):
+    """The fingers, for models that need the gripper's geometry (published as root attr
+    `gripper`). The simulated rig's cylinders are the default; a real rig states its own."""
+
+    finger_shape: Literal["cylinder"] = Field("cylinder", description="each finger a cylinder along TCP z")
+    finger_radius: float = Field(0.009, gt=0, description="finger radius, m (thesis: 18 mm diameter)")
+    finger_z_range: tuple[float, float] = Field(
+        (-0.045, 0.010), description="TCP z of the fingers' upper end and tip, m (tips 10 mm beyond the TCP)")
+
+
+class PublishParams(StageParams):
     split: Literal["episode", "sample"] = Field(
         "episode", description="Assign train/test by episode (default) or by single sample, as the thesis did. "
         "A sample split lets states of one trajectory fall on both sides, so test scores leak.")
     test_fraction: float = Field(0.1, ge=0.0, lt=1.0, description="Fraction of episodes (or samples) in test.")
     split_seed: int = Field(0, description="Seed of the split. The split of an episode depends only on its name "
                             "and this seed, so adding episodes never moves existing ones.")
-    platform_centre: list[float] = Field([0.5, 0.0, 0.0], min_length=3, max_length=3,
-                                         description="Rotation centre for augmentation, base frame, metres.")
+    platform: Platform = Field(Platform(), description="the platform (pipeline.yaml shared.platform); its centre "
+                               "on the table is the augmentation's rotation centre (attr platform_centre)")
+    gripper: Gripper = Field(Gripper(), description="the fingers' geometry (attr gripper)")
     frame: str = Field("panda_link0", description="The base frame all points and actions are in.")
     min_states: int = Field(1, ge=1, description="Episodes with fewer included states are left out.")
     rejected: dict[str, str] = Field({}, description="EPISODE or EPISODE/STATE -> reason; filled from "
@@ -82,7 +93,7 @@ def publish(keyframes: dict, shell: dict, volumetric: dict, dense: dict, exclude
         rows += ep_rows
         episodes.append((ep, session, len(ep_rows)))
     if not rows:
-        raise StageError(f"publish: no usable states; left out: {dict(list(left_out.items())[:5])}")
+        raise StageError(f"no usable states; left out: {dict(list(left_out.items())[:5])}")
 
     S = len(rows)
     shell_a = np.stack([r[3] for r in rows]).astype(np.float32)
@@ -112,11 +123,6 @@ def publish(keyframes: dict, shell: dict, volumetric: dict, dense: dict, exclude
         row_split = np.where(u < params.test_fraction, "test", "train")
         split = np.array(["mixed"] * len(names))
 
-    dims = {"data/shell": ["state", "point", "xyz"], "data/volumetric": ["state", "point", "xyz"],
-            "data/action": ["state", "action_dim"], "data/has_action": ["state"],
-            "dense/points": ["dense_point", "xyz"], "dense/offsets": ["state_edge"],
-            "meta/episode_ends": ["episode"], "meta/episode_name": ["episode"], "meta/session": ["episode"],
-            "meta/split": ["episode"], "meta/state_index": ["state"], "meta/state_split": ["state"]}
     return {
         "data/shell": shell_a, "data/volumetric": vol_a, "data/action": action, "data/has_action": has_action,
         "dense/points": np.concatenate(dense_list), "dense/offsets": offsets,
@@ -124,10 +130,11 @@ def publish(keyframes: dict, shell: dict, volumetric: dict, dense: dict, exclude
         "meta/state_index": np.array([r[2] for r in rows], dtype=np.int64),
         "meta/split": split, "meta/state_split": row_split,
         "attrs": {"schema_version": SCHEMA_VERSION, "units": "m", "frame": params.frame,
-                  "platform_centre": list(params.platform_centre), "action_layout": ACTION_LAYOUT,
+                  "platform_centre": [*params.platform.center, params.platform.table_z],
+                  "gripper": {**GRIPPER_FRAME, **params.gripper.model_dump(mode="json")}, "action_layout": ACTION_LAYOUT,
                   "split_mode": params.split, "test_fraction": params.test_fraction,
                   "n_states": S, "n_episodes": len(names), "n_transitions": int(has_action.sum()),
                   "excluded": {"count": len(left_out), "why": dict(sorted(left_out.items()))},
                   "qa_flags": [f for ep in sorted(qa or {}) for f in qa[ep]["attrs"].get("flags", [])],
-                  "dims": dims},
+                  "dims": {name: list(dims) for name, dims in ARRAYS.items()}},
     }

@@ -15,11 +15,12 @@ All inputs are read as attrs only (`STAGE#attrs` in pipeline.yaml): no arrays ar
 from __future__ import annotations
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
+
+from doughbuild.stage import StageParams
 
 
-class QaParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class QaParams(StageParams):
     volume_tolerance: float = Field(0.10, gt=0, description="Allowed |V / median(V) - 1| per state.")
     min_points: int = Field(500, ge=0, description="Flag a step that keeps fewer points than this.")
     max_calibration_rmse_mm: float = Field(2.0, gt=0, description="Flag a camera whose ICP RMSE is above this.")

@@ -7,7 +7,8 @@ import numpy as np
 from pydantic import Field
 from scipy import ndimage
 
-from stages.cloud import StageParams, disk, in_footprint, points_of, require
+from doughbuild.stage import StageParams
+from stages.lib.cloud import disk, in_footprint, points_of, require
 
 
 class RefineParams(StageParams):
@@ -17,7 +18,7 @@ class RefineParams(StageParams):
 
 
 def refine(cloud: dict, floor: dict, params: RefineParams) -> dict:
-    points = points_of(cloud, "refine")
+    points = points_of(cloud)
     if not params.enabled:
         return {"points": np.asarray(cloud["points"]), "attrs": {"points_in": len(points), "points_out": len(points)}}
     footprint = np.asarray(floor["footprint"], dtype=bool)
@@ -30,6 +31,6 @@ def refine(cloud: dict, floor: dict, params: RefineParams) -> dict:
     else:
         origin = np.asarray(floor["footprint_origin"])
     keep = in_footprint(footprint, origin, resolution, points[:, :2])
-    require("refine", int(keep.sum()), len(points), params.min_points)
+    require(int(keep.sum()), len(points), params.min_points)
     attrs = {"points_in": len(points), "points_out": int(keep.sum())}
     return {"points": np.ascontiguousarray(cloud["points"][keep]), "attrs": attrs}

@@ -50,7 +50,7 @@ def demo_dir(tmp_path_factory):
     import shutil
     import subprocess
 
-    from doughbuild import rig
+    import doughrig as rig
 
     d = tmp_path_factory.mktemp("demo")
     rig.simulate(d, episodes=2, seed=1, grasps=(3, 3))

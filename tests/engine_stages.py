@@ -3,15 +3,13 @@
 import time
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
 
-from stages.errors import StageError
+from doughbuild.stage import StageError, StageParams
 
 CALLS: list = []  # (stage, partition) per call, for in-process tests
 
 
-class ScaleParams(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class ScaleParams(StageParams):
     factor: float = 1.0
     states: int = 3
     fail_on: str = ""

@@ -51,7 +51,7 @@ def test_bad_recordings_fail_alone(demo_dir, tmp_path):
 
     p = d / "pipeline.yaml"
     text = (demo_dir / "pipeline.yaml").read_text().replace(
-        "overrides: []", 'overrides:\n  - {match: "s00_offcrop", set: {crop.center: [0.2, 0.3]}}')
+        "overrides: []", 'overrides:\n  - {match: "s00_offcrop", set: {crop.platform.center: [0.2, 0.3]}}')
     p.write_text(text)
     out = subprocess.run([sys.executable, "-m", "doughbuild.cli", "publish", "--json", "-q", "-j", "2", "-p", str(p)],
                          capture_output=True, text=True, timeout=900)

@@ -15,10 +15,10 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import Writer as Writer2
 from scipy.spatial.transform import Rotation
 
-from stages.bagio import (ROS1_STORE, ROS2_STORE, Recording, TfBuffer, bag_summary, ros1_joint_samples,
+from stages.lib.bagio import (ROS1_STORE, ROS2_STORE, Recording, TfBuffer, bag_summary, ros1_joint_samples,
                           ros1_tf_samples)
-from stages.camera import decode_color, decode_depth, decode_pointcloud, intrinsics
-from stages.errors import StageError
+from stages.lib.camera import decode_color, decode_depth, decode_pointcloud, intrinsics
+from doughbuild.stage import StageError
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "real"
 BAGS = REAL / "bags"

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from stages.calibfile import find_calibration, read_calibration
-from stages.errors import StageError
+from stages.lib.calibfile import find_calibration, read_calibration
+from doughbuild.stage import StageError
 
 EYE_ON_BASE = """\
 parameters:

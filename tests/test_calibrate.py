@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from stages.calibrate import CalibrateParams, angle_deg, calibrate, fit_platform, icp, rotation
-from stages.errors import StageError
+from doughbuild.stage import StageError
 
 CENTER = np.array([0.5, 0.0, 0.02])  # the platform centre, as CalibrateParams assumes
 K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
@@ -246,9 +246,9 @@ def test_camera_without_block_points_fails(scene):
 
 def test_platform_out_of_view_fails(scene):
     block, _, mesh_path, _ = scene
-    elsewhere = CalibrateParams(method="block_mesh", region={"center": (0.5, 0.3), "z_min": -0.02, "z_max": 0.1})
+    elsewhere = CalibrateParams(method="block_mesh", platform={"center": (0.5, 0.3)})
     with pytest.raises(StageError, match=r"camera 'cam0' sees \d+ points of the platform top and \d+ of its outline, "
-                                         r"need ≥ 200 and ≥ 100; check platform_z"):
+                                         r"need ≥ 200 and ≥ 100; check platform"):
         calibrate(block, [mesh_path], elsewhere)
     clouds = dict(block)
     del clouds["cams/cam0/depth"]

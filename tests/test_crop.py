@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from stages.crop import CropParams, crop
-from stages.errors import StageError
+from doughbuild.stage import StageError
 
 
 def grid_cloud():
@@ -20,7 +20,7 @@ def grid_cloud():
 
 def test_keeps_exactly_the_box_and_the_rows_with_it():
     cloud = grid_cloud()
-    params = CropParams(center=(0.45, 0.0), size=(0.1, 0.06), z_min=0.0, z_max=0.05)
+    params = CropParams(platform={"center": (0.45, 0.0), "size": (0.1, 0.06)}, z_min=0.0, z_max=0.05)
     out = crop(cloud, params)
     p = out["points"]
     assert np.all(np.abs(p[:, 0] - 0.45) <= 0.05 + 1e-6) and np.all(np.abs(p[:, 1]) <= 0.03 + 1e-6)
@@ -28,7 +28,7 @@ def test_keeps_exactly_the_box_and_the_rows_with_it():
     # float32 lattice values on the boundary may fall either side; count the interior.
     inner = np.all(np.abs(cloud["points"] - [0.45, 0, 0.025]) < [0.0495, 0.0295, 0.0245], axis=1)
     assert inner.sum() <= len(p) <= 11 * 7 * 6
-    keep = params.contains(cloud["points"].astype(np.float64))
+    keep = params.platform.box(params.z_min, params.z_max).contains(cloud["points"].astype(np.float64))
     assert np.array_equal(out["colors"], cloud["colors"][keep])
     assert np.array_equal(out["camera"], cloud["camera"][keep])
     assert out["points"].dtype == np.float32 and out["camera"].dtype == np.int16
@@ -37,8 +37,8 @@ def test_keeps_exactly_the_box_and_the_rows_with_it():
 
 def test_too_few_points_names_the_step_and_counts():
     cloud = grid_cloud()
-    with pytest.raises(StageError, match=r"crop: \d+ of \d+ points kept, need ≥ 200"):
-        crop(cloud, CropParams(size=(0.01, 0.01)))
+    with pytest.raises(StageError, match=r"\d+ of \d+ points kept, need ≥ 200"):
+        crop(cloud, CropParams(platform={"size": (0.01, 0.01)}))
 
 
 def test_unknown_parameter_is_rejected():

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from stages.cloud import in_footprint
-from stages.errors import StageError
+from stages.lib.cloud import in_footprint
+from doughbuild.stage import StageError
 from stages.floor import FloorParams, floor
 
 # An L-shaped footprint: a 6 x 6 cm square with a 3 x 3 cm notch, area 27 cm².
@@ -35,7 +35,7 @@ def l_shell(spacing=0.0008, height=0.015, plane_z=0.003, seed=0):
 
 def test_fills_the_l_shaped_footprint():
     shell = l_shell()
-    out = floor(shell, FloorParams(plane_z=0.003, inset=0))
+    out = floor(shell, FloorParams(platform={"top_z": 0.003}, inset=0))
     area = out["attrs"]["footprint_area_m2"]
     assert abs(area - L_AREA) / L_AREA < 0.06
     grid, origin, res = out["footprint"], out["footprint_origin"], float(out["footprint_resolution"])
@@ -55,7 +55,7 @@ def test_fills_the_l_shaped_footprint():
 
 
 def test_no_gaps_in_the_floor():
-    out = floor(l_shell(), FloorParams(plane_z=0.003, inset=0))
+    out = floor(l_shell(), FloorParams(platform={"top_z": 0.003}, inset=0))
     # Every point of the true L is within about a spacing of a floor point.
     rng = np.random.default_rng(1)
     probes = rng.uniform(0.002, 0.058, size=(5000, 2))

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from stages.errors import StageError
+from doughbuild.stage import StageError
 from stages.fps import FpsParams, fps_shell, fps_volume
 
 
@@ -37,12 +37,12 @@ def test_deterministic_and_volume_alike():
 
 
 def test_too_few_points():
-    with pytest.raises(StageError, match=r"fps_shell: 1000 points, need ≥ 1024"):
+    with pytest.raises(StageError, match=r"1000 points, need ≥ 1024"):
         fps_shell(cloud(1000), FpsParams())
 
 
 def test_too_few_distinct_points():
     c = cloud(600)
     c["points"] = np.repeat(c["points"], 2, axis=0)
-    with pytest.raises(StageError, match=r"fps_volume: only \d+ distinct points among 1200, need ≥ 1024"):
+    with pytest.raises(StageError, match=r"only \d+ distinct points among 1200, need ≥ 1024"):
         fps_volume(c, FpsParams())

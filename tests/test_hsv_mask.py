@@ -2,7 +2,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stages.errors import StageError
+from doughbuild.stage import StageError
 from stages.hsv_mask import HsvParams, hsv_mask, hsv_of
 
 
@@ -47,5 +47,5 @@ def test_bounds_are_validated():
 
 
 def test_too_few_points():
-    with pytest.raises(StageError, match=r"hsv_mask: 0 of 300 points kept, need ≥ 200"):
+    with pytest.raises(StageError, match=r"0 of 300 points kept, need ≥ 200"):
         hsv_mask(cloud_of([GREY, WHITE, RED]), HsvParams())

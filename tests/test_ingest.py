@@ -13,11 +13,11 @@ import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from stages.camera import deproject
-from stages.errors import StageError
+from stages.lib.camera import deproject
+from doughbuild.stage import StageError
 from stages.ingest import IngestParams, ingest, ingest_block
-from stages.recording import RecordingSpec
-from stages.bagio import bag_summary
+from stages.lib.recording import RecordingSpec
+from stages.lib.bagio import bag_summary
 from tests.test_bagio import REAL, Msgs, write_bag
 
 TUM = REAL / "rgbd" / "tum"
@@ -266,7 +266,7 @@ def test_tum_frame_deprojects_like_open3d():
 
 def rig_recording_spec() -> RecordingSpec:
     """The rig's RECORDING_SPEC facts in this project's recording schema."""
-    from doughbuild.rig import RECORDING_SPEC as rig
+    from doughrig import RECORDING_SPEC as rig
     cams = [{"name": name, "kind": c["mount"], "color": c["color_topic"], "depth": c["depth_topic"],
              "camera_info": c["color_info_topic"], "depth_scale": c["depth_scale_m"], "depth_range": c["depth_range_m"]}
             for name, c in rig["cameras"].items()]
@@ -281,7 +281,7 @@ def rig_recording_spec() -> RecordingSpec:
 
 @functools.lru_cache(maxsize=None)
 def _simulate(root: Path) -> dict:
-    from doughbuild.rig import simulate
+    from doughrig import simulate
     return simulate(root, episodes=2, seed=1, resolution=(96, 72), fps=RIG_FPS)
 
 
@@ -314,7 +314,7 @@ def test_rig_frames_deproject_onto_the_true_dough(rig):
     (static calibration; tf at the frame stamp for wrist cameras, across pc2's clock offset)
     put the dough where the ground truth has it. The true extrinsics replace the published
     ones (which carry injected 5-15 mm errors) so that millimetres mean something."""
-    from doughbuild.rig import PLATFORM
+    from doughrig import PLATFORM
     from stages.keyframes import KeyframeParams, keyframes
     root, summary = rig
     spec_ = rig_recording_spec()

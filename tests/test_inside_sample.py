@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from stages.errors import StageError
+from doughbuild.stage import StageError
 from stages.inside_sample import InsideParams, inside_sample
 
 
@@ -50,5 +50,5 @@ def test_seeded_and_deterministic():
 
 
 def test_too_few_inside():
-    with pytest.raises(StageError, match=r"inside_sample: \d+ of 100 points kept, need ≥ 200"):
+    with pytest.raises(StageError, match=r"\d+ of 100 points kept, need ≥ 200"):
         inside_sample(as_artifact(trimesh.creation.box((0.04, 0.03, 0.02))), InsideParams(n_samples=100), seed=0)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from stages.errors import StageError
+from doughbuild.stage import StageError
 from stages.keyframes import KeyframeParams, detect_grasps, keyframes
-from stages.recording import RecordingSpec
+from stages.lib.recording import RecordingSpec
 from tests.test_bagio import EMPTY, Msgs, write_bag
 from tests.test_ingest import rig_episode, rig_recording_spec, simulated_rig
 
@@ -206,7 +206,7 @@ def test_detect_grasps_rejects_slow_creep():
 
 
 def test_rig_episodes_match_ground_truth(tmp_path_factory):
-    from doughbuild.rig.trajectory import HOVER_S
+    from doughrig.trajectory import HOVER_S
     root, summary = simulated_rig(tmp_path_factory)
     params = KeyframeParams(recording=rig_recording_spec())
     for i in range(len(summary["episodes"])):

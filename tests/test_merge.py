@@ -5,8 +5,8 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from stages.camera import deproject
-from stages.errors import StageError
+from stages.lib.camera import deproject
+from doughbuild.stage import StageError
 from stages.merge import MergeParams, merge
 
 TUM = Path(__file__).resolve().parents[1] / ".." / "shared" / "real" / "rgbd" / "tum"

@@ -4,7 +4,7 @@ import point_cloud_utils as pcu
 import pytest
 import trimesh
 
-from stages.errors import StageError
+from doughbuild.stage import StageError
 from stages.mesh import MeshParams, mesh
 
 
@@ -50,7 +50,7 @@ def test_alpha_schedule_rejects_the_hollow_skin_then_accepts():
 
 def test_fallback_order_and_failure_lists_every_attempt():
     params = MeshParams(methods=["alpha", "poisson"], alphas=[0.004], max_cloud_to_mesh=1e-6, spacing_allowance=1e-4)
-    expected = r"mesh: no reconstruction of 1024 points accepted \(alpha 0.004: .*; poisson 6: .*\)"
+    expected = r"no reconstruction of 1024 points accepted \(alpha 0.004: .*; poisson 6: .*\)"
     with pytest.raises(StageError, match=expected):
         mesh(shell(SPHERE), params)
     out = mesh(shell(SPHERE), MeshParams(methods=["alpha", "poisson"], alphas=[0.004]))
@@ -104,7 +104,7 @@ def test_poisson_with_cameras_records_it_and_keeps_the_volume():
 def test_camera_indices_beyond_the_viewpoints_are_a_clear_error():
     cloud, _ = seen_by_cameras(SLAB)
     cloud["camera"][0] = 7
-    with pytest.raises(StageError, match=r"mesh: 'camera' must be \(4096,\) indices into the 4 viewpoints"):
+    with pytest.raises(StageError, match=r"'camera' must be \(4096,\) indices into the 4 viewpoints"):
         mesh(cloud, MeshParams())
 
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from stages.errors import StageError
+from doughbuild.stage import StageError
 from stages.outliers import OutlierParams, outliers
 
 
@@ -43,5 +43,5 @@ def test_deterministic():
 
 def test_too_few_points():
     cloud, _ = noisy_sphere(n=150, n_far=0)
-    with pytest.raises(StageError, match=r"outliers: \d+ of 150 points kept, need ≥ 200"):
+    with pytest.raises(StageError, match=r"\d+ of 150 points kept, need ≥ 200"):
         outliers(cloud, OutlierParams())

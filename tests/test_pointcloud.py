@@ -2,7 +2,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from stages.errors import StageError
+from doughbuild.stage import StageError
 from stages.pointcloud import PointcloudParams, pointcloud
 
 PARTITION = {"session": "s1", "episode": "ep_7", "state": "003"}

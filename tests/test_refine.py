@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from stages.errors import StageError
+from doughbuild.stage import StageError
 from stages.refine import RefineParams, refine
 
 # A 4 x 2 cm footprint on a 1 mm grid whose cell (0, 0) starts at (0.01, 0.02).
@@ -47,5 +47,5 @@ def test_disabled_passes_through():
 
 def test_too_few_points():
     cloud = {"points": np.full((500, 3), 0.5, np.float32), "attrs": {}}
-    with pytest.raises(StageError, match=r"refine: 0 of 500 points kept, need ≥ 200"):
+    with pytest.raises(StageError, match=r"0 of 500 points kept, need ≥ 200"):
         refine(cloud, FLOOR, RefineParams())

@@ -13,9 +13,9 @@ from rosbags.typesys import Stores, get_typestore
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from doughbuild.rig import RECORDING_SPEC, simulate
-from doughbuild.rig.grasps import finger_region
-from doughbuild.rig.spec import (CAMERA_BAG, CAMERAS, DOUGH_HSV, PC2_CLOCK_OFFSET_S, STATIC_CAMERAS, bag_topics,
+from doughrig import RECORDING_SPEC, simulate
+from doughrig.grasps import finger_region
+from doughrig.spec import (CAMERA_BAG, CAMERAS, DOUGH_HSV, PC2_CLOCK_OFFSET_S, STATIC_CAMERAS, bag_topics,
                                  camera_topics)
 
 ARGS = dict(episodes=1, sessions=1, seed=3, resolution=(96, 72), fps=2.0, grasps=(3, 3))

@@ -5,11 +5,11 @@ import pytest
 from scipy import ndimage
 from scipy.spatial import ConvexHull
 
-from doughbuild.rig import deform, dough, grasps, kinematics, shapes
-from doughbuild.rig.geometry import make_T, rot_z
-from doughbuild.rig.noise import CameraNoise, NoiseModel, noisy_colour, noisy_depth
-from doughbuild.rig.scene import FINGER_RADIUS, MAX_FINGER_WIDTH, block_mesh
-from doughbuild.rig.spec import PLATFORM
+from doughrig import deform, dough, grasps, kinematics, shapes
+from doughrig.geometry import make_T, rot_z
+from doughrig.noise import CameraNoise, NoiseModel, noisy_colour, noisy_depth
+from doughrig.scene import FINGER_RADIUS, MAX_FINGER_WIDTH, block_mesh
+from doughrig.spec import PLATFORM
 
 GRID = dough.platform_grid()
 

@@ -26,7 +26,7 @@ PARTITION = {"session": "robocook", "episode": "alphabet_B_000", "state": "000"}
 # RoboCook's platform: their cloud is cropped to x 0.35–0.50, y -0.15–0; the table top is
 # at about 3 mm. The dough is beige to pink (hue 172–40, wrapping through red); the table
 # is violet-grey (hue 150–170). S ≥ 20 drops greys whose hue is noise, V ≥ 60 deep shadow.
-CROP = CropParams(center=(0.425, -0.075), size=(0.15, 0.15), z_min=0.0, z_max=0.1)
+CROP = CropParams(platform={"center": (0.425, -0.075), "size": (0.15, 0.15)}, z_min=0.0, z_max=0.1)
 BEIGE = HsvParams(low=(172, 20, 60), high=(40, 255, 255))
 
 
@@ -38,7 +38,7 @@ def run_chain():
     cloud = pointcloud([str(CAPTURE / "000_raw.ply")], PARTITION, PointcloudParams())
     surface = outliers(hsv_mask(crop(cloud, CROP), BEIGE), OutlierParams())
     shell = fps_shell(surface, FpsParams())
-    floored = floor(shell, FloorParams(plane_z=0.003))
+    floored = floor(shell, FloorParams(platform={"top_z": 0.003}))
     surface_mesh = mesh(floored, MeshParams(), seed=11)
     dense = refine(inside_sample(surface_mesh, InsideParams(), seed=12), floored, RefineParams())
     return cloud, surface, shell, surface_mesh, dense, fps_volume(dense, FpsParams())

@@ -53,11 +53,18 @@ def test_describe_reads_the_signature(pkg):
 
     (pkg / "p.py").write_text(textwrap.dedent("""
         from pydantic import BaseModel
-        class P(BaseModel):
+        from doughbuild.stage import StageParams
+        class P(StageParams):
+            a: int = 1
+        class Loose(BaseModel):
             a: int = 1
         def f(cloud: dict, other: dict = None, *, params: P, seed: int = 0) -> dict:
             return {}
         def g(cloud, params):
+            return {}
+        def loose(cloud, params: Loose):
+            return {}
+        def typo(cloud: "Dikt", params: P):
             return {}
     """))
     d = stageapi.describe("mypkg.p:f")
@@ -67,3 +74,8 @@ def test_describe_reads_the_signature(pkg):
         stageapi.describe("mypkg.p:g")
     with pytest.raises(stageapi.StageLoadError, match="has no function 'h'"):
         stageapi.describe("mypkg.p:h")
+    with pytest.raises(stageapi.StageLoadError, match="Loose allows unknown keys"):
+        stageapi.describe("mypkg.p:loose")
+    # A broken annotation is reported as what it is, not as a missing params model.
+    with pytest.raises(stageapi.StageLoadError, match="NameError: name 'Dikt' is not defined"):
+        stageapi.describe("mypkg.p:typo")

@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 # Valid depth per camera model (datasheet ideal ranges): the thesis rig uses D435i for the
 # static and D405 for the wrist cameras.
-DEPTH_RANGE_BY_KIND = {"static": (0.3, 3.0), "wrist": (0.07, 0.5)}
+from stages.lib.depth import DEPTH_RANGE as DEPTH_RANGE_BY_KIND
 
 
 class CameraSpec(BaseModel):

@@ -20,7 +20,7 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
 
-from stages.errors import StageError
+from doughbuild.stage import StageError
 
 TRANSFORM_FIELDS = ("x", "y", "z", "qx", "qy", "qz", "qw")
 # Every state re-reads the session's calibration files; libyaml parses them ~10x faster.

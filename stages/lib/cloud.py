@@ -1,4 +1,4 @@
-"""What the point-cloud stages share: the artifact layout, the parameter base class,
+"""What the point-cloud stages share: the artifact layout,
 subsetting that keeps the per-point arrays together, and the too-few-points failure.
 
 A cloud artifact holds `points` (N,3) float32 metres in the robot base frame and,
@@ -8,28 +8,21 @@ frame, indexed by `camera` (it orients the surface normals for meshing). `camera
 `viewpoints` survive FPS and the floor, whose points have camera -1."""
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
 from scipy.spatial import cKDTree
 
-from stages.errors import StageError
+from doughbuild.stage import StageError
 
 PER_POINT = ("points", "colors", "camera")
 PER_CLOUD = ("viewpoints",)  # carried unchanged by any subset
 
 
-class StageParams(BaseModel):
-    """Base of every parameter model: unknown keys in a config are errors, not ignored."""
-
-    model_config = ConfigDict(extra="forbid")
-
-
-def points_of(artifact: dict, step: str) -> np.ndarray:
+def points_of(artifact: dict) -> np.ndarray:
     """The artifact's (N,3) points, checked, as stored (no copy)."""
     if "points" not in artifact:
-        raise StageError(f"{step}: input has no 'points' array (has {sorted(k for k in artifact if k != 'attrs')})")
+        raise StageError(f"input has no 'points' array (has {sorted(k for k in artifact if k != 'attrs')})")
     points = np.asarray(artifact["points"])
     if points.ndim != 2 or points.shape[1] != 3:
-        raise StageError(f"{step}: 'points' must be (N,3), got {points.shape}")
+        raise StageError(f"'points' must be (N,3), got {points.shape}")
     return points
 
 
@@ -65,10 +58,10 @@ def cloud_arrays(points: np.ndarray, colors: np.ndarray, camera: np.ndarray,
     return out
 
 
-def require(step: str, kept: int, total: int, need: int) -> None:
+def require(kept: int, total: int, need: int) -> None:
     """Fail the state when a step leaves fewer points than the next steps need."""
     if kept < need:
-        raise StageError(f"{step}: {kept} of {total} points kept, need ≥ {need}")
+        raise StageError(f"{kept} of {total} points kept, need ≥ {need}")
 
 
 def open3d():

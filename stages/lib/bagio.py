@@ -27,7 +27,7 @@ from rosbags.rosbag1.reader import decompressors as ROS1_DECOMPRESSORS
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from scipy.spatial.transform import Rotation
 
-from stages.errors import StageError
+from doughbuild.stage import StageError
 
 # Types for bags that carry no (or unparsable) message definitions. rosbags' Noetic store
 # has neither tf message; both are a list of TransformStamped.

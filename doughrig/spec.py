@@ -1,6 +1,6 @@
 """What the simulated rig records: the facts a pipeline.yaml "recording" section
 states about it.  ``RECORDING_SPEC`` mirrors that section; everything else in
-``doughbuild.rig`` imports its names from here, so the rig and the generated
+``doughrig`` imports its names from here, so the rig and the generated
 pipeline.yaml cannot disagree.
 
 Clock convention: pc1 (robot state + cam1..cam3) is the reference clock.  pc2's

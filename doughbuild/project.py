@@ -1,0 +1,84 @@
+"""A loaded project: the pipeline, its store, partitions and planner, and the build run
+under the store's lease. The CLI is a thin layer over this module; scripts may use it too."""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from pathlib import Path
+
+from .config import load
+from .keys import StatCache
+from .lock import Lease
+from .partitions import discover
+from .plan import Planner, render_plan
+from .run import BuildResult, Reporter, build as run_build, make_executor
+from .store import Store
+
+
+class Project:
+    """A loaded pipeline with its store, partitions and a planner."""
+
+    def __init__(self, pipeline_path: Path, episodes: str | None = None, sets: list[str] | None = None):
+        self.pipeline = load(pipeline_path)
+        self.store = Store(self.pipeline.store_path)
+        self.statcache = StatCache(self.store.root / "statcache.json")
+        self.parts = discover(self.pipeline, episodes)
+        self.sets = sets or []
+        self.extra = review_overrides(self.pipeline)
+
+    def planner(self) -> Planner:
+        return Planner(self.pipeline, self.store, self.parts, self.sets, self.extra, self.statcache)
+
+    def lease(self, command: str) -> Lease:
+        return Lease(self.store.root, command)
+
+
+def review_overrides(pipeline) -> list:
+    from .review import overrides
+
+    return overrides(pipeline)
+
+
+def build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, progress: bool,
+                 make_reporter=None, say=print):
+    """Plan, then build what is stale; the caller holds the lease. (result, early cutoffs)."""
+    proj.store.reload_if_changed()  # another build may have committed while we waited
+    proj.store.clear_staging()  # leftovers of a killed build; nothing references them
+    started = time.time()
+    initial = proj.planner().plan()
+    totals = Counter(d.stage for d in initial if d.status in ("stale", "pending"))
+    if show_plan:
+        say("\n".join(render_plan(initial)))
+    if not totals:  # nothing stale: the plan already is the result
+        res = BuildResult(fresh=sum(d.status == "fresh" for d in initial),
+                          skipped=[d for d in initial if d.status == "blocked"], seconds=time.time() - started)
+    else:
+        reporter = make_reporter(dict(totals)) if progress else Reporter()
+        executor = make_executor(scheduler, jobs)
+        try:
+            res = run_build(proj.planner(), executor, reporter)
+        finally:
+            executor.close()
+            reporter.close()
+        proj.store.clear_staging()  # what workers that died mid-write left (live writers' dirs are spared)
+    proj.statcache.save()
+    # Early cutoff: units that waited on an upstream rebuild and then turned out fresh.
+    waited = {(d.stage, d.partition) for d in initial if d.status == "pending" and d.scope.state != "*"}
+    touched = {(d.stage, d.partition) for d in res.built + res.restored + res.skipped} | \
+        {(d.stage, d.partition) for d, _ in res.failed}
+    return res, len(waited - touched)
+
+
+def can_write(proj) -> bool:
+    return not (proj.store.root / "lock.json").exists()
+
+
+def quality_flags(store: Store) -> list[dict]:
+    """Flags raised by current artifacts (e.g. the qa stage); only flagged ones are opened."""
+    out = []
+    flagged = sorted((sp, ref) for sp, ref in store.refs.items() if ref.status == "ok" and ref.flags)
+    for (stage, part), ref in flagged:  # sort the few flagged, not all 10^5 refs
+        for f in store.provenance(stage, ref.key).get("metrics", {}).get("flags", []):
+            out.append({"stage": stage, "partition": part, **f})
+    return out
