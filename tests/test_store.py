@@ -173,3 +173,36 @@ def test_a_damaged_refs_snapshot_is_ignored(tmp_path, monkeypatch):
     Store(tmp_path / "s.zarr")
     s.snapshot_path.write_bytes(b"\x00garbage")
     assert _refs(Store(tmp_path / "s.zarr")) == _refs(s)
+
+
+def _unit(**kw):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(**{"stage": "st", "partition": "e1/0", "key": "k", "code": "c", "params_digest": "p",
+                              "inputs": {"read": "d"}, "overrides": {"v": "--set"}, **kw})
+
+
+def test_ref_of_a_unit_keeps_partition_names_and_counts_flags():
+    from doughbuild.store import Ref
+
+    r = Ref.of(_unit(), "ok", digest="dg", partitions=[0, "1"], flags=[{"kind": "dark"}, {"kind": "blur"}],
+               seconds=1.234567)
+    assert r == Ref(stage="st", partition="e1/0", key="k", status="ok", digest="dg", code="c", params="p",
+                    inputs={"read": "d"}, overrides={"v": "--set"}, partitions=["0", "1"], flags=2, seconds=1.2346)
+    assert Ref.of(_unit(), "ok", flags=3).flags == 3  # a count, as a worker reports it
+    bare = Ref.of(_unit(), "failed", partitions=[], flags=[], error="boom")
+    assert (bare.partitions, bare.flags, bare.seconds, bare.digest, bare.error) == ([], None, None, None, "boom")
+    assert Ref.of(_unit(), "ok", flags=0).flags is None and Ref.of(_unit(), "ok").partitions is None
+
+
+def test_a_ref_marked_corrupt_keeps_what_it_names_and_is_stamped_again(tmp_path):
+    from doughbuild.store import Ref
+
+    s = Store(tmp_path / "s.zarr")
+    ok = Ref.of(_unit(), "ok", digest="dg")
+    s.commit_ref(ok)
+    bad = ok.as_corrupt("digest 1 != recorded 2")
+    assert (bad.status, bad.error, bad.time, bad.key, bad.digest) == ("corrupt", "digest 1 != recorded 2", 0.0, "k", "dg")
+    assert ok.status == "ok" and ok.time > 0  # the original is untouched
+    s.commit_ref(bad)
+    assert Store(tmp_path / "s.zarr").refs[("st", "e1/0")].status == "corrupt" and bad.time > 0
