@@ -3,7 +3,6 @@ on the simulated rig against its ground truth, and deprojection against Open3D."
 
 from __future__ import annotations
 
-import functools
 import json
 from pathlib import Path
 
@@ -18,10 +17,10 @@ from doughbuild.stage import StageError
 from stages.ingest import IngestParams, ingest, ingest_block
 from stages.lib.recording import RecordingSpec
 from stages.lib.bagio import bag_summary
-from tests.test_bagio import REAL, Msgs, write_bag
+from tests.support.bags import REAL, REALSENSE, Msgs, write_bag
+from tests.support.rig import RIG_FPS, rig_episode, rig_recording_spec, simulated_rig
 
 TUM = REAL / "rgbd" / "tum"
-RIG_FPS = 3.0                # the rig's default image rate
 H, W = 6, 8
 K = np.array([[40.0, 0, 3.5], [0, 41.0, 2.5], [0, 0, 1]])
 FPS = 15.0
@@ -264,44 +263,9 @@ def test_tum_frame_deprojects_like_open3d():
 
 # --- the simulated rig ----------------------------------------------------------------------
 
-def rig_recording_spec() -> RecordingSpec:
-    """The rig's RECORDING_SPEC facts in this project's recording schema."""
-    from doughrig import RECORDING_SPEC as rig
-    cams = [{"name": name, "kind": c["mount"], "color": c["color_topic"], "depth": c["depth_topic"],
-             "camera_info": c["color_info_topic"], "depth_scale": c["depth_scale_m"], "depth_range": c["depth_range_m"]}
-            for name, c in rig["cameras"].items()]
-    r = rig["robot"]
-    robot = {"joint_states": r["joint_states_topic"], "tf": r["tf_topic"], "tf_static": r["tf_static_topic"],
-             "finger_joints": r["finger_joints"], "base_frame": r["base_frame"], "hand_frame": r["hand_frame"],
-             "tcp_frame": r["tcp_frame"]}
-    # the rig states how far each PC's clock runs ahead; the spec wants what to add
-    offsets = {f"{bag}.bag": -b["clock_offset_s"] for bag, b in rig["bags"].items() if b["clock_offset_s"]}
-    return RecordingSpec(cameras=cams, robot=robot, clock_offsets=offsets)
-
-
-@functools.lru_cache(maxsize=None)
-def _simulate(root: Path) -> dict:
-    from doughrig import simulate
-    return simulate(root, episodes=2, seed=1, resolution=(96, 72), fps=RIG_FPS)
-
-
-def simulated_rig(tmp_path_factory) -> tuple[Path, dict]:
-    """Two small episodes of the rig, simulated once per test session (test_keyframes shares them)."""
-    root = tmp_path_factory.getbasetemp() / "rig"
-    return root, _simulate(root)
-
-
 @pytest.fixture(scope="session")
 def rig(tmp_path_factory):
     return simulated_rig(tmp_path_factory)
-
-
-def rig_episode(root: Path, summary: dict, i: int):
-    e = summary["episodes"][i]
-    bags = sorted(str(root / f) for f in e["files"].values())
-    session = next(s for s in summary["sessions"] if s["name"] == e["session"])
-    calibration = sorted(str(root / f) for f in session["calibration"])
-    return e["name"], bags, calibration, np.load(root / e["ground_truth"])
 
 
 def _points_in_base(out, cam, pose):
@@ -360,7 +324,6 @@ def test_rig_block_take(rig):
 def test_realsense_device_bag_stamps_on_another_clock_fail_clearly(tmp_path):
     """rs-record bags stamp images with the device clock (~360 s) but record them from 0 s:
     the frame search reports the gap instead of pairing unrelated times."""
-    from tests.test_bagio import REALSENSE
     write_calibration(tmp_path, "d435", False, [0, 0, 0.5], Rotation.identity())
     cam = {"name": "d435", "color": "/device_0/sensor_1/Color_0/image/data",
            "depth": "/device_0/sensor_0/Depth_0/image/data", "camera_info": "/device_0/sensor_0/Depth_0/info/camera_info",

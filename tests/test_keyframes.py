@@ -12,8 +12,8 @@ from scipy.spatial.transform import Rotation
 from doughbuild.stage import StageError
 from stages.keyframes import KeyframeParams, detect_grasps, keyframes
 from stages.lib.recording import RecordingSpec
-from tests.test_bagio import EMPTY, Msgs, write_bag
-from tests.test_ingest import rig_episode, rig_recording_spec, simulated_rig
+from tests.support.bags import EMPTY, Msgs, write_bag
+from tests.support.rig import rig_episode, rig_recording_spec, simulated_rig
 
 TCP_OFFSET = 0.1034          # panda_hand -> panda_hand_tcp along the hand z axis (URDF)
 ARM = [f"panda_joint{i}" for i in range(1, 8)]

@@ -4,20 +4,9 @@ import os
 import time
 
 from doughbuild.cli import Project
-from doughbuild.run import SyncExecutor, build
 
 from tests.conftest import write_engine_project
-
-
-def run(path, sets=(), episodes=None):
-    proj = Project(path, episodes, list(sets))
-    res = build(proj.planner(), SyncExecutor())
-    proj.statcache.save()
-    return res, proj
-
-
-def built(res):
-    return {(d.stage, d.partition) for d in res.built}
+from tests.support.build import built, run
 
 
 def reasons(path, sets=()):

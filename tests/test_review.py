@@ -5,8 +5,8 @@ import sys
 
 
 from stages.publish import PublishParams, publish
-from tests.test_plan import built, run
-from tests.test_publish import fake_inputs
+from tests.support.build import built, run
+from tests.support.publish import fake_inputs
 
 
 def cli(*args):

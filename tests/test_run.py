@@ -12,7 +12,7 @@ import numpy as np
 
 from doughbuild.store import Store
 from tests.conftest import write_engine_project
-from tests.test_plan import run
+from tests.support.build import run
 
 
 def cli(*args, **kw):

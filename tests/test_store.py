@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from doughbuild.store import Store, StoreError
-from tests.test_plan import built, run
+from tests.support.build import built, run
 
 
 def doughbuild(*args, cwd=None):
