@@ -1,4 +1,5 @@
 import numpy as np
+import pydantic
 import pytest
 from scipy.spatial import cKDTree
 
@@ -37,12 +38,55 @@ def test_deterministic_and_volume_alike():
 
 
 def test_too_few_points():
-    with pytest.raises(StageError, match=r"1000 points, need ≥ 1024"):
+    with pytest.raises(StageError, match=r"1000 points, need ≥ 1024") as error:
         fps_shell(cloud(1000), FpsParams())
+    # The runner prints the pipeline's stage name before it (fps_mesh reuses fps_shell): the
+    # message names the field and the way out, not a function.
+    assert str(error.value) == "1000 points, need ≥ 1024 (n_points; too_few: all would keep them all)"
+
+
+def test_too_few_policy_is_a_documented_parameter():
+    field = FpsParams.model_fields["too_few"]
+    assert field.default == "fail"
+    assert all(word in field.description.lower() for word in ("'fail'", "'all'", "flag", "publish"))
+    with pytest.raises(pydantic.ValidationError):
+        FpsParams(too_few="pad")
+
+
+def test_too_few_all_keeps_every_point_in_input_order_and_flags_it():
+    c = cloud(1000)
+    c["viewpoints"] = np.zeros((1, 3), np.float32)
+    out = fps_shell(c, FpsParams(n_points=4096, too_few="all"), partition={"session": "s", "episode": "e1",
+                                                                           "state": "3"})
+    assert np.array_equal(out["index"], np.arange(1000)) and out["index"].dtype == np.int64
+    assert out["points"].tobytes() == c["points"].tobytes()
+    assert np.array_equal(out["camera"], c["camera"])
+    assert out["attrs"]["points_in"] == out["attrs"]["points_out"] == 1000
+    assert out["attrs"]["flags"] == [{"kind": "fps", "target": "e1/3", "detail": "1000 distinct of 1000 points, "
+                                      "fewer than n_points 4096: kept them all (too_few: all)"}]
+    again = fps_shell(c, FpsParams(n_points=4096, too_few="all"), partition={"episode": "e1", "state": "3"})
+    assert again["points"].tobytes() == out["points"].tobytes()
+
+
+def test_too_few_all_keeps_each_distinct_point_once():
+    c = cloud(600)
+    c["points"] = np.repeat(c["points"], 2, axis=0)  # 1200 rows, 600 distinct: too few for 1024 either way
+    out = fps_volume(c, FpsParams(too_few="all"))
+    assert np.array_equal(out["index"], np.arange(0, 1200, 2))  # first occurrences, input order
+    assert len(np.unique(out["points"], axis=0)) == 600
+    assert out["attrs"]["points_out"] == 600 and out["attrs"]["flags"][0]["kind"] == "fps"
+    assert out["attrs"]["flags"][0]["detail"].startswith("600 distinct of 1200 points")
+
+
+def test_too_few_all_with_enough_points_is_plain_fps():
+    c = cloud()
+    out = fps_shell(c, FpsParams(too_few="all"))
+    assert np.array_equal(out["index"], fps_shell(c, FpsParams())["index"])
+    assert "flags" not in out["attrs"]
 
 
 def test_too_few_distinct_points():
     c = cloud(600)
     c["points"] = np.repeat(c["points"], 2, axis=0)
-    with pytest.raises(StageError, match=r"only \d+ distinct points among 1200, need ≥ 1024"):
+    with pytest.raises(StageError, match=r"^only \d+ distinct points among 1200, need ≥ 1024 \(n_points; too_few"):
         fps_volume(c, FpsParams())
