@@ -10,6 +10,9 @@ Checks (thesis 7.1.3: a human had to look at every mesh; these point at the ones
   mesh       the mesh disagrees with its input cloud (95th-percentile distance), or failed
   failed     a state that failed at some stage (with the stage's message)
 All inputs are read as attrs only (`STAGE#attrs` in pipeline.yaml): no arrays are loaded.
+`mesh` and `retention` are required; `calibrate` and `ingest` are optional: a rig without a
+calibration stage (or without per-camera frames, like a merged-cloud `pointcloud` source)
+leaves them unwired, and those checks are simply not run.
 """
 
 from __future__ import annotations
@@ -33,8 +36,8 @@ def _state(part: str) -> str:
     return part.split("/", 1)[1]
 
 
-def qa(mesh: dict, ingest: dict, retention: dict, calibrate: dict | None, excluded: dict,
-       params: QaParams, partition: dict) -> dict:
+def qa(mesh: dict, retention: dict, excluded: dict, params: QaParams, partition: dict,
+       ingest: dict | None = None, calibrate: dict | None = None) -> dict:
     flags: list[dict] = []
 
     def flag(target, kind, detail):
@@ -56,7 +59,7 @@ def qa(mesh: dict, ingest: dict, retention: dict, calibrate: dict | None, exclud
         n = a["attrs"].get("points_out")
         if n is not None and n < params.min_points:
             flag(p, "retention", f"kept {n} of {a['attrs'].get('points_in', '?')} points (< {params.min_points})")
-    for p, a in sorted(ingest.items()):
+    for p, a in sorted((ingest or {}).items()):
         for cam, s in sorted(a["attrs"].get("skew", {}).items()):
             if abs(s) > params.max_skew:
                 flag(p, "skew", f"{cam} frame {s * 1000:+.0f} ms from the key frame (> {params.max_skew * 1000:.0f} ms)")
@@ -75,7 +78,10 @@ def qa(mesh: dict, ingest: dict, retention: dict, calibrate: dict | None, exclud
     for p, why in sorted(failed.items()):
         flag(p, "failed", why)
     states = sorted(vols, key=lambda p: int(_state(p)) if _state(p).isdigit() else 0)
+    # Which checks ran: no calibration flag without a calibrate input means "not checked".
+    checks = ["volume", "mesh", "retention", "failed"] + ["skew"] * (ingest is not None) + \
+        ["calibration"] * (calibrate is not None)
     return {"volume_m3": np.array([vols[p] for p in states], dtype=np.float64),
             "volume_states": np.array(states, dtype="U64"),
             "attrs": {"flags": flags, "n_flags": len(flags),
-                      "kinds": sorted({f["kind"] for f in flags})}}
+                      "kinds": sorted({f["kind"] for f in flags}), "checks": sorted(checks)}}
