@@ -336,10 +336,16 @@ def publish(pipeline: Path = PIPELINE_OPT, name: str = typer.Option("dough", "--
             out: Optional[Path] = typer.Option(None, "--out", help="Default: artifacts/published next to the store."),
             jobs: int = typer.Option(1, "--jobs", "-j"), scheduler: str = typer.Option("processes", "--scheduler"),
             json_out: bool = typer.Option(False, "--json"), quiet: bool = typer.Option(False, "--quiet", "-q"),
-            no_wait: bool = typer.Option(False, "--no-wait")):
+            no_wait: bool = typer.Option(False, "--no-wait"),
+            allow_partial: bool = typer.Option(False, "--allow-partial", help="Publish and move `latest` even "
+                                               "when units the dataset depends on failed; their episodes are listed.")):
     """Bring the dataset stage up to date, then write artifacts/published/NAME/vN.zarr and move `latest`.
 
-    Unchanged inputs create no new version. Older versions stay until removed."""
+    While a unit the dataset depends on has failed, nothing is published and `latest` stays
+    (exit 1), unless --allow-partial, or the failed episode or state is rejected in
+    reviews.yaml. An unchanged dataset creates no version; one equal to an older version
+    points `latest` back at it. Older versions stay until removed."""
+    from .project import publish_blockers
     from .publish import export, lineage
 
     if stage not in load(pipeline).spec.stages:
@@ -347,25 +353,40 @@ def publish(pipeline: Path = PIPELINE_OPT, name: str = typer.Option("dough", "--
     proj = Project(pipeline)
     lease = proj.lease("publish")
     lease.acquire(wait=not no_wait, say=err)
+    path, outcome, blockers = None, "withheld", []
     try:
         res, _ = build_locked(proj, jobs, scheduler, show_plan=False, progress=not quiet and not json_out,
                               make_reporter=RichReporter, say=err)
         ref = proj.store.refs.get((stage, "all"))
-        if ref is None or ref.status != "ok":
-            why = ref.error if ref is not None else "it was not built"
-            err(f"error: stage '{stage}' has no output to publish: {why}")
-            raise typer.Exit(EXIT_FAILED)
-        dest = out or (proj.store.root.parent / "published")
-        path, created = export(proj.store, stage, ref.key, dest / name, lineage(proj.store, proj.pipeline, stage))
+        blockers = publish_blockers(proj, stage)
+        if ref is not None and ref.status == "ok" and (allow_partial or not blockers):
+            dest = out or (proj.store.root.parent / "published")
+            path, outcome = export(proj.store, stage, ref.key, dest / name,
+                                   lineage(proj.store, proj.pipeline, stage), ref.digest)
     finally:
         lease.release()
-    info = {"path": str(path), "created": created, "build": res.to_json()}
+    left_out = sorted({b["of"] for b in blockers})
+    info = {"path": str(path) if path else None, "created": outcome == "created", "outcome": outcome,
+            "left_out": left_out, "failed_units": blockers, "build": res.to_json()}
     if json_out:
         typer.echo(json.dumps(info))
     else:
         _print_build(res, False, 0)
-        typer.echo(f"{'published' if created else 'unchanged, still'} {path}")
-    if res.failed:
+        for b in blockers[:10]:
+            typer.echo(f"  failed: {b['stage']} {b['partition']}: {b['error']}")
+        if len(blockers) > 10:
+            typer.echo(f"  ... and {len(blockers) - 10} more failed units")
+        if path is None and ref is not None and ref.status == "ok":
+            typer.echo(f"not published: {len(blockers)} units the dataset depends on failed (leaving out "
+                       f"{', '.join(left_out) or 'all'}); `latest` is unchanged. Fix them, reject them in "
+                       "reviews.yaml (doughbuild review EPISODE reject), or publish with --allow-partial.")
+        elif path is None:
+            why = ref.error if ref is not None else "it was not built"
+            typer.echo(f"not published: stage '{stage}' has no output: {why}")
+        else:
+            verb = {"created": "published", "unchanged": "unchanged, still", "reverted": "unchanged dataset: latest points back at"}
+            typer.echo(f"{verb[outcome]} {path}" + (f" (left out: {', '.join(left_out)})" if left_out else ""))
+    if res.failed or path is None or blockers:
         raise typer.Exit(EXIT_FAILED)
 
 
@@ -447,7 +468,7 @@ def demo(dir: Path = typer.Argument(Path("demo"), help="Demo folder (default ./d
     shutil.copyfile(template, dir / "pipeline.yaml")
     try:
         publish(pipeline=dir / "pipeline.yaml", name="dough", stage="publish", out=None, jobs=jobs,
-                scheduler="processes", json_out=False, quiet=False, no_wait=False)
+                scheduler="processes", json_out=False, quiet=False, no_wait=False, allow_partial=False)
     finally:
         p = dir / "pipeline.yaml"
         typer.echo(f"next: doughbuild status -p {p} | doughbuild report -p {p} --out {dir / 'report'} | "

@@ -82,3 +82,36 @@ def quality_flags(store: Store) -> list[dict]:
         for f in store.provenance(stage, ref.key).get("metrics", {}).get("flags", []):
             out.append({"stage": stage, "partition": part, **f})
     return out
+
+
+def upstream(pipeline, stage: str) -> set[str]:
+    """Every stage that `stage` reads, directly or not."""
+    seen: set[str] = set()
+    todo = list(pipeline.deps[stage])
+    while todo:
+        st = todo.pop()
+        if st not in seen:
+            seen.add(st)
+            todo.extend(pipeline.deps[st])
+    return seen
+
+
+def publish_blockers(proj: Project, stage: str) -> list[dict]:
+    """{stage, partition, of, error} for each failed unit the dataset stage depends on, except
+    those a review rejected (reviews.yaml: the episode or state is left out on purpose);
+    `of` is the episode (or session) it takes out of the dataset. Blocked units below a
+    failure are not listed: the failure is their cause."""
+    decisions = proj.planner().plan()
+    wanted = upstream(proj.pipeline, stage)
+    rejected = next((d.params or {} for d in decisions if d.stage == stage), {}).get("rejected", {})
+    out = []
+    for d in decisions:
+        if d.stage not in wanted or d.reason is None or d.reason.kind != "failed":
+            continue
+        ep, state = d.scope.episode, d.scope.state
+        if ep is not None and (ep in rejected or (state is not None and f"{ep}/{state}" in rejected)):
+            continue
+        ref = proj.store.refs.get((d.stage, d.partition))
+        out.append({"stage": d.stage, "partition": d.partition, "of": ep or d.scope.session or d.partition,
+                    "error": ref.error if ref is not None and ref.error else d.reason.detail})
+    return out

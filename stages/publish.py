@@ -52,6 +52,16 @@ def _unit(name: str, seed: int) -> float:
     return xxhash.xxh64_intdigest(f"{seed}:{name}".encode()) / 2**64
 
 
+def _excluded(left_out: dict[str, str]) -> dict:
+    """What was left out, each episode once: an episode left out whole is listed alone (not
+    also its states); `episodes` counts every episode that lost anything."""
+    whole = {k for k in left_out if "/" not in k}
+    why = {k: v for k, v in sorted(left_out.items()) if "/" not in k or k.split("/", 1)[0] not in whole}
+    states = sum("/" in k for k in why)
+    return {"count": len(why), "episodes": len({k.split("/", 1)[0] for k in why}), "whole_episodes": len(whole),
+            "states": states, "why": why}
+
+
 def publish(keyframes: dict, shell: dict, volumetric: dict, dense: dict, excluded: dict,
             params: PublishParams, qa: dict | None = None) -> dict:
     left_out: dict[str, str] = {}
@@ -134,7 +144,7 @@ def publish(keyframes: dict, shell: dict, volumetric: dict, dense: dict, exclude
                   "gripper": {**GRIPPER_FRAME, **params.gripper.model_dump(mode="json")}, "action_layout": ACTION_LAYOUT,
                   "split_mode": params.split, "test_fraction": params.test_fraction,
                   "n_states": S, "n_episodes": len(names), "n_transitions": int(has_action.sum()),
-                  "excluded": {"count": len(left_out), "why": dict(sorted(left_out.items()))},
+                  "excluded": _excluded(left_out),
                   "qa_flags": [f for ep in sorted(qa or {}) for f in qa[ep]["attrs"].get("flags", [])],
                   "dims": {name: list(dims) for name, dims in ARRAYS.items()}},
     }

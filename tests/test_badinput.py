@@ -57,6 +57,14 @@ def test_bad_recordings_fail_alone(demo_dir, tmp_path):
                          capture_output=True, text=True, timeout=900)
     assert "Traceback" not in out.stderr
     res = json.loads(out.stdout)
+    # Failed units the dataset depends on: nothing is published, `latest` does not move.
+    assert out.returncode == 1 and res["path"] is None and res["outcome"] == "withheld"
+    assert not (d / "artifacts" / "published" / "dough" / "latest").exists()
+    assert set(res["left_out"]) == {"s00_trunc", "s00_missing", "s00_empty", "s00_offcrop", "s01"}  # s01: a session
+    out = subprocess.run([sys.executable, "-m", "doughbuild.cli", "publish", "--json", "-q", "--allow-partial",
+                          "-p", str(p)], capture_output=True, text=True, timeout=900)
+    partial = json.loads(out.stdout)
+    assert out.returncode == 1 and partial["outcome"] == "created" and partial["left_out"] == res["left_out"]
     errors = {(f["stage"], f["partition"]): f["error"] for f in res["build"]["failures"]}
     by_part = {p: e for (_, p), e in errors.items()}
 
@@ -71,7 +79,7 @@ def test_bad_recordings_fail_alone(demo_dir, tmp_path):
 
     import zarr
 
-    g = zarr.open_group(res["path"], mode="r")
+    g = zarr.open_group(partial["path"], mode="r")
     assert list(g["meta/episode_name"][:]) == [good]
     why = g.attrs["excluded"]["why"]
     assert "s01_e000" in " ".join(why) and "s00_trunc" in " ".join(why)

@@ -81,7 +81,7 @@ def test_inspect_writes_nonblank_pngs(demo_dir, tmp_path):
     out = cli(demo_dir, "inspect", "s00_e000", "--state", "1", "--out", str(tmp_path), "--json", check=True)
     files = json.loads(out.stdout)
     names = {p.split("/")[-1] for p in files}
-    assert {"s00_e000_width.png", "s00_e000_skew.png", "s00_e000_1_a_merge_hand_eye.png",
+    assert {"s00_e000_width.png", "s00_e000_skew.png", "s00_e000_1_a_merge_without_calibrate.png",
             "s00_e000_1_c_crop.png", "s00_e000_1_f_fps_shell.png"} <= names
     import matplotlib.image as mpimg
 

@@ -26,7 +26,7 @@ def test_layout_actions_and_gaps():
     assert np.isnan(out["data/action"][3]).all() and np.isnan(out["data/action"][5]).all()
     np.testing.assert_array_equal(out["data/action"][0], kf["s00_e000"]["actions"][0])
     assert out["dense/offsets"][-1] == len(out["dense/points"])
-    assert out["attrs"]["excluded"]["count"] == 1
+    assert out["attrs"]["excluded"]["count"] == 1 and out["attrs"]["excluded"]["episodes"] == 1
     assert "outliers" in out["attrs"]["excluded"]["why"]["s00_e001/2"]
 
 
@@ -52,10 +52,10 @@ def test_export_versions_readers_and_no_new_version_when_unchanged(tmp_path):
     store = Store(tmp_path / "store.zarr")
     store.write_artifact("publish", "k1", out, {"stage": "publish"})
     dest = tmp_path / "published" / "dough"
-    p1, created = export(store, "publish", "k1", dest, {"pipeline_digest": "x"})
-    assert created and p1.name == "v1.zarr" and latest(dest) == p1
-    p2, created = export(store, "publish", "k1", dest, {})
-    assert not created and p2 == p1 and versions(dest) == [1]
+    p1, outcome = export(store, "publish", "k1", dest, {"pipeline_digest": "x"}, "d1")
+    assert outcome == "created" and p1.name == "v1.zarr" and latest(dest) == p1
+    p2, outcome = export(store, "publish", "k1", dest, {}, "d1")
+    assert outcome == "unchanged" and p2 == p1 and versions(dest) == [1]
 
     g = zarr.open_group(str(p1), mode="r")
     assert g.metadata.zarr_format == 2
@@ -70,6 +70,16 @@ def test_export_versions_readers_and_no_new_version_when_unchanged(tmp_path):
     ds = xr.open_zarr(str(p1), group="data", consolidated=False)
     assert ds["shell"].dims == ("state", "point", "xyz")
     assert da.from_zarr(str(p1), component="data/volumetric").shape == (12, 1024, 3)
+    # Every published array reads back identically, dtype and values, through zarr, xarray with
+    # its default decoding, and dask: a fill value of False/0 once made xarray turn has_action
+    # into NaN-holding objects and state_index into floats.
+    for group in ("data", "dense", "meta"):
+        xds = xr.open_zarr(str(p1), group=group, consolidated=False)
+        for name in xds.data_vars:
+            want = out[f"{group}/{name}"]
+            for got in (xds[name].values, g[f"{group}/{name}"][...], da.from_zarr(str(p1), component=f"{group}/{name}").compute()):
+                assert got.dtype == want.dtype, (group, name, got.dtype)
+                assert np.array_equal(got, want, equal_nan=want.dtype.kind == "f"), (group, name)
 
     # a killed publish leaves `latest` on the previous complete version
     store.write_artifact("publish", "k2", {**out, "attrs": {**out["attrs"], "n_states": 99}}, {"stage": "publish"})
@@ -83,9 +93,22 @@ def test_export_versions_readers_and_no_new_version_when_unchanged(tmp_path):
     os.rename = boom
     try:
         with pytest.raises(OSError):
-            export(store, "publish", "k2", dest, {})
+            export(store, "publish", "k2", dest, {}, "d2")
     finally:
         os.rename = real_rename
     assert latest(dest) == p1
-    p3, created = export(store, "publish", "k2", dest, {})
-    assert created and p3.name == "v2.zarr" and latest(dest) == p3
+    p3, outcome = export(store, "publish", "k2", dest, {}, "d2")
+    assert outcome == "created" and p3.name == "v2.zarr" and latest(dest) == p3
+    # A dataset equal to an older version (a parameter switched back) is not written again:
+    # latest points back at that version.
+    p4, outcome = export(store, "publish", "k1", dest, {}, "d1")
+    assert outcome == "reverted" and p4 == p1 and latest(dest) == p1 and versions(dest) == [1, 2]
+
+
+def test_an_episode_left_out_whole_counts_once():
+    kf, sh, vo, de, ex = fake_inputs(drop=("s00_e001/0", "s00_e001/1", "s00_e001/2", "s00_e001/3"))
+    ex["shell"].update({"s00_e002/1": "floor: no points"})
+    out = publish(kf, sh, vo, de, ex, PublishParams(rejected={"s00_e002": "torn"}))
+    excl = out["attrs"]["excluded"]
+    # s00_e001 lost all its states (min_states), s00_e002 was rejected: two episodes, each once.
+    assert set(excl["why"]) == {"s00_e001", "s00_e002"} and excl["count"] == 2 and excl["episodes"] == 2
