@@ -16,21 +16,15 @@ import argparse
 import json
 import random
 import signal
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.engine import make_project  # noqa: E402
+from benchmarks.common import doughbuild, json_output, make_project, start_doughbuild  # noqa: E402
 from doughbuild.store import Store  # noqa: E402
-
-
-def cli(p: Path, *args) -> list[str]:
-    return [sys.executable, "-m", "doughbuild.cli", *args, "-p", str(p)]
 
 
 def main() -> None:
@@ -44,12 +38,11 @@ def main() -> None:
     p = make_project(work, args.episodes, 12, busy=0.02)
     store_dir = work / "artifacts" / "store.zarr"
     # Start from a completed build, so every trial has both finished and unfinished work.
-    subprocess.run(cli(p, "build", "-q", "-j", "2"), check=True, capture_output=True)
+    doughbuild("build", "-q", "-j", "2", "-p", p)
     bad = {"rerun_failed": 0, "corrupt": 0, "staging_left": 0, "recomputed": 0}
     for trial in range(args.trials):
         sets = ["--set", f"s05.step={trial + 1}"]
-        proc = subprocess.Popen(cli(p, "build", "-q", "-j", "2", *sets), stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL)
+        proc = start_doughbuild("build", "-q", "-j", "2", *sets, "-p", p)
         delay = rng.uniform(0.5, 4.0)
         time.sleep(delay)
         proc.send_signal(signal.SIGKILL)
@@ -57,19 +50,19 @@ def main() -> None:
         before = {k: r.key for k, r in Store(store_dir).refs.items() if r.status == "ok"}
         log = store_dir / "refs.log"
         offset = log.stat().st_size if log.exists() else 0  # a kill before the first commit
-        out = subprocess.run(cli(p, "build", "-q", "--json", "-j", "2", *sets), capture_output=True, text=True)
+        out = doughbuild("build", "-q", "--json", "-j", "2", *sets, "-p", p, check=False)
         if out.returncode != 0:
             bad["rerun_failed"] += 1
             print(f"trial {trial + 1:2d}: RERUN FAILED (exit {out.returncode}): {out.stdout[-800:]} {out.stderr[-1500:]}")
             continue
-        res = json.loads(out.stdout)
+        res = json_output(out)
         # A ref line the rerun appended for a (unit, key) already committed before the kill
         # means finished work was redone.
         with open(store_dir / "refs.log", "rb") as f:
             f.seek(offset)
             appended = [json.loads(x) for x in f.read().splitlines() if x.strip()]
         bad["recomputed"] += sum(1 for d in appended if before.get((d["stage"], d["partition"])) == d["key"])
-        v = subprocess.run(cli(p, "verify", "--json"), capture_output=True, text=True)
+        v = doughbuild("verify", "--json", "-p", p, check=False)
         bad["corrupt"] += len(json.loads(v.stdout)["corrupt"]) if v.stdout else 1
         bad["staging_left"] += sum(1 for _ in (store_dir / "staging").iterdir())
         print(f"trial {trial + 1:2d}: killed after {delay:.2f} s; rerun built {res['built']}, "

@@ -9,6 +9,7 @@ and the split; it exits non-zero on any mismatch.
 
 from __future__ import annotations
 
+import argparse
 import subprocess
 import sys
 import tempfile
@@ -17,6 +18,8 @@ import venv
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import publish_inputs  # noqa: E402
 
 READER = textwrap.dedent("""
     import sys, zarr, numpy as np
@@ -35,20 +38,22 @@ READER = textwrap.dedent("""
 
 
 def synthetic(work: Path) -> Path:
-    from benchmarks.publish import inputs
     from doughbuild.publish import export
     from doughbuild.store import Store
     from stages.publish import PublishParams, publish
 
-    out = publish(*inputs(50, dense=500), {}, PublishParams())
+    out = publish(*publish_inputs(50, dense=500), {}, PublishParams())
     store = Store(work / "store.zarr")
     store.write_artifact("publish", "k", out, {"stage": "publish"})
     return export(store, "publish", "k", work / "published" / "dough", {})[0]
 
 
 def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dataset", nargs="?", type=Path, help="a published dataset (default: a small synthetic publish)")
+    args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="doughbuild-compat-"))
-    dataset = Path(sys.argv[1]) if len(sys.argv) > 1 else synthetic(work)
+    dataset = args.dataset or synthetic(work)
     env = work / "zarr2"
     venv.create(env, with_pip=True)
     py = env / "bin" / "python"

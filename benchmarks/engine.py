@@ -11,52 +11,23 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.common import doughbuild, make_project, timed, timings  # noqa: E402
 from doughbuild.cli import Project  # noqa: E402
 from doughbuild.run import SyncExecutor, build, make_executor  # noqa: E402
 
 
-def pipeline_text(stages: int, busy: float = 0.0) -> str:
-    lines = [f"pythonpath: [{REPO}]", "sources:", '  rec: {glob: "rec/{session}/{episode}/*.bin"}', "stages:",
-             '  s00: {function: "benchmarks.engine_stages:first", partition: episode, inputs: {files: source.rec}}']
-    for i in range(1, stages):
-        lines.append(f'  s{i:02d}: {{function: "benchmarks.engine_stages:step", partition: episode, '
-                     f'inputs: {{prev: s{i - 1:02d}}}, params: {{busy: {busy}}}}}')
-    return "\n".join(lines) + "\n"
-
-
-def make_project(root: Path, episodes: int, stages: int, busy: float = 0.0) -> Path:
-    for e in range(episodes):
-        d = root / "rec" / "s0" / f"e{e:05d}"
-        d.mkdir(parents=True, exist_ok=True)
-        (d / "a.bin").write_bytes(e.to_bytes(4, "little"))
-    p = root / "pipeline.yaml"
-    p.write_text(pipeline_text(stages, busy))
-    return p
-
-
 def noop_seconds(p: Path, repeats: int = 3) -> tuple[float, float]:
     """(in-process plan of a fresh build, whole `doughbuild build` command) best of N."""
-    best_plan, best_cli = 1e9, 1e9
-    for _ in range(repeats):
-        t = time.perf_counter()
-        proj = Project(p)
-        decisions = proj.planner().plan()
-        best_plan = min(best_plan, time.perf_counter() - t)
-        assert all(d.status == "fresh" for d in decisions)
-        t = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "doughbuild.cli", "build", "-q", "--json", "-p", str(p)],
-                       check=True, capture_output=True)
-        best_cli = min(best_cli, time.perf_counter() - t)
-    return best_plan, best_cli
+    plan, cli = timings(repeats, lambda: Project(p).planner().plan(),
+                        lambda: doughbuild("build", "-q", "--json", "-p", p))
+    assert all(d.status == "fresh" for d in plan.result)
+    return plan.best, cli.best
 
 
 def main() -> None:
@@ -70,13 +41,15 @@ def main() -> None:
     units = args.episodes * args.stages
     p = make_project(work / "noop", args.episodes, args.stages)
 
-    t = time.perf_counter()
-    proj = Project(p)
-    ex = make_executor("processes", args.jobs) if args.jobs > 1 else SyncExecutor()
-    res = build(proj.planner(), ex)
-    ex.close()
-    proj.statcache.save()
-    cold = time.perf_counter() - t
+    def cold_build():
+        proj = Project(p)
+        ex = make_executor("processes", args.jobs) if args.jobs > 1 else SyncExecutor()
+        res = build(proj.planner(), ex)
+        ex.close()
+        proj.statcache.save()
+        return res
+
+    cold, res = timed(cold_build)
     assert not res.failed and len(res.built) == units
 
     plan_s, cli_s = noop_seconds(p)
@@ -92,9 +65,7 @@ def main() -> None:
     n = 6
     q = make_project(work / "overhead", 1, n + 1, busy=1.0)
     proj = Project(q)
-    t = time.perf_counter()
-    res = build(proj.planner(), SyncExecutor())
-    wall = time.perf_counter() - t
+    wall, res = timed(lambda: build(proj.planner(), SyncExecutor()))
     work_s = sum(1.0 for d in res.built if d.stage != "s00")
     over = (wall - work_s) / work_s * 100
     print(f"runner overhead: {n} units of a 1 s stage took {wall:.2f} s: {over:.1f} % "

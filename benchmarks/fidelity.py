@@ -48,10 +48,10 @@ import point_cloud_utils as pcu
 import yaml
 from scipy.spatial import cKDTree
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import doughrig as rig  # noqa: E402
+from benchmarks.common import REPO, simulate_unless_recorded  # noqa: E402
 from stages.calibrate import CalibrateParams, angle_deg, calibrate  # noqa: E402
 from stages.crop import CropParams, crop  # noqa: E402
 from doughbuild.stage import StageError  # noqa: E402
@@ -258,12 +258,11 @@ def main() -> None:
     args = parser.parse_args()
     floor_params = FloorParams(inset=args.floor_inset)
     out = args.workdir
-    if not (out / "recordings").exists():
-        width, height = (int(v) for v in args.resolution.split("x"))
-        t = time.perf_counter()
-        rig.simulate(out, episodes=args.episodes, sessions=args.sessions, resolution=(width, height))
+    width, height = (int(v) for v in args.resolution.split("x"))
+    simulated = simulate_unless_recorded(out, episodes=args.episodes, sessions=args.sessions, resolution=(width, height))
+    if simulated.simulated:
         print(f"simulated {args.sessions} session(s) of {args.episodes} episode(s) at {args.resolution} "
-              f"in {time.perf_counter() - t:.0f} s")
+              f"in {simulated.seconds:.0f} s")
     recording = pipeline["shared"]["recording"]
     hsv = HsvParams(low=tuple(rig.spec.DOUGH_HSV["lower"]), high=tuple(rig.spec.DOUGH_HSV["upper"]))
     rng = np.random.default_rng(0)

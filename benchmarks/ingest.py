@@ -16,20 +16,18 @@ frames ingest keeps, i.e. how much the window reads beyond the nearest frames.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rosbags.highlevel import AnyReader  # noqa: E402
 
+from benchmarks.common import (SIMULATION_SUMMARY, best_of, rig_episode, rig_recording_spec,  # noqa: E402
+                               simulate_unless_recorded)
 from stages.ingest import TF_READ_MARGIN_S, IngestParams, ingest  # noqa: E402
 from stages.keyframes import KeyframeParams, keyframes  # noqa: E402
-from tests.test_ingest import rig_episode, rig_recording_spec  # noqa: E402
 
 TARGET_RATIO = 2.0
 
@@ -64,15 +62,6 @@ def run_ingest(name, bags, calibration, kf_params, params) -> tuple[dict, int]:
     return kf, kept
 
 
-def best_of(repeats: int, fn):
-    times, result = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        result = fn()
-        times.append(time.perf_counter() - t0)
-    return min(times), result
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--episodes", type=int, default=2)
@@ -83,19 +72,15 @@ def main() -> None:
     ap.add_argument("--workdir", type=Path, default=None)
     args = ap.parse_args()
 
-    from doughrig import simulate
     root = args.workdir or Path(tempfile.mkdtemp(prefix="ingest-bench-"))
     w, h = (int(x) for x in args.resolution.split("x"))
     wanted = {"seed": args.seed, "resolution": [w, h], "fps": args.fps}
-    saved = root / "benchmark-summary.json"
-    summary = json.loads(saved.read_text()) if saved.exists() else None
-    if summary and ({k: summary[k] for k in wanted} != wanted or len(summary["episodes"]) != args.episodes):
-        sys.exit(f"{root} holds another simulation ({saved}); choose another --workdir")
-    if summary is None:
-        t0 = time.perf_counter()
-        summary = simulate(root, episodes=args.episodes, seed=args.seed, resolution=(w, h), fps=args.fps)
-        saved.write_text(json.dumps(summary))
-        print(f"simulated {args.episodes} episodes at {w}x{h}, {args.fps:g} fps in {time.perf_counter() - t0:.1f} s")
+    rec = simulate_unless_recorded(root, episodes=args.episodes, seed=args.seed, resolution=(w, h), fps=args.fps)
+    summary = rec.summary
+    if summary is None or ({k: summary[k] for k in wanted} != wanted or len(summary["episodes"]) != args.episodes):
+        sys.exit(f"{root} holds another simulation ({root / SIMULATION_SUMMARY}); choose another --workdir")
+    if rec.simulated:
+        print(f"simulated {args.episodes} episodes at {w}x{h}, {args.fps:g} fps in {rec.seconds:.1f} s")
     print(f"recordings in {root}")
 
     spec = rig_recording_spec()

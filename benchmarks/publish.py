@@ -12,31 +12,16 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.common import publish_inputs, timed, timings  # noqa: E402
 from doughbuild.publish import export  # noqa: E402
 from doughbuild.store import Store  # noqa: E402
 from stages.publish import PublishParams, publish  # noqa: E402
-
-
-def inputs(states: int, per_episode: int = 5, dense: int = 8000):
-    rng = np.random.default_rng(0)
-    kf, sh, vo, de = {}, {}, {}, {}
-    for e in range(states // per_episode):
-        ep = f"s00_e{e:04d}"
-        kf[ep] = {"actions": rng.normal(size=(per_episode - 1, 11)).astype(np.float32),
-                  "attrs": {"partitions": [str(k) for k in range(per_episode)], "session": "s00"}}
-        for k in range(per_episode):
-            p = f"{ep}/{k}"
-            sh[p] = {"points": rng.normal(size=(1024, 3)).astype(np.float32)}
-            vo[p] = {"points": rng.normal(size=(1024, 3)).astype(np.float32)}
-            de[p] = {"points": rng.normal(size=(dense, 3)).astype(np.float32)}
-    return kf, sh, vo, de
 
 
 def main():
@@ -44,17 +29,11 @@ def main():
     ap.add_argument("--states", type=int, default=2000)
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="doughbuild-pub-"))
-    kf, sh, vo, de = inputs(args.states)
-    t = time.perf_counter()
-    out = publish(kf, sh, vo, de, {}, PublishParams())
-    t_stage = time.perf_counter() - t
+    kf, sh, vo, de = publish_inputs(args.states)
+    t_stage, out = timed(lambda: publish(kf, sh, vo, de, {}, PublishParams()))
     store = Store(work / "store.zarr")
-    t = time.perf_counter()
-    store.write_artifact("publish", "k", out, {"stage": "publish"})
-    t_store = time.perf_counter() - t
-    t = time.perf_counter()
-    path, _ = export(store, "publish", "k", work / "published" / "dough", {})
-    t_export = time.perf_counter() - t
+    t_store, _ = timed(lambda: store.write_artifact("publish", "k", out, {"stage": "publish"}))
+    t_export, (path, _) = timed(lambda: export(store, "publish", "k", work / "published" / "dough", {}))
     S = out["data/shell"].shape[0]
     total = t_stage + t_store + t_export
     print(f"states: {S}; publish stage {t_stage:.2f} s, store write {t_store:.2f} s, export {t_export:.2f} s")
@@ -65,16 +44,16 @@ def main():
     arrays = {k: v for k, v in out.items() if k != "attrs"}
     npz = work / "same.npz"
     np.savez(npz, **{k.replace("/", "__"): v for k, v in arrays.items()})
-    best_z, best_n = 1e9, 1e9
-    for _ in range(3):
-        t = time.perf_counter()
+    def load_zarr():
         g = zarr.open_group(str(path), mode="r")
-        loaded = {k: g[k][...] for k in arrays}
-        best_z = min(best_z, time.perf_counter() - t)
-        t = time.perf_counter()
+        return {k: g[k][...] for k in arrays}
+
+    def load_npz():
         with np.load(npz) as f:
-            loaded_n = {k: f[k] for k in f.files}
-        best_n = min(best_n, time.perf_counter() - t)
+            return {k: f[k] for k in f.files}
+
+    zarr_runs, npz_runs = timings(3, load_zarr, load_npz)
+    best_z, best_n, loaded, loaded_n = zarr_runs.best, npz_runs.best, zarr_runs.result, npz_runs.result
     nbytes = sum(v.nbytes for v in loaded.values())
     # The round trip is exact: every published array reads back bit for bit.
     bad = [k for k in arrays if loaded[k].dtype != arrays[k].dtype or loaded[k].tobytes() != arrays[k].tobytes()]

@@ -9,11 +9,14 @@ Prints the simulation time per episode, the bag sizes and whether the whole run
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
-import time
 from pathlib import Path
 
-from doughrig import DEFAULT_FPS, DEFAULT_RESOLUTION, simulate
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import timed  # noqa: E402
+from doughrig import DEFAULT_FPS, DEFAULT_RESOLUTION, simulate  # noqa: E402
 
 BUDGET_S = 60.0
 BUDGET_BYTES = 500e6
@@ -26,9 +29,8 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         outdir = args.keep or Path(tmp)
-        started = time.perf_counter()
-        summary = simulate(outdir, episodes=args.episodes, progress=lambda m: print("  " + m, flush=True))
-        seconds = time.perf_counter() - started
+        seconds, summary = timed(lambda: simulate(outdir, episodes=args.episodes,
+                                                  progress=lambda m: print("  " + m, flush=True)))
 
     print(f"settings: {DEFAULT_RESOLUTION[0]}x{DEFAULT_RESOLUTION[1]} px, {DEFAULT_FPS:g} Hz images, 200 Hz robot state")
     print(f"{'episode':10s} {'shape':7s} {'grasps':>6s} {'length s':>8s} {'sim s':>7s} {'bags MB':>8s}")

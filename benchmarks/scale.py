@@ -21,33 +21,24 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.engine import make_project  # noqa: E402
-
-
-def timed(cmd: list[str]) -> tuple[float, dict]:
-    t = time.perf_counter()
-    out = subprocess.run(cmd, capture_output=True, text=True)
-    dt = time.perf_counter() - t
-    try:
-        return dt, json.loads(out.stdout)
-    except ValueError:
-        raise SystemExit(f"{' '.join(cmd)} failed: {out.stderr[-2000:]}")
+from benchmarks.common import (REPO, doughbuild, json_output, make_project, simulate_unless_recorded,  # noqa: E402
+                               timed, timings)
 
 
-def db(p: Path, *args) -> list[str]:
-    return [sys.executable, "-m", "doughbuild.cli", *args, "-p", str(p)]
+def timed_json(p: Path, *args) -> tuple[float, dict]:
+    """Seconds of `doughbuild *args -p p` (a failed unit does not stop it), and its JSON."""
+    t, out = timed(lambda: doughbuild(*args, "-p", p, check=False))
+    return t, json_output(out)
 
 
 def fresh_build(demo: Path, *args) -> tuple[float, dict]:
     store = demo / "artifacts" / "store.zarr"
     shutil.rmtree(store, ignore_errors=True)
-    return timed(db(demo / "pipeline.yaml", "build", "-q", "--json", *args))
+    return timed_json(demo / "pipeline.yaml", "build", "-q", "--json", *args)
 
 
 def main() -> None:
@@ -60,10 +51,7 @@ def main() -> None:
     args = ap.parse_args()
     figures = {}
     if not args.skip_demo:
-        if not (args.demo / "recordings").exists():
-            import doughrig as rig
-
-            rig.simulate(args.demo, episodes=args.episodes)
+        simulate_unless_recorded(args.demo, episodes=args.episodes)
         shutil.copyfile(REPO / "pipeline.yaml", args.demo / "pipeline.yaml")
         t1, r1 = fresh_build(args.demo, "-j", "1")
         t2, r2 = fresh_build(args.demo, "-j", "2", "--scheduler", "processes")
@@ -89,18 +77,18 @@ def scale(episodes: int, workdir: Path | None) -> dict:
     reuse = p.exists() and len(list((work / "rec" / "s0").iterdir())) == episodes
     if not reuse:
         p = make_project(work, episodes, 12)
-    t, r = timed(db(p, "build", "-q", "--json", "-j", "2"))
+    t, r = timed_json(p, "build", "-q", "--json", "-j", "2")
     what = "checked (reused)" if reuse and r["built"] == 0 else "built cold"
     print(f"scale: {units} units {what} in {t:.0f} s ({1000 * t / units:.1f} ms/unit with 2 processes)")
     assert r["fresh"] + r["built"] == units, r
-    noop = [timed(db(p, "build", "-q", "--json"))[0] for _ in range(3)]
-    status = [timed(db(p, "status", "--json"))[0] for _ in range(3)]
-    grid = [timed_text(db(p, "status")) for _ in range(3)]
-    print(f"{units} units: warm no-op build {min(noop):.2f} s (worst of 3 {max(noop):.2f}); status --json "
-          f"{min(status):.2f} s ({max(status):.2f}); status grid {min(grid):.2f} s ({max(grid):.2f}); "
+    (noop,) = timings(3, lambda: doughbuild("build", "-q", "--json", "-p", p))
+    (status,) = timings(3, lambda: doughbuild("status", "--json", "-p", p))
+    (grid,) = timings(3, lambda: doughbuild("status", "-p", p))
+    print(f"{units} units: warm no-op build {noop.best:.2f} s (worst of 3 {noop.worst:.2f}); status --json "
+          f"{status.best:.2f} s ({status.worst:.2f}); status grid {grid.best:.2f} s ({grid.worst:.2f}); "
           "targets <= 2 s; all include interpreter start-up")
     return {"scale_units": units, "cold_s": round(t, 1) if what == "built cold" else None,
-            "noop_s": round(min(noop), 2), "status_s": round(min(status), 2), "status_grid_s": round(min(grid), 2)}
+            "noop_s": round(noop.best, 2), "status_s": round(status.best, 2), "status_grid_s": round(grid.best, 2)}
 
 
 MESH_WORKER = """
@@ -129,12 +117,6 @@ def parallel_ceiling(store: Path) -> float:
     pair = [subprocess.Popen(run, stdout=subprocess.PIPE, text=True, env=env) for _ in range(2)]
     together = max(float(p.communicate()[0]) for p in pair)
     return 2 * alone / together
-
-
-def timed_text(cmd: list[str]) -> float:
-    t = time.perf_counter()
-    subprocess.run(cmd, capture_output=True, text=True, check=True)
-    return time.perf_counter() - t
 
 
 if __name__ == "__main__":

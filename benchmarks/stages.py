@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -25,9 +24,10 @@ import point_cloud_utils as pcu
 import trimesh
 from scipy import ndimage
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # first: this file's own name would otherwise shadow the stages package
+# first: this file's own name would otherwise shadow the stages package
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.common import timings  # noqa: E402
 from stages.lib.camera import deproject  # noqa: E402
 from stages.lib.cloud import disk, grid_cells, surface_spacing  # noqa: E402
 from stages.crop import CropParams, crop  # noqa: E402
@@ -90,15 +90,8 @@ def timed(stage, bare, repeat: int) -> tuple[float, float, object]:
     """Fastest seconds of stage and of bare, run alternately: on a shared machine the
     fastest run is the one least disturbed by other work, and alternating gives both
     the same chances."""
-    stage_times, bare_times, out = [], [], None
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = stage()
-        stage_times.append(time.perf_counter() - t)
-        t = time.perf_counter()
-        bare()
-        bare_times.append(time.perf_counter() - t)
-    return min(stage_times), min(bare_times), out
+    stage_run, bare_run = timings(repeat, stage, bare)
+    return stage_run.best, bare_run.best, stage_run.result
 
 
 # The bare library calls each stage wraps, on the stage's own input.
