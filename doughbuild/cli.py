@@ -276,6 +276,11 @@ def verify(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
     try:
         proj.store.reload()
         for (stage, part), ref in sorted(proj.store.refs.items()):
+            if ref.status == "corrupt":  # found by an earlier verify and not rebuilt since: still corrupt
+                checked += 1
+                bad.append({"stage": stage, "partition": part, "key": ref.key, "problem": ref.error or "corrupt",
+                            "earlier": True})
+                continue
             if ref.status != "ok":
                 continue
             checked += 1
@@ -285,7 +290,7 @@ def verify(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
             except Exception as e:  # unreadable chunks are corruption too
                 problem = f"unreadable: {type(e).__name__}: {e}"
             if problem:
-                bad.append({"stage": stage, "partition": part, "key": ref.key, "problem": problem})
+                bad.append({"stage": stage, "partition": part, "key": ref.key, "problem": problem, "earlier": False})
                 proj.store.commit_ref(ref.as_corrupt(problem))
     finally:
         lease.release()
@@ -294,7 +299,8 @@ def verify(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
     else:
         typer.echo(f"verified {checked} artifacts: {len(bad)} corrupt")
         for b in bad:
-            typer.echo(f"  CORRUPT {b['stage']} {b['partition']}: {b['problem']} (rebuilds on next build)")
+            when = " (found by an earlier verify)" if b["earlier"] else ""
+            typer.echo(f"  CORRUPT {b['stage']} {b['partition']}: {b['problem']}{when}; rebuilds on the next build")
     if bad:
         raise typer.Exit(EXIT_CORRUPT)
 

@@ -74,8 +74,8 @@ class StageSpec(_Strict):
     partition: Literal["session", "episode", "state", "dataset"] = Field(
         description="The partition level this stage runs at.")
     inputs: dict[str, str] = Field(default_factory=dict, description=(
-        "argument name -> 'STAGE' (another stage's output; 'STAGE#attrs' for its metrics only), "
-        "'source.NAME' or 'session.NAME'"))
+        "argument name -> 'STAGE' (another stage's output; 'STAGE#attrs' for its metrics only, "
+        "'STAGE#arrays' for its arrays only), 'source.NAME' or 'session.NAME'"))
     params: dict[str, Any] = Field(default_factory=dict, description="Validated by the stage's parameter model.")
     states_from: str | None = Field(default=None, description=(
         "For partition: state. A stage whose output attrs list 'partitions', or 'source.NAME' whose "
@@ -83,6 +83,15 @@ class StageSpec(_Strict):
     version: str | None = Field(default=None, description=(
         "Explicit code version. When set, the code digest is this string and source edits are ignored."))
     view: ViewSpec | None = Field(default=None, description="How `inspect` and `report` show this stage.")
+
+    @field_validator("inputs")
+    @classmethod
+    def _views(cls, inputs: dict[str, str]) -> dict[str, str]:
+        for arg, ref in inputs.items():
+            name, sep, view = ref.partition("#")
+            if sep and (view not in ("attrs", "arrays") or "." in name):
+                raise ValueError(f"input {arg}: '{ref}': a stage input may end in #attrs or #arrays, nothing else")
+        return inputs
 
 
 class OverrideSpec(_Strict):
@@ -149,15 +158,19 @@ def stage_inputs(st: StageSpec) -> dict[str, tuple[str, str]]:
         elif ref.startswith("session."):
             out[arg] = ("session", ref[len("session."):])
         else:
-            out[arg] = ("stage", ref.removesuffix(ATTRS_ONLY))
+            out[arg] = ("stage", ref.partition("#")[0])
     return out
 
 
-ATTRS_ONLY = "#attrs"  # 'mesh#attrs': pass only the upstream artifact's attrs (metrics), not its arrays
+# 'mesh#attrs': pass only the upstream artifact's attrs (metrics); 'mesh#arrays': only its
+# arrays. Each view is keyed by its own digest, so a metrics-only change re-runs no consumer
+# of the arrays, and an arrays-only change no consumer of the metrics.
+VIEWS = ("attrs", "arrays")
 
 
-def attrs_only_inputs(st: StageSpec) -> set[str]:
-    return {arg for arg, ref in st.inputs.items() if ref.endswith(ATTRS_ONLY)}
+def input_views(st: StageSpec) -> dict[str, str]:
+    """argument -> 'attrs' | 'arrays' for inputs that read one view of an upstream artifact."""
+    return {arg: ref.partition("#")[2] for arg, ref in st.inputs.items() if "#" in ref}
 
 
 def _check_graph(spec: PipelineSpec, path: Path, lines) -> tuple[list[str], dict[str, list[str]]]:

@@ -37,6 +37,8 @@ sessions:
     block: "calibration/{session}/block/*.bag"
     block_mesh: "calibration/{session}/block.ply"
 
+# The geometry chain reads its inputs' arrays only (STAGE#arrays): a stage whose metrics
+# change while its arrays stay (a QA setting) re-runs nothing downstream.
 stages:
   keyframes:
     function: stages.keyframes:keyframes
@@ -77,26 +79,26 @@ stages:
     view: {kind: cloud}
     partition: state
     states_from: keyframes
-    inputs: {cloud: merge}
+    inputs: {cloud: merge#arrays}
     params: {platform: *platform, z_min: 0.0, z_max: 0.1}
   hsv_mask:
     function: stages.hsv_mask:hsv_mask
     view: {kind: cloud}
     partition: state
     states_from: keyframes
-    inputs: {cloud: crop}
+    inputs: {cloud: crop#arrays}
   outliers:
     function: stages.outliers:outliers
     view: {kind: cloud}
     partition: state
     states_from: keyframes
-    inputs: {cloud: hsv_mask}
+    inputs: {cloud: hsv_mask#arrays}
   fps_shell:
     function: stages.fps:fps_shell
     view: {kind: cloud}
     partition: state
     states_from: keyframes
-    inputs: {cloud: outliers}
+    inputs: {cloud: outliers#arrays}
   fps_mesh:
     # The floor and mesh work on a denser 4096-point FPS of the surface: on the simulated rig
     # it lifts completeness from ~75 % to >= 95 % and IoU from ~0.72 to 0.93-0.98 against the
@@ -104,39 +106,39 @@ stages:
     function: stages.fps:fps_shell
     partition: state
     states_from: keyframes
-    inputs: {cloud: outliers}
+    inputs: {cloud: outliers#arrays}
     params: {n_points: 4096}
   floor:
     function: stages.floor:floor
     view: {kind: cloud}
     partition: state
     states_from: keyframes
-    inputs: {cloud: fps_mesh}
+    inputs: {cloud: fps_mesh#arrays}
     params: {platform: *platform}
   mesh:
     function: stages.mesh:mesh
     view: {kind: mesh}
     partition: state
     states_from: keyframes
-    inputs: {cloud: floor}
+    inputs: {cloud: floor#arrays}
   inside_sample:
     function: stages.inside_sample:inside_sample
     view: {kind: cloud}
     partition: state
     states_from: keyframes
-    inputs: {mesh: mesh}
+    inputs: {mesh: mesh#arrays}
   refine:
     function: stages.refine:refine
     view: {kind: cloud}
     partition: state
     states_from: keyframes
-    inputs: {cloud: inside_sample, floor: floor}
+    inputs: {cloud: inside_sample#arrays, floor: floor#arrays}
   fps_volume:
     function: stages.fps:fps_volume
     view: {kind: cloud, thumbnail: true}
     partition: state
     states_from: keyframes
-    inputs: {cloud: refine}
+    inputs: {cloud: refine#arrays}
   qa:
     # Quality flags per episode; reads only the metrics of its inputs (#attrs).
     function: stages.qa:qa
@@ -145,7 +147,7 @@ stages:
   publish:
     function: stages.publish:publish
     partition: dataset
-    inputs: {keyframes: keyframes, shell: fps_shell, volumetric: fps_volume, dense: refine, qa: qa#attrs}
+    inputs: {keyframes: keyframes, shell: fps_shell#arrays, volumetric: fps_volume#arrays, dense: refine#arrays, qa: qa#attrs}
     params: {platform: *platform, gripper: *gripper}
 
 overrides: []

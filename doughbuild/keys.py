@@ -53,8 +53,10 @@ def stage_key(stage: str, partition: str, code: str, params_digest: str, inputs:
     return xxhash.xxh3_128_hexdigest(text.encode())
 
 
-def seed_from_key(key: str) -> int:
-    return int(key[:16], 16) & ((1 << 63) - 1)
+def seed_from(partition: str, inputs: dict[str, str]) -> int:
+    """A stage's seed: from its partition and its data inputs' digests only. Never the code
+    or the key: a comment edit must leave outputs bit-identical, so early cutoff holds."""
+    return int(combine([("\0partition", partition), *inputs.items()])[:16], 16) & ((1 << 63) - 1)
 
 
 def combine(items: Iterable[tuple[str, str]]) -> str:
@@ -85,6 +87,13 @@ class OutputHasher:
 
     def hexdigest(self) -> str:
         return combine(self._parts.items())
+
+    def views(self) -> dict[str, str]:
+        """Digests of the arrays alone and of the attrs alone: a consumer of one view is cut
+        off when only the other changes (a metric that moved while the mesh stayed)."""
+        attrs = self._parts.get("\0attrs", "")
+        return {"arrays": combine((k, v) for k, v in self._parts.items() if k != "\0attrs"),
+                "attrs": combine([("attrs", attrs)])}
 
 
 def _clean_nan(o):

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import os
 from collections import Counter
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from fnmatch import fnmatchcase
 from typing import Any
 
@@ -27,7 +27,7 @@ import yaml
 from pydantic import ValidationError
 
 from .bulk import gc_paused
-from .config import Pipeline, SpecError, attrs_only_inputs, format_validation_error, stage_inputs
+from .config import Pipeline, SpecError, format_validation_error, input_views, stage_inputs
 from .keys import StatCache, canonical, combine, digest_text, stage_key
 from .partitions import Partitions, state_sort_key
 from .stageapi import StageLoadError, add_pythonpath, code_digest, describe, explicit_version_digest
@@ -60,14 +60,14 @@ class Reason:
 @dataclass(frozen=True, slots=True)
 class Load:
     """How a worker gets one input: source files, one upstream artifact, or a fan-in of
-    upstream artifacts (with the partitions left out and why). `attrs_only` passes only
-    the upstream metrics (a `STAGE#attrs` input)."""
+    upstream artifacts (with the partitions left out and why). `view` "attrs" passes only
+    the upstream metrics (a `STAGE#attrs` input), "arrays" only the arrays (`STAGE#arrays`)."""
 
     kind: str                                      # files | artifact | fanin
     files: tuple[str, ...] = ()
     artifacts: dict[str, tuple[str, str]] = field(default_factory=dict)  # partition -> (stage, key)
     excluded: dict[str, str] = field(default_factory=dict)
-    attrs_only: bool = False
+    view: str = "full"
 
     def keys(self) -> object:
         """What provenance records of this input: file names, or stage/key per partition."""
@@ -102,7 +102,7 @@ class _StageInfo:
     level: str
     fn_ref: str
     inputs: dict[str, tuple[str, str]]
-    attrs_only: set[str]
+    views: dict[str, str]             # argument -> 'attrs' | 'arrays' (one view of an upstream)
     params: dict
     code: str
     code_files: tuple
@@ -179,7 +179,7 @@ class Planner:
                     msg = f"{label}: {msg}"
                 raise SpecError(msg) from None
 
-        info = _StageInfo(name, st.partition, st.function, wired, attrs_only_inputs(st), st.params, code, files,
+        info = _StageInfo(name, st.partition, st.function, wired, input_views(st), st.params, code, files,
                           patches, validate)
         validate(st.params)  # fail at load time, with the line, not at run time
         for _, path, value, label in patches:  # each override alone must fit the model too
@@ -275,15 +275,13 @@ class Planner:
         pending = blocked = None
         for arg, (kind, ref) in info.sorted_inputs:
             if kind == "stage":
-                dig, load, why = self._stage_input(ref, scope)
+                dig, load, why = self._stage_input(ref, scope, info.views.get(arg, "full"))
                 if why is not None:
                     if why.kind == "upstream":
                         pending = pending or why
                     else:
                         blocked = blocked or why
                     continue
-                if arg in info.attrs_only:  # a different view of the same bytes: a different input
-                    dig, load = combine([("attrs-only", dig)]), replace(load, attrs_only=True)
             else:
                 files = self._files(kind, ref, scope)
                 dig = combine((self._relative(f), self.statcache.digest(f)) for f in files)
@@ -308,8 +306,9 @@ class Planner:
         root = self._root_prefix
         return path[len(root):] if path.startswith(root) else os.path.relpath(path, root)
 
-    def _stage_input(self, up: str, scope: Scope):
-        """(digest, load spec, blocking reason) for an upstream stage's output(s)."""
+    def _stage_input(self, up: str, scope: Scope, view: str = "full"):
+        """(digest, load spec, blocking reason) for an upstream stage's output(s), or one view
+        of it (`view`: full, attrs, arrays), keyed by that view's own digest."""
         upinfo = self.stages[up]
         fan_in = RANK[upinfo.level] > RANK[scope.level] or (scope.level == "dataset" and upinfo.level != "dataset")
         if not fan_in:
@@ -317,8 +316,7 @@ class Planner:
             got = self._one(up, part)
             if isinstance(got, Reason):
                 return None, None, got
-            ref = got
-            return ref.digest, Load("artifact", artifacts={part: (up, ref.key)}), None
+            return _view_digest(got, view), Load("artifact", artifacts={part: (up, got.key)}, view=view), None
         # fan-in: every partition of the finer upstream stage inside this scope
         scopes, placeholders = self.scopes(up)
         inside = [s for s in scopes if _within(s, scope)]
@@ -333,12 +331,13 @@ class Planner:
                     return None, None, got
                 excluded[s.name] = got.detail
             else:
-                items[s.name] = (up, got.key, got.digest)
+                items[s.name] = (up, got.key, _view_digest(got, view))
         for ph in placeholders:
             if _within(ph.scope, scope):
                 excluded[ph.scope.name] = ph.reason.detail if ph.reason else "blocked"
         dig = combine([(n, v[2]) for n, v in items.items()] + [(n, "excluded") for n in excluded])
-        return dig, Load("fanin", artifacts={n: (v[0], v[1]) for n, v in items.items()}, excluded=excluded), None
+        return dig, Load("fanin", artifacts={n: (v[0], v[1]) for n, v in items.items()}, excluded=excluded,
+                         view=view), None
 
     def _one(self, up: str, part: str):
         d = self.decided.get((up, part))
@@ -433,6 +432,16 @@ def status_word(d: Decision) -> str:
 
 
 # --- helpers ------------------------------------------------------------------------------
+
+def _view_digest(ref, view: str) -> str:
+    """The digest a consumer of one view of `ref`'s artifact is keyed by. A ref written before
+    views were recorded offers only its whole digest: tagged, so the view still differs."""
+    if view == "full":
+        return ref.digest
+    if ref.views and view in ref.views:
+        return ref.views[view]
+    return combine([(f"{view}-of", ref.digest)])
+
 
 def _ancestor(scope: Scope, level: str) -> str:
     if level == "dataset":

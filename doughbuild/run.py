@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Protocol
 
 from .config import UsageError
-from .keys import seed_from_key
+from .keys import seed_from
 from .plan import Decision, Planner
 from .stageapi import add_pythonpath, describe
 from .store import Ref, Store
@@ -28,6 +28,7 @@ def make_task(planner: Planner, d: Decision) -> dict:
     info = planner.stages[d.stage]
     return {"stage": d.stage, "partition": d.partition, "key": d.key, "function": info.fn_ref,
             "params": d.params, "loads": d.loads, "scope": d.scope.as_dict(), "store": str(planner.store.root),
+            "seed": seed_from(d.partition, d.inputs),
             "pythonpath": [p for p in sys.path if p and os.path.isdir(p)][:16],
             "provenance": {"stage": d.stage, "partition": d.partition, "key": d.key, "params": d.params,
                            "code_digest": d.code, "input_digests": d.inputs,
@@ -49,16 +50,16 @@ def execute(task: dict) -> dict:
                 kwargs[arg] = list(load.files)
             elif load.kind == "artifact":
                 (stage, key), = load.artifacts.values()
-                kwargs[arg] = _read(store, stage, key, load.attrs_only)
+                kwargs[arg] = _read(store, stage, key, load.view)
             else:
-                kwargs[arg] = {n: _read(store, s, k, load.attrs_only) for n, (s, k) in load.artifacts.items()}
+                kwargs[arg] = {n: _read(store, s, k, load.view) for n, (s, k) in load.artifacts.items()}
                 excluded[arg] = dict(load.excluded)
         if desc.params_model is not None:
             kwargs["params"] = desc.params_model.model_validate(task["params"])
         if desc.wants_partition:
             kwargs["partition"] = dict(task["scope"])
         if desc.wants_seed:
-            kwargs["seed"] = seed_from_key(task["key"])
+            kwargs["seed"] = task["seed"]
         if desc.wants_excluded:
             kwargs["excluded"] = excluded
         result = desc.func(**kwargs)
@@ -66,9 +67,9 @@ def execute(task: dict) -> dict:
         attrs = result.get("attrs", {}) if isinstance(result, dict) else {}
         parts = attrs.get("partitions") if isinstance(attrs, dict) else None
         prov = dict(task["provenance"], started=t0, ended=t1, seconds=round(t1 - t0, 6))
-        digest = store.write_artifact(task["stage"], task["key"], result, prov)
+        digest, views = store.write(task["stage"], task["key"], result, prov)
         flags = attrs.get("flags") if isinstance(attrs, dict) else None
-        out.update(status="ok", digest=digest, seconds=time.time() - t0,
+        out.update(status="ok", digest=digest, views=views, seconds=time.time() - t0,
                    partitions=[str(p) for p in parts] if parts is not None else None,
                    flags=len(flags) if isinstance(flags, list) else None)
     except KeyboardInterrupt:
@@ -78,10 +79,15 @@ def execute(task: dict) -> dict:
     return out
 
 
-def _read(store: Store, stage: str, key: str, attrs_only: bool) -> dict:
-    if attrs_only:
+def _read(store: Store, stage: str, key: str, view: str) -> dict:
+    """One input as the stage sees it: the whole artifact, its attrs only, or its arrays only
+    (with empty attrs, so a stage may still ask for them)."""
+    if view == "attrs":
         return {"attrs": dict(store.provenance(stage, key).get("metrics", {}))}
-    return store.read_artifact(stage, key)
+    art = store.read_artifact(stage, key)
+    if view == "arrays":
+        art["attrs"] = {}
+    return art
 
 
 def format_error(e: BaseException) -> str:
@@ -243,7 +249,7 @@ def build(planner: Planner, executor: Executor, reporter: Reporter | None = None
         def on_done(task: dict, result: dict) -> None:
             d = by_key[task["key"]]
             ok = result.get("status") == "ok"
-            store.commit_ref(Ref.of(d, "ok" if ok else "failed", digest=result.get("digest"),
+            store.commit_ref(Ref.of(d, "ok" if ok else "failed", digest=result.get("digest"), views=result.get("views"),
                                     partitions=result.get("partitions"), flags=result.get("flags"),
                                     error=result.get("error"), seconds=result.get("seconds", 0.0)))
             d.status = "fresh" if ok else "failed"
@@ -290,7 +296,8 @@ def _restore(store: Store, d: Decision) -> bool:
         return False
     metrics = prov.get("metrics", {})
     parts, flags = metrics.get("partitions"), metrics.get("flags")
-    store.commit_ref(Ref.of(d, "ok", digest=digest, partitions=parts, flags=flags))
+    store.commit_ref(Ref.of(d, "ok", digest=digest, views=prov["doughbuild"].get("output_views"), partitions=parts,
+                            flags=flags))
     d.status = "fresh"
     return True
 

@@ -68,7 +68,8 @@ class Ref:
     partition: str
     key: str
     status: str                       # ok | failed | corrupt
-    digest: str | None = None         # output content digest (ok only)
+    digest: str | None = None         # output content digest (ok only): arrays and attrs
+    views: dict[str, str] | None = None   # digests of the partial views {"arrays": .., "attrs": ..}
     code: str = ""
     params: str = ""                  # params digest; the params themselves are in the tables log
     inputs: dict[str, str] = field(default_factory=dict)
@@ -80,15 +81,15 @@ class Ref:
     time: float = 0.0
 
     @classmethod
-    def of(cls, unit, status: str, *, digest: str | None = None, partitions=None, flags=None,
-           error: str | None = None, seconds: float | None = None) -> Ref:
+    def of(cls, unit, status: str, *, digest: str | None = None, views: dict | None = None, partitions=None,
+           flags=None, error: str | None = None, seconds: float | None = None) -> Ref:
         """The ref of a planned unit (a plan.Decision: stage, partition, key, code, params_digest,
         inputs, overrides) and its outcome. `partitions` and `flags` are as the artifact's attrs
         hold them (any list; flags may also be a count): the ref keeps the partition names and
         the number of flags, none when there are none."""
         n = len(flags) if isinstance(flags, list) else flags if isinstance(flags, int) else None
         return cls(stage=unit.stage, partition=unit.partition, key=unit.key, status=status, digest=digest,
-                   code=unit.code, params=unit.params_digest, inputs=unit.inputs, overrides=unit.overrides,
+                   views=views or None, code=unit.code, params=unit.params_digest, inputs=unit.inputs, overrides=unit.overrides,
                    partitions=[str(p) for p in partitions] if partitions is not None else None,
                    error=error, flags=n or None, seconds=round(seconds, 4) if seconds is not None else None)
 
@@ -191,14 +192,19 @@ class Store:
     # --- artifacts ------------------------------------------------------------------------
     def write_artifact(self, stage: str, key: str, result: dict, provenance: dict) -> str:
         """Write a stage result atomically; returns its output digest."""
+        return self.write(stage, key, result, provenance)[0]
+
+    def write(self, stage: str, key: str, result: dict, provenance: dict) -> tuple[str, dict[str, str]]:
+        """Write a stage result atomically; returns its output digest and the digests of its
+        partial views (arrays only, attrs only), which consumers of one view are keyed by."""
         arrays, metrics = split_result(result)
-        digest = output_digest(arrays, metrics)
+        digest, views = output_digests(arrays, metrics)
         if not self.artifacts.has(stage, key):  # same key, same inputs: a previous build already committed it
             self.artifacts.put(stage, key, arrays, {
                 "metrics": _jsonable(metrics),
-                "doughbuild": {**provenance, "output_digest": digest, "doughbuild_version": __version__,
-                               "host": socket.gethostname()}})
-        return digest
+                "doughbuild": {**provenance, "output_digest": digest, "output_views": views,
+                               "doughbuild_version": __version__, "host": socket.gethostname()}})
+        return digest, views
 
     def read_artifact(self, stage: str, key: str) -> dict:
         return self.artifacts.read(stage, key)
@@ -293,11 +299,16 @@ def split_result(result: dict) -> tuple[dict[str, np.ndarray], dict]:
 
 
 def output_digest(arrays: dict[str, np.ndarray], metrics: dict) -> str:
+    return output_digests(arrays, metrics)[0]
+
+
+def output_digests(arrays: dict[str, np.ndarray], metrics: dict) -> tuple[str, dict[str, str]]:
+    """The whole output's digest, and the digests of its arrays alone and its attrs alone."""
     h = OutputHasher()
     for name in sorted(arrays):
         h.add_array(name, arrays[name])
     h.add_attrs(metrics)
-    return h.hexdigest()
+    return h.hexdigest(), h.views()
 
 
 def write_group(zstore, arrays: dict[str, np.ndarray], attrs: dict) -> None:

@@ -14,6 +14,7 @@ class ScaleParams(StageParams):
     states: int = 3
     fail_on: str = ""
     delay: float = 0.0
+    note: str = ""  # recorded in per_state's attrs only: a metrics-only change
 
 
 def read(files: list[str], partition: dict, params: ScaleParams) -> dict:
@@ -35,7 +36,8 @@ def per_state(read: dict, partition: dict, params: ScaleParams, seed: int) -> di
     k = int(partition["state"])
     v = read["values"]
     rng = np.random.default_rng(seed)
-    return {"values": (v[k::3] * params.factor).round(6), "noise": rng.random(4), "attrs": {"points_in": int(v.size)}}
+    return {"values": (v[k::3] * params.factor).round(6), "noise": rng.random(4),
+            "attrs": {"points_in": int(v.size), "note": params.note}}
 
 
 def quantize(per_state: dict, params: ScaleParams) -> dict:

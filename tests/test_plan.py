@@ -139,3 +139,42 @@ def test_failure_is_isolated_and_retried(engine_project):
 def test_episodes_filter_skips_dataset_stages(engine_project):
     res, _ = run(engine_project, episodes="e1")
     assert {p.split("/")[0] for s, p in built(res)} == {"e1"}
+
+
+def test_a_code_change_of_a_seeded_stage_with_equal_output_is_cut_off(engine_project):
+    """per_state draws seeded noise. Its seed comes from its partition and data inputs, not
+    its code: a new code version (a comment edit) re-runs it with the same seed, its output
+    is bit-identical, and quantize is cut off (with a seed from the key it was not)."""
+    run(engine_project)
+    before = Project(engine_project).store.refs[("per_state", "e1/0")]
+    text = engine_project.read_text().replace("inputs: {read: read}", 'inputs: {read: read}\n    version: "2"')
+    engine_project.write_text(text)
+    assert reasons(engine_project)[("per_state", "e1/0")].kind == "code"
+    res, proj = run(engine_project)
+    assert {s for s, _ in built(res)} == {"per_state"}
+    after = proj.store.refs[("per_state", "e1/0")]
+    assert after.key != before.key and after.digest == before.digest
+
+
+def test_a_metrics_only_change_reruns_no_consumer_of_the_arrays(engine_project):
+    """quantize reads per_state#arrays: a change in per_state's attrs alone (a QA setting)
+    leaves it fresh; a consumer of the whole artifact still re-runs."""
+    text = engine_project.read_text().replace("inputs: {per_state: per_state}", "inputs: {per_state: per_state#arrays}")
+    engine_project.write_text(text)
+    run(engine_project)
+    res, proj = run(engine_project, ["per_state.note=second"])
+    assert {s for s, _ in built(res)} == {"per_state"}
+    assert proj.store.provenance("per_state", proj.store.refs[("per_state", "e1/0")].key)["metrics"]["note"] == "second"
+    engine_project.write_text(text.replace("per_state#arrays", "per_state"))
+    res, _ = run(engine_project, ["per_state.note=third"])
+    assert {s for s, _ in built(res)} == {"per_state", "quantize"}
+
+
+def test_an_input_view_other_than_attrs_or_arrays_is_a_spec_error(engine_project):
+    import pytest
+
+    from doughbuild.config import SpecError, load
+
+    engine_project.write_text(engine_project.read_text().replace("inputs: {read: read}", "inputs: {read: read#points}"))
+    with pytest.raises(SpecError, match="may end in #attrs or #arrays"):
+        load(engine_project)

@@ -65,6 +65,9 @@ def test_verify_finds_flipped_bytes_and_build_repairs(engine_project):
     report = json.loads(out.stdout)
     assert len(report["corrupt"]) == 1 and report["corrupt"][0]["stage"] == "per_state"
     bad = (report["corrupt"][0]["stage"], report["corrupt"][0]["partition"])
+    # A second verify before any rebuild still reports it: the bad bytes are still there.
+    again = doughbuild("verify", "--json", "-p", str(engine_project))
+    assert again.returncode == 4 and [(c["stage"], c["partition"]) for c in json.loads(again.stdout)["corrupt"]] == [bad]
     # the corrupt artifact must be rebuilt, not reused from the run cache
     res, _ = run(engine_project)
     assert bad in built(res)
