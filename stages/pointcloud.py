@@ -1,7 +1,12 @@
 """Source stage for clouds that were merged elsewhere (e.g. RoboCook's `*_raw.ply`): one
 PLY or PCD file per dough state, already in the robot base frame. It enters the pipeline
-at `crop`; the camera index is unknown and recorded as 0."""
+at `crop`; the camera index is unknown and recorded as 0.
 
+`pointcloud_states` is the episode-level companion (pipelines/pointcloud.yaml): it lists
+the episode's states in the layout publish reads from `keyframes` (attrs `partitions`,
+`session`; an `actions` array), with no actions: a folder of captures holds no robot trace."""
+
+import re
 from pathlib import Path
 
 import numpy as np
@@ -53,3 +58,19 @@ def pointcloud(files: list[str], partition: dict, params: PointcloudParams) -> d
     colors = np.round(np.asarray(pcd.colors) * 255)
     attrs = {"points_in": len(points), "points_out": len(points), "file": path}
     return {**cloud_arrays(points, colors, np.zeros(len(points))), "attrs": attrs}
+
+
+def _natural(name: str) -> list:
+    """State order: digit runs compare as numbers (2 before 10)."""
+    return [(0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.findall(r"\d+|\D+", name)]
+
+
+def pointcloud_states(clouds: dict, excluded: dict, partition: dict) -> dict:
+    """The episode's states (those `clouds` read and those it left out, so publish can say
+    why), as publish's `keyframes` input: `partitions`, `session`, and (0, 11) actions."""
+    parts = set(clouds) | set(excluded.get("clouds", {}))
+    states = sorted({p.split("/", 1)[1] for p in parts if "/" in p}, key=_natural)
+    if not states:
+        raise StageError(f"episode {partition.get('episode')}: no states among its capture files")
+    return {"actions": np.zeros((0, 11), dtype=np.float32),
+            "attrs": {"partitions": states, "session": partition.get("session") or "default", "n_actions": 0}}

@@ -3,7 +3,8 @@ import open3d as o3d
 import pytest
 
 from doughbuild.stage import StageError
-from stages.pointcloud import PointcloudParams, pointcloud
+from doughbuild.stageapi import describe
+from stages.pointcloud import PointcloudParams, pointcloud, pointcloud_states
 
 PARTITION = {"session": "s1", "episode": "ep_7", "state": "003"}
 
@@ -49,3 +50,15 @@ def test_errors_name_the_file(tmp_path):
     write_cloud(tmp_path / "small.ply", n=50)
     with pytest.raises(StageError, match=r"small.ply holds 50 points, need ≥ 200"):
         pointcloud([str(tmp_path / "small.ply")], PARTITION, PointcloudParams())
+
+
+def test_states_lists_the_episode_in_publish_keyframes_layout():
+    clouds = {"ep_7/10": {"attrs": {"file": "10_raw.ply"}}, "ep_7/2": {"attrs": {"file": "2_raw.ply"}}}
+    excluded = {"clouds": {"ep_7/3": "'pointcloud' failed for ep_7/3: 3_raw.ply holds 50 points"}}
+    out = pointcloud_states(clouds, excluded, {"session": "default", "episode": "ep_7", "state": None})
+    assert out["attrs"]["partitions"] == ["2", "3", "10"]  # natural order; a failed state is listed too
+    assert out["attrs"]["session"] == "default" and out["attrs"]["n_actions"] == 0
+    assert out["actions"].shape == (0, 11) and out["actions"].dtype == np.float32
+    assert describe("stages.pointcloud:pointcloud_states").inputs == ("clouds",)
+    with pytest.raises(StageError, match="episode ep_7: no states"):
+        pointcloud_states({}, {"clouds": {}}, {"session": "default", "episode": "ep_7", "state": None})
