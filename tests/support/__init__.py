@@ -4,7 +4,9 @@ sits beside what it tests, by name (test_bagio tests stages.lib.bagio).
 
 The rule: a test module never imports another test module (``tests.test_*``). A helper two
 test modules need moves here and both import it from ``tests.support.<module>``; modules
-here import no test module either.
+here import no test module either. The check, in tests/test_layering.py
+(``test_no_test_module_imports_another``): no import statement of any module under tests/,
+relative imports resolved, names ``tests.test_*`` or a top-level ``test_*`` module.
 
 - ``tests.support.bags``: the real bags in ../shared/real/bags, ROS1/ROS2 message builders
   (``Msgs``) and ``write_bag``.
