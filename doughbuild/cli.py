@@ -16,7 +16,7 @@ from typing import Optional
 import typer
 
 from .config import SpecError, UsageError, json_schema, load
-from .lock import LockBusy
+from .lock import LockBusy, StoreNotWritable
 from .partitions import discover
 from .plan import Planner, render_plan, status_word
 from .project import Project, build_locked, can_write, quality_flags
@@ -43,7 +43,7 @@ def _guard(fn):
     def wrapper(*a, **k):
         try:
             return fn(*a, **k)
-        except (SpecError, UsageError, StoreError) as e:
+        except (SpecError, UsageError, StoreError, StoreNotWritable) as e:
             err(f"error: {e}")
             raise typer.Exit(EXIT_SPEC)
         except LockBusy as e:

@@ -236,14 +236,27 @@ def _check_graph(spec: PipelineSpec, path: Path, lines) -> tuple[list[str], dict
 
 # --- YAML with line numbers -------------------------------------------------------------
 
+class DuplicateKey(Exception):
+    pass
+
+
 def _line_map(node, loc=(), out=None) -> dict[tuple, int]:
+    """(key path) -> line, for every node. A key given twice in one mapping is an error: YAML
+    loaders keep the last silently, so a second `mesh:` would replace the first unseen."""
     out = {} if out is None else out
     if node is None:
         return out
     out[loc] = node.start_mark.line + 1
     if isinstance(node, yaml.MappingNode):
+        first: dict[str, int] = {}
         for k, v in node.value:
             key = k.value
+            if key != "<<" and isinstance(key, str):
+                line = k.start_mark.line + 1
+                if key in first:
+                    where = ".".join(str(x) for x in loc + (key,))
+                    raise DuplicateKey(f"{where}: key '{key}' appears twice, on lines {first[key]} and {line}")
+                first[key] = line
             out[loc + (key,)] = k.start_mark.line + 1
             _line_map(v, loc + (key,), out)
             out[loc + (key,)] = k.start_mark.line + 1
@@ -283,13 +296,11 @@ def format_validation_error(e: ValidationError, path: Path, lines, prefix: tuple
     return "\n".join(msgs)
 
 
-def load(path: str | Path) -> Pipeline:
-    path = Path(path).resolve()
-    if not path.is_file():
-        raise SpecError(f"{path}: pipeline file not found (pass --pipeline PATH)")
-    text = path.read_text()
-    loader = yaml.SafeLoader(text)
-    try:  # one parse: the node tree gives line numbers, and constructs the data
+def read_yaml(path: Path) -> tuple[Any, dict[tuple, int]]:
+    """(data, line map) of a YAML file; invalid YAML and duplicate keys are SpecErrors naming
+    the file and line. One parse: the node tree gives the lines and constructs the data."""
+    loader = yaml.SafeLoader(path.read_text())
+    try:
         node = loader.get_single_node()
         data = loader.construct_document(node) if node is not None else None
     except yaml.YAMLError as e:
@@ -298,7 +309,17 @@ def load(path: str | Path) -> Pipeline:
         raise SpecError(f"{where}: not valid YAML: {getattr(e, 'problem', e)}") from None
     finally:
         loader.dispose()
-    lines = _line_map(node)
+    try:
+        return data, _line_map(node)
+    except DuplicateKey as e:
+        raise SpecError(f"{path}: {e}") from None
+
+
+def load(path: str | Path) -> Pipeline:
+    path = Path(path).resolve()
+    if not path.is_file():
+        raise SpecError(f"{path}: pipeline file not found (pass --pipeline PATH)")
+    data, lines = read_yaml(path)
     if not isinstance(data, dict):
         raise SpecError(f"{path}:1: (top level): expected a mapping with 'sources' and 'stages'")
     try:

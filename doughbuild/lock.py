@@ -17,6 +17,10 @@ from pathlib import Path
 from typing import Callable
 
 
+class StoreNotWritable(Exception):
+    """The store's folder cannot be written (read-only, full, or not ours): exit 2."""
+
+
 class LockBusy(Exception):
     pass
 
@@ -69,6 +73,11 @@ class Lease:
             try:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
+                fd = None
+            except OSError as e:  # the first write of every writing command: say so once, by path
+                raise StoreNotWritable(f"store {self.path.parent} is not writable: {e.strerror} "
+                                       f"(it needs to create {self.path.name})") from None
+            if fd is None:
                 h = self.holder()
                 if h is None:
                     continue

@@ -66,6 +66,7 @@ def discover(pipeline: Pipeline, episodes_glob: str | None = None) -> Partitions
     for sname, src in pipeline.spec.sources.items():
         rx = pattern_regex(src.glob)
         g = FIELD_RE.sub("*", src.glob)
+        matched = 0
         for path in sorted(glob.glob(os.path.join(root, g), recursive=True)):
             rel = os.path.relpath(path, root).replace(os.sep, "/")
             m = rx.match(rel)
@@ -81,10 +82,17 @@ def discover(pipeline: Pipeline, episodes_glob: str | None = None) -> Partitions
                 raise SpecError(f"{pipeline.path}: sources.{sname}.glob: episode '{ep_name}' appears in sessions "
                                 f"'{ep.session}' and '{session}'; episode names must be unique")
             ep.files.setdefault(sname, []).append(path)
+            matched += 1
             if "state" in f:
                 ep.state_files.setdefault(sname, {}).setdefault(f["state"], []).append(path)
+        if not matched:  # a mistyped glob must not read as "nothing to do"
+            raise pipeline.error(("sources", sname, "glob"), f"'{src.glob}' matches no file under {root}")
     if episodes_glob:
+        every = episodes
         episodes = {k: v for k, v in episodes.items() if fnmatchcase(k, episodes_glob)}
+        if not episodes:
+            raise SpecError(f"--episodes '{episodes_glob}' matches none of the {len(every)} episodes of "
+                            f"{pipeline.path} (e.g. {', '.join(list(every)[:3])})")
     sessions: dict[str, dict[str, list[str]]] = {}
     for ep in episodes.values():
         if ep.session in sessions:
@@ -92,7 +100,11 @@ def discover(pipeline: Pipeline, episodes_glob: str | None = None) -> Partitions
         sessions[ep.session] = {}
         for iname, pat in pipeline.spec.sessions.inputs.items():
             g = os.path.join(root, pat.replace("{session}", ep.session))
-            sessions[ep.session][iname] = sorted(p for p in glob.glob(g, recursive=True) if os.path.isfile(p))
+            files = sorted(p for p in glob.glob(g, recursive=True) if os.path.isfile(p))
+            if not files:
+                raise pipeline.error(("sessions", "inputs", iname),
+                                     f"'{pat}' matches no file for session '{ep.session}' under {root}")
+            sessions[ep.session][iname] = files
     return Partitions(dict(sorted(episodes.items())), dict(sorted(sessions.items())), bool(episodes_glob))
 
 

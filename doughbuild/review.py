@@ -18,7 +18,7 @@ from pathlib import Path
 
 import yaml
 
-from .config import Pipeline, SpecError
+from .config import Pipeline, SpecError, read_yaml
 
 FILE = "reviews.yaml"
 
@@ -31,10 +31,9 @@ def load(pipeline: Pipeline) -> list[dict]:
     p = path_for(pipeline)
     if not p.exists():
         return []
-    try:
-        data = yaml.safe_load(p.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise SpecError(f"{p}: not valid YAML: {e}") from None
+    data = read_yaml(p)[0] or {}
+    if not isinstance(data, dict):
+        raise SpecError(f"{p}: expected a mapping with 'decisions'")
     items = data.get("decisions", [])
     if not isinstance(items, list):
         raise SpecError(f"{p}: decisions: expected a list")

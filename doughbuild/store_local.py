@@ -30,7 +30,10 @@ SNAPSHOT_AFTER_LINES = 2000
 def open_local(root: Path, create: bool) -> tuple[Path, LocalArtifacts, LocalRefLog]:
     root = root.resolve()
     if create:
-        _init(root)
+        try:
+            _init(root)
+        except OSError as e:  # a read-only or full filesystem, or a folder not ours: one clear line
+            raise StoreError(f"cannot create the store at {root}: {e.strerror} ({e.filename})") from None
     elif not (root / "zarr.json").exists():
         raise StoreError(f"{root}: no store here (run 'doughbuild build' first)")
     _check_format(root)

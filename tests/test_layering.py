@@ -135,3 +135,23 @@ def test_importing_the_stage_modules_loads_no_heavy_library():
 def test_demo_template_is_the_pipeline():
     """The demo's pipeline ships as package data; it is the repository's pipeline.yaml."""
     assert (ROOT / "doughbuild" / "demo.yaml").read_bytes() == (ROOT / "pipeline.yaml").read_bytes()
+
+
+def names_a_test_module(imp: str) -> bool:
+    """tests.test_x, tests.test_x.name, or test_x as a top-level module (rootdir on sys.path)."""
+    parts = imp.split(".")
+    parts = parts[1:] if parts[0] == "tests" else parts
+    return bool(parts) and parts[0].startswith("test_")
+
+
+def test_no_test_module_imports_another(tmp_path):
+    """Test modules share helpers through tests.support, never by importing each other."""
+    bad = [f"{path.relative_to(ROOT)}: imports {imp}" for name, path in modules("tests")
+           for imp in sorted(imports(name, path)) if names_a_test_module(imp)]
+    assert bad == []
+    f = tmp_path / "x.py"  # the checker itself: absolute, relative and top-level imports of a test module
+    f.write_text("from tests.test_bagio import Msgs\nfrom .test_ingest import rig\nimport test_plan\n"
+                 "from tests.support.bags import write_bag\nfrom tests.conftest import REAL\n")
+    found = {imp for imp in imports("tests.test_keyframes", f) if names_a_test_module(imp)}
+    assert {"tests.test_bagio", "tests.test_ingest", "test_plan"} <= found
+    assert not any(imp.startswith(("tests.support", "tests.conftest")) for imp in found)

@@ -1,6 +1,8 @@
 """The store: atomic artifacts, digests, verify, gc."""
 
 import json
+import os
+from pathlib import Path
 import subprocess
 import sys
 
@@ -209,3 +211,37 @@ def test_a_ref_marked_corrupt_keeps_what_it_names_and_is_stamped_again(tmp_path)
     assert ok.status == "ok" and ok.time > 0  # the original is untouched
     s.commit_ref(bad)
     assert Store(tmp_path / "s.zarr").refs[("st", "e1/0")].status == "corrupt" and bad.time > 0
+
+
+def test_a_read_only_store_is_one_clear_line_and_exit_2(tmp_path_factory):
+    """Root ignores permission bits, so as root the commands run as nobody (setpriv)."""
+    import shutil
+    import stat
+    import tempfile
+
+    from tests.conftest import write_engine_project
+
+    as_user: list[str] = []
+    if os.geteuid() == 0:
+        if not shutil.which("setpriv"):
+            pytest.skip("running as root without setpriv: cannot make a store read-only")
+        as_user = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"]
+    root = Path(tempfile.mkdtemp(prefix="doughbuild-ro-"))
+    try:
+        root.chmod(0o755)
+        p = write_engine_project(root)
+        run(p)
+        store = root / "artifacts" / "store.zarr"
+        for d in [store, *(x for x in store.rglob("*") if x.is_dir())]:
+            d.chmod(stat.S_IRUSR | stat.S_IXUSR | stat.S_IRGRP | stat.S_IXGRP | stat.S_IROTH | stat.S_IXOTH)
+        env = {**os.environ, "HOME": str(root)}
+        for cmd in (["build", "--set", "per_state.factor=2"], ["publish", "--stage", "gather"], ["verify"], ["gc"]):
+            out = subprocess.run([*as_user, sys.executable, "-m", "doughbuild.cli", *cmd, "-p", str(p)],
+                                 capture_output=True, text=True, env=env)
+            assert out.returncode == 2, (cmd, out.stderr)
+            assert out.stderr.strip().count("\n") == 0 and "Traceback" not in out.stderr, (cmd, out.stderr)
+            assert f"store {store} is not writable" in out.stderr, (cmd, out.stderr)
+    finally:
+        for d in [root, *(x for x in root.rglob("*") if x.is_dir())]:
+            d.chmod(0o755)
+        shutil.rmtree(root, ignore_errors=True)
