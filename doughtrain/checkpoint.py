@@ -3,7 +3,7 @@
 A run folder:
     config.json            what was trained, on which dataset, with which settings
     checkpoints/last.pt    the latest state (model, optimiser, step, history)
-    checkpoints/best.pt    the state with the lowest test loss so far
+    checkpoints/best.pt    the state with the lowest validation loss so far (never the test split)
     history.json           training/test loss curves
     metrics.json           evaluate's results;  rollout.json  rollout's results
     plots/*.png
@@ -23,11 +23,12 @@ import torch
 
 from .data import Normaliser
 from .errors import RunError
-from .models import AutoEncoder, AutoEncoderConfig, DynamicsModel, DynamicsModelConfig
+from .models import (AutoEncoder, AutoEncoderConfig, DisplacementConfig, DisplacementModel, DynamicsModel,
+                     DynamicsModelConfig)
 
 FORMAT = "doughtrain-checkpoint"
 VERSION = 1
-KINDS = ("autoencoder", "dynamics")
+KINDS = ("autoencoder", "dynamics", "displacement")
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
@@ -71,6 +72,8 @@ def build_model(kind: str, model_config: dict):
         return AutoEncoder(AutoEncoderConfig(**model_config))
     if kind == "dynamics":
         return DynamicsModel(DynamicsModelConfig.from_dict(model_config))
+    if kind == "displacement":
+        return DisplacementModel(DisplacementConfig(**model_config))
     raise RunError(f"unknown model kind {kind!r}")
 
 
@@ -101,15 +104,28 @@ class TrainedModel:
         out = self.normaliser.points_to_metres(model(p)).cpu().numpy()
         return out[0] if np.ndim(points_m) == 2 else out
 
+    @property
+    def is_dynamics(self) -> bool:
+        return self.kind in ("dynamics", "displacement")
+
+    @torch.no_grad()
+    def advance(self, points: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """One grasp in the model's normalised units: (B,N,3), (B,11) -> P̂_t+1 (B,N,3)."""
+        if self.kind == "displacement":
+            return self.model(points, action)
+        if self.kind == "dynamics":
+            return self.model(points, action)[1]
+        raise RunError("this is an autoencoder checkpoint; a prediction needs a dynamics run")
+
     @torch.no_grad()
     def predict(self, points_m, action_m) -> np.ndarray:
         """Next state from state (N,3) and action (11,) in metres (or batched)."""
-        if self.kind != "dynamics":
+        if not self.is_dynamics:
             raise RunError("predict needs a dynamics checkpoint; this one is an autoencoder")
         p = self._points(points_m)
         a = torch.as_tensor(np.asarray(action_m, np.float32), device=self.device)
         a = self.normaliser.action(a[None] if a.ndim == 1 else a)
-        out = self.normaliser.points_to_metres(self.model(p, a)[1]).cpu().numpy()
+        out = self.normaliser.points_to_metres(self.advance(p, a)).cpu().numpy()
         return out[0] if np.ndim(points_m) == 2 else out
 
 

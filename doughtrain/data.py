@@ -15,6 +15,7 @@ Action layout (11 columns, robot base frame, metres):
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,14 +23,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import format as fmt
 from .errors import DatasetError
+from .gripper import COL1, COL2, POS, WIDTH_BEFORE, WIDTH_MIN, Gripper, finger_lines
 
 CLOUDS = ("volumetric", "shell")
-ACTION_SIZE = 11
-POS, COL1, COL2 = slice(0, 3), slice(3, 6), slice(6, 9)
-WIDTH_BEFORE, WIDTH_MIN = 9, 10
+ACTION_SIZE = fmt.ACTION_SIZE
 ROTATION_STEPS = 60  # 6 degree steps, as in the thesis (5.3)
-SCHEMA_VERSION = 1   # the published format this loader reads
+SCHEMA_VERSION = fmt.SCHEMA_VERSION   # the published format this loader reads
+SPLITS = ("train", "val", "test")
 
 
 # ----------------------------------------------------------------------------- loading
@@ -88,6 +90,12 @@ class PublishedDataset:
     def n_points(self) -> int:
         return self.volumetric.shape[1]
 
+    @property
+    def gripper(self) -> Gripper:
+        """The finger geometry (root attribute `gripper`), metres; a DatasetError naming
+        the dataset when an older publisher left it out."""
+        return Gripper.from_attrs(self.attrs, str(self.path))
+
     def clouds(self, cloud: str) -> np.ndarray:
         if cloud not in CLOUDS:
             raise DatasetError(f"unknown cloud {cloud!r}; choose one of {', '.join(CLOUDS)}")
@@ -144,6 +152,7 @@ class PublishedDataset:
             "train_transitions": len(self.transitions("train")),
             "test_transitions": len(self.transitions("test")),
             "platform_centre": self.platform_centre.tolist(),
+            "gripper": self.attrs.get("gripper"),
         }
 
 
@@ -154,8 +163,17 @@ def _read(group, name: str, path: Path) -> np.ndarray:
         raise DatasetError(f"{path} lacks array {name!r} required by the published format") from None
 
 
+def _has(group, name: str) -> bool:
+    head, _, tail = name.partition("/")
+    return head in group and tail in group[head]
+
+
 def load_dataset(path: str | Path) -> PublishedDataset:
-    """Load a published dataset into RAM and check it against the format."""
+    """Load a published dataset into RAM and check it against the format (doughtrain.format).
+
+    The root attribute `gripper` is checked here when present; models and evaluations
+    that need the finger geometry read `ds.gripper`, which names the dataset and the
+    attribute when it is absent (datasets published before it was added)."""
     store = resolve_store(path)
     import zarr
     try:
@@ -163,18 +181,30 @@ def load_dataset(path: str | Path) -> PublishedDataset:
     except Exception as e:  # zarr raises several types for a broken store
         raise DatasetError(f"cannot open {store} as a zarr group: {e}") from None
     attrs = dict(g.attrs)
-    shell = _read(g, "data/shell", store).astype(np.float32)
-    vol = _read(g, "data/volumetric", store).astype(np.float32)
-    action = _read(g, "data/action", store).astype(np.float32)
-    has_action = _read(g, "data/has_action", store).astype(bool)
-    ends = _read(g, "meta/episode_ends", store).astype(np.int64)
-    names = _read(g, "meta/episode_name", store).astype(str)
-    split = _read(g, "meta/split", store).astype(str)
-    row_split = _read(g, "meta/state_split", store).astype(str) if "state_split" in g["meta"] else None
-    session = _read(g, "meta/session", store).astype(str) if "session" in g["meta"] else np.array([""] * len(ends))
-    state_index = (_read(g, "meta/state_index", store).astype(np.int64) if "state_index" in g["meta"]
+    version = attrs.get("schema_version")
+    if isinstance(version, int) and version > SCHEMA_VERSION:
+        raise DatasetError(f"{store} has schema_version {version}; this doughtrain reads version "
+                           f"{SCHEMA_VERSION}; update doughtrain")
+    arrays = {name: _read(g, name, store) for name in fmt.REQUIRED_ARRAYS}
+    for name in fmt.ARRAYS:
+        if name not in arrays and _has(g, name) and name != "dense/points":
+            arrays[name] = np.asarray(g[name][...])
+    for name, a in arrays.items():
+        if a.ndim != len(fmt.ARRAYS[name]):
+            raise DatasetError(f"{store}: {name} has {a.ndim} dimensions, the format has "
+                               f"{len(fmt.ARRAYS[name])} ({', '.join(fmt.ARRAYS[name])})")
+    shell = arrays["data/shell"].astype(np.float32)
+    vol = arrays["data/volumetric"].astype(np.float32)
+    action = arrays["data/action"].astype(np.float32)
+    has_action = arrays["data/has_action"].astype(bool)
+    ends = arrays["meta/episode_ends"].astype(np.int64)
+    names = arrays["meta/episode_name"].astype(str)
+    split = arrays["meta/split"].astype(str)
+    row_split = arrays["meta/state_split"].astype(str) if "meta/state_split" in arrays else None
+    session = arrays["meta/session"].astype(str) if "meta/session" in arrays else np.array([""] * len(ends))
+    state_index = (arrays["meta/state_index"].astype(np.int64) if "meta/state_index" in arrays
                    else np.zeros(len(has_action), np.int64))
-    offsets = np.asarray(g["dense/offsets"][...], np.int64) if "dense" in g and "offsets" in g["dense"] else None
+    offsets = arrays["dense/offsets"].astype(np.int64) if "dense/offsets" in arrays else None
 
     S = len(has_action)
     for name, arr, shape in (("data/shell", shell, (S, None, 3)), ("data/volumetric", vol, (S, None, 3)),
@@ -197,10 +227,10 @@ def load_dataset(path: str | Path) -> PublishedDataset:
         raise DatasetError(f"{store}: meta/split has 'mixed' episodes but there is no meta/state_split")
     if row_split is not None and (len(row_split) != S or set(row_split) - {"train", "test"}):
         raise DatasetError(f"{store}: meta/state_split needs S={S} entries of 'train' or 'test'")
-    version = attrs.get("schema_version")
-    if isinstance(version, int) and version > SCHEMA_VERSION:
-        raise DatasetError(f"{store} has schema_version {version}; this doughtrain reads version "
-                           f"{SCHEMA_VERSION}; update doughtrain")
+    layout = attrs.get("action_layout")
+    if layout is not None and list(layout) != fmt.ACTION_LAYOUT:
+        raise DatasetError(f"{store}: root attribute action_layout is {layout}; doughtrain reads "
+                           f"{fmt.ACTION_LAYOUT}")
     last = np.zeros(S, bool)
     last[ends - 1] = True
     if np.any(has_action & last):
@@ -213,11 +243,45 @@ def load_dataset(path: str | Path) -> PublishedDataset:
         raise DatasetError(f"{store}: units are {attrs['units']!r}; this loader expects metres ('m')")
     if offsets is not None and len(offsets) != S + 1:
         raise DatasetError(f"{store}: dense/offsets has {len(offsets)} entries, expected S+1={S + 1}")
+    if "gripper" in attrs:
+        Gripper.from_attrs(attrs, str(store))   # a malformed attribute fails at load time
     return PublishedDataset(
         path=store, shell=shell, volumetric=vol, action=action, has_action=has_action,
         episode_ends=ends, episode_name=names, split=split, session=session, state_index=state_index,
         platform_centre=np.asarray(attrs["platform_centre"], np.float64), attrs=attrs, dense_offsets=offsets,
         row_split=row_split)
+
+
+def validation_episodes(ds: PublishedDataset, fraction: float, seed: int = 0) -> set[str]:
+    """Names of the training episodes held out for validation (model selection).
+
+    Each episode's draw depends only on its name and the seed (as the publisher's split),
+    so adding episodes never moves existing ones; at least one episode is held out when
+    fraction > 0 and there are two or more training episodes. Under a per-sample split
+    the episodes are 'mixed' and the validation rows are the training rows of the drawn
+    episodes (they share episodes with test rows: selection there is not clean)."""
+    pool = [str(n) for n, s in zip(ds.episode_name, ds.split) if s in ("train", "mixed")]
+    if fraction <= 0 or len(pool) < 2:
+        return set()
+    u = {n: int.from_bytes(hashlib.blake2b(f"val:{seed}:{n}".encode(), digest_size=8).digest(), "big") / 2 ** 64
+         for n in pool}
+    chosen = {n for n in pool if u[n] < fraction}
+    if not chosen:
+        chosen = {min(pool, key=u.get)}
+    if len(chosen) == len(pool):
+        chosen.discard(max(pool, key=u.get))
+    return chosen
+
+
+def row_splits(ds: PublishedDataset, val_fraction: float, val_seed: int = 0) -> np.ndarray:
+    """(S,) 'train' / 'val' / 'test' for every state: the published split with the
+    validation episodes' training rows moved to 'val'."""
+    rows = ds.state_split().astype(object).copy()
+    val = validation_episodes(ds, val_fraction, val_seed)
+    if val:
+        in_val = np.isin(ds.episode_name[ds.episode_of_state], sorted(val))
+        rows[in_val & (rows == "train")] = "val"
+    return rows.astype(str)
 
 
 # ----------------------------------------------------------------------- normalisation
@@ -341,20 +405,12 @@ def rotation_from_action(action: np.ndarray | torch.Tensor):
     return lib.stack([c1, c2, c3], -1)
 
 
-def gripper_points(action: np.ndarray, finger_length: float, n: int = 8) -> np.ndarray:
-    """Points on both fingers' inner faces at both recorded widths, from an action.
-
-    A finger runs from the TCP back along the approach axis (-c3) for finger_length; its
-    contact line sits at TCP +- width/2 * c2. Returns (4n, 3). Used by tests (equivariance
-    of the action transform) and by plots (drawing the fingers)."""
-    R = rotation_from_action(action)
-    t = action[POS]
-    s = np.linspace(0.0, finger_length, n)
-    out = []
-    for w in (action[WIDTH_BEFORE], action[WIDTH_MIN]):
-        for side in (-1.0, 1.0):
-            out.append(t + side * w / 2 * R[:, 1] - s[:, None] * R[:, 2])
-    return np.concatenate(out)
+def gripper_points(action: np.ndarray, gripper: Gripper, n: int = 8) -> np.ndarray:
+    """Points on both fingers' inner contact lines (x = 0, y = ±w/2 in the TCP frame) from
+    the fingers' upper end to their tips (gripper.z_top .. z_tip along TCP z), at the width
+    before and the closed width: (4n, 3), base frame. Used by tests (equivariance of the
+    action transform) and by the plots (drawing the fingers)."""
+    return finger_lines(np.asarray(action, np.float64), gripper, n)
 
 
 # ------------------------------------------------------------------- tensors for training
@@ -376,15 +432,21 @@ class TrainingData:
 
     @classmethod
     def build(cls, ds: PublishedDataset, cloud: str, normaliser: Normaliser, device: torch.device,
-              ae_states: str = "inputs") -> "TrainingData":
+              ae_states: str = "inputs", val_fraction: float = 0.0, val_seed: int = 0) -> "TrainingData":
+        """Splits 'train', 'val' (validation episodes drawn from the training episodes,
+        see validation_episodes) and 'test'. ae_states: the autoencoder's states, the
+        inputs of transitions ('inputs', the thesis) or every state ('all')."""
+        if ae_states not in ("inputs", "all"):
+            raise DatasetError(f"ae_states {ae_states!r}: choose inputs or all")
         pts = torch.from_numpy(normaliser.points(ds.clouds(cloud).astype(np.float32))).float()
         act = np.nan_to_num(normaliser.action(ds.action.astype(np.float32)), nan=0.0)
-        inputs_only = {"inputs": True, "all": False}[ae_states]
+        rows = row_splits(ds, val_fraction, val_seed)
+        keep = ds.has_action if ae_states == "inputs" else np.ones(ds.n_states, bool)
         return cls(
             points=pts.to(device), actions=torch.from_numpy(act).float().to(device),
             normaliser=normaliser, cloud=cloud,
-            transitions={s: torch.from_numpy(ds.transitions(s)).to(device) for s in ("train", "test")},
-            states={s: torch.from_numpy(ds.states(s, inputs_only)).to(device) for s in ("train", "test")})
+            transitions={s: torch.from_numpy(np.flatnonzero(ds.has_action & (rows == s))).to(device) for s in SPLITS},
+            states={s: torch.from_numpy(np.flatnonzero(keep & (rows == s))).to(device) for s in SPLITS})
 
     @torch.no_grad()
     def cache_neighbourhoods(self, encoder, chunk: int = 16) -> None:
@@ -400,7 +462,7 @@ class TrainingData:
             return None
         return {k: v[rows].long() for k, v in self.neighbourhoods.items()}
 
-    def eval_split(self, kind: str) -> str:
-        """'test' when the split has any rows, else 'train' (tiny datasets)."""
+    def eval_split(self, kind: str, prefer: str = "test") -> str:
+        """`prefer` ('test' or 'val') when that split has any rows, else 'train' (tiny datasets)."""
         table = self.transitions if kind == "transitions" else self.states
-        return "test" if len(table["test"]) else "train"
+        return prefer if len(table[prefer]) else "train"

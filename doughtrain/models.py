@@ -402,3 +402,22 @@ class DynamicsModel(nn.Module):
 
 def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
+
+
+# ----------------------------------------------------------------------------- registries
+# The CLI takes its choices from these (encoders, decoders, dynamics models, backbones,
+# strategies); a new entry here is a new choice there.
+
+STRATEGIES = {
+    "A": "encoder, decoder and dynamics MLPs trained from scratch",
+    "B": "pre-trained autoencoder frozen; only Action-MLP and Global-MLP train",
+    "C": "pre-trained autoencoder fine-tuned together with the dynamics MLPs",
+}
+
+from .displacement import BACKBONES, DisplacementConfig, DisplacementModel  # noqa: E402
+
+DYNAMICS_MODELS = {
+    "latent": (DynamicsModelConfig, DynamicsModel),            # the thesis: decode P_t+1 from a latent
+    "displacement": (DisplacementConfig, DisplacementModel),  # P_t + Δ(P_t, gripper)
+}
+__all__ = ["ENCODERS", "DECODERS", "DYNAMICS_MODELS", "BACKBONES", "STRATEGIES"]

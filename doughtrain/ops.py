@@ -135,3 +135,35 @@ def chamfer_brute(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Reference Chamfer (sum convention) from the full difference tensor; for tests."""
     d = (a[:, :, None, :] - b[:, None, :, :]).pow(2).sum(-1)
     return d.min(2).values.mean(-1) + d.min(1).values.mean(-1)
+
+
+@torch.no_grad()
+def emd_assignment(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(B,N,3), (B,N,3) -> (B,N): the index into b matched to each point of a by the exact
+    optimal assignment for squared distances (scipy's linear_sum_assignment, CPU)."""
+    from scipy.optimize import linear_sum_assignment
+    if a.shape != b.shape:
+        raise ValueError(f"EMD needs clouds of one size, got {tuple(a.shape)} and {tuple(b.shape)}")
+    d = square_distance(a.detach().double(), b.detach().double()).cpu().numpy()
+    out = np.empty(a.shape[:2], dtype=np.int64)
+    for i in range(len(d)):
+        rows, cols = linear_sum_assignment(d[i])
+        out[i, rows] = cols
+    return torch.from_numpy(out).to(a.device)
+
+
+def earth_movers_distance(a: torch.Tensor, b: torch.Tensor, n_points: int | None = None,
+                          generator: torch.Generator | None = None) -> torch.Tensor:
+    """(B,N,3), (B,N,3) -> (B,) EMD: mean squared distance under the optimal one-to-one
+    matching (the same squared units as the Chamfer). The matching is found without
+    gradients, then the distances are recomputed in torch (value and gradient of the exact
+    EMD). With n_points < N, both clouds are first reduced to random subsets of that size
+    (drawn from `generator`): a cheaper, noisier training signal (the matching costs
+    O(N^3); 1024 points take ~15-40 ms per pair)."""
+    if n_points is not None and n_points < a.shape[1]:
+        B, N, _ = a.shape
+        ia = torch.stack([torch.randperm(N, generator=generator)[:n_points] for _ in range(B)]).to(a.device)
+        ib = torch.stack([torch.randperm(b.shape[1], generator=generator)[:n_points] for _ in range(B)]).to(a.device)
+        a, b = gather(a, ia), gather(b, ib)
+    match = emd_assignment(a, b)
+    return (a - gather(b, match)).pow(2).sum(-1).mean(-1)

@@ -14,11 +14,11 @@ import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .data import gripper_points  # noqa: E402
+from .gripper import Gripper  # noqa: E402
 
 COLOURS = {"truth": "tab:blue", "initial P_t": "tab:gray", "truth P_t+1": "tab:blue",
            "prediction": "tab:red", "reconstruction": "tab:red"}
 VIEWS = (("top", 0, 1), ("side", 0, 2))
-FINGER_LENGTH = 0.03
 
 
 def _limits(clouds):
@@ -41,9 +41,9 @@ def _draw(ax, cloud, colour, view, centre, half, title=None):
         ax.set_title(title, fontsize=7)
 
 
-def plot_examples(path: Path, samples: list[dict]) -> None:
+def plot_examples(path: Path, samples: list[dict], gripper: Gripper | None = None) -> None:
     """One row per sample; for each labelled cloud a top-down (x-y) and a side (x-z) view.
-    A sample's "_action" (metres) draws the closed fingers on every panel."""
+    A sample's "_action" (metres) draws the closed fingers on every panel (with a gripper)."""
     labels = [k for k in samples[0] if not k.startswith("_")]
     fig, axes = plt.subplots(len(samples), 2 * len(labels), figsize=(2.0 * 2 * len(labels), 2.1 * len(samples)),
                              squeeze=False)
@@ -54,14 +54,14 @@ def plot_examples(path: Path, samples: list[dict]) -> None:
                 ax = axes[r, 2 * c + v]
                 _draw(ax, s[label], COLOURS.get(label, "tab:green"), view, centre, half,
                       f"{label} ({view[0]}, mm)" if r == 0 else None)
-                if "_action" in s:
-                    _fingers(ax, s["_action"], view)
+                if "_action" in s and gripper is not None:
+                    _fingers(ax, s["_action"], view, gripper)
     fig.tight_layout()
     _save(fig, path)
 
 
-def _fingers(ax, action, view):
-    f = gripper_points(action, FINGER_LENGTH)
+def _fingers(ax, action, view, gripper: Gripper):
+    f = gripper_points(action, gripper)
     n = len(f) // 4
     closed = f[2 * n:] * 1000
     for finger in (closed[:n], closed[n:]):
@@ -69,7 +69,7 @@ def _fingers(ax, action, view):
 
 
 def plot_rollout(path: Path, truth: list[np.ndarray], pred: list[np.ndarray], cd_mm2: list[float], name: str,
-                 actions: list[np.ndarray] | None = None) -> None:
+                 actions: list[np.ndarray] | None = None, gripper: Gripper | None = None) -> None:
     """Top-down strip: truth (top row) and fed-back prediction (bottom row) per step; the
     closed fingers of the action applied next are drawn on the truth panels."""
     n = len(truth)
@@ -77,8 +77,8 @@ def plot_rollout(path: Path, truth: list[np.ndarray], pred: list[np.ndarray], cd
     centre, half = _limits(truth + pred)
     for k in range(n):
         _draw(axes[0, k], truth[k], "tab:blue", VIEWS[0], centre, half, f"truth step {k}")
-        if actions is not None and k < len(actions):
-            _fingers(axes[0, k], actions[k], VIEWS[0])
+        if actions is not None and k < len(actions) and gripper is not None:
+            _fingers(axes[0, k], actions[k], VIEWS[0], gripper)
         title = "start (given)" if k == 0 else f"pred step {k}: CD {cd_mm2[k - 1]:.3g} mm²"
         _draw(axes[1, k], pred[k], "tab:red", VIEWS[0], centre, half, title)
     fig.suptitle(f"rollout {name} (top-down, mm)", fontsize=8)
@@ -86,15 +86,22 @@ def plot_rollout(path: Path, truth: list[np.ndarray], pred: list[np.ndarray], cd
     _save(fig, path)
 
 
-def plot_rollout_curve(path: Path, per_step: dict) -> None:
-    fig, ax = plt.subplots(figsize=(4.5, 3.2))
-    for mode, style in (("cloud", "r-o"), ("latent", "m--s"), ("no_change", "k:^")):
-        ys = [s["cd_mm2"] for s in per_step[mode]]
-        ax.plot(range(1, len(ys) + 1), ys, style, ms=4, label={"cloud": "rollout (re-encoded)",
-                "latent": "rollout (latent)", "no_change": "no change CD(P0, Pk)"}[mode])
+STYLES = {"model": ("r-o", "model (predictions fed back)"), "push_prior": ("g--s", "push prior (fed back)"),
+          "no_change": ("k:^", "no change CD(P_0, P_k)")}
+
+
+def plot_rollout_curve(path: Path, per_step: dict, title: str = "") -> None:
+    """CD (mm²) per horizon k for each curve in per_step {name: [summary per k]}."""
+    fig, ax = plt.subplots(figsize=(4.8, 3.4))
+    for name, steps in per_step.items():
+        style, label = STYLES.get(name, ("b-.d", name))
+        ys = [s["cd_mm2"] for s in steps]
+        ax.plot(range(1, len(ys) + 1), ys, style, ms=4, label=label)
     ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
-    ax.set_xlabel("step k")
+    ax.set_xlabel("grasps k")
     ax.set_ylabel("Chamfer (sum convention), mm²")
+    if title:
+        ax.set_title(title, fontsize=8)
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -109,9 +116,9 @@ def plot_history(path: Path, history: dict) -> None:
         w = max(1, len(y) // 50)
         if len(y) >= w:
             ax.plot(s[w - 1:], np.convolve(y, np.ones(w) / w, "valid"), color="tab:blue", label="train")
-    if history.get("test"):
-        t = np.array(history["test"])
-        ax.plot(t[:, 0], t[:, 1], "o-", color="tab:red", ms=3, label="test")
+    if history.get("val"):
+        t = np.array(history["val"])
+        ax.plot(t[:, 0], t[:, 1], "o-", color="tab:red", ms=3, label=history.get("val_split", "val"))
     ax.set_yscale("log")
     ax.set_xlabel("step")
     ax.set_ylabel("loss")

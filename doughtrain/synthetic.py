@@ -15,12 +15,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import format as fmt
 from . import ops
-from .data import COL1, COL2, POS, WIDTH_BEFORE, WIDTH_MIN
+from .gripper import COL1, COL2, POS, WIDTH_BEFORE, WIDTH_MIN
 
 PLATFORM_CENTRE = (0.45, 0.0, 0.01)
-ACTION_LAYOUT = ["tcp_x", "tcp_y", "tcp_z", "r00", "r10", "r20", "r01", "r11", "r21",
-                 "width_before", "width_min"]
+ACTION_LAYOUT = list(fmt.ACTION_LAYOUT)
+# The simulated rig's fingers (doughrig: 9 mm radius cylinders, tips 10 mm beyond the TCP).
+GRIPPER = {**fmt.GRIPPER_FRAME, "finger_shape": "cylinder", "finger_radius": 0.009, "finger_z_range": [-0.045, 0.010]}
 
 
 def squeeze(points: np.ndarray, action: np.ndarray, reference: np.ndarray, floor_z: float) -> np.ndarray:
@@ -94,12 +96,16 @@ def _action(rng: np.random.Generator, dense: np.ndarray, centre: np.ndarray) -> 
 
 def write_synthetic(root: str | Path, name: str = "synthetic", episodes: int = 6, states_per_episode: int = 4,
                     n_points: int = 128, n_dense: int = 1500, test_episodes: int = 2, seed: int = 0,
-                    version: str = "v1", sample_split: bool = False) -> Path:
+                    version: str = "v1", sample_split: bool = False, corresponding: bool = False,
+                    gripper: bool = True) -> Path:
     """Write root/name/version.zarr and root/name/latest; return the name folder.
 
     The last `test_episodes` episodes are "test". With sample_split, as doughbuild's
     publish(split="sample"), every episode is "mixed" and meta/state_split marks every
-    other state of those episodes "test"."""
+    other state of those episodes "test". With corresponding, state k+1's clouds are
+    state k's points moved by the squeeze (point i of P_t+1 is point i of P_t: a
+    supervised check for per-point models), not fresh samples of the squeezed dough.
+    gripper=False leaves out the root attribute `gripper` (as older publishers did)."""
     import zarr
 
     rng = np.random.default_rng(seed)
@@ -109,13 +115,17 @@ def write_synthetic(root: str | Path, name: str = "synthetic", episodes: int = 6
     for e in range(episodes):
         dense, surface = _blob(rng, centre, n_dense, 4 * n_points)
         T = int(states_per_episode if np.isscalar(states_per_episode) else states_per_episode[e])
+        v_k = s_k = None
         for k in range(T):
-            vol.append(_fps(dense, n_points, rng))
-            shell.append(_fps(surface, n_points, rng))
+            if not corresponding or k == 0:
+                v_k, s_k = _fps(dense, n_points, rng), _fps(surface, n_points, rng)
+            vol.append(v_k)
+            shell.append(s_k)
             dense_all.append(dense.astype(np.float32))
             state_index.append(k)
             if k < T - 1:
                 a = _action(rng, dense, centre)
+                v_k, s_k = squeeze(v_k, a, dense, centre[2]), squeeze(s_k, a, dense, centre[2])
                 dense, surface = (squeeze(dense, a, dense, centre[2]), squeeze(surface, a, dense, centre[2]))
                 action.append(a)
                 has_action.append(True)
@@ -153,6 +163,6 @@ def write_synthetic(root: str | Path, name: str = "synthetic", episodes: int = 6
         g.create_array(key, data=value)
     g.attrs.update({"schema_version": 1, "units": "m", "frame": "panda_link0",
                     "platform_centre": list(PLATFORM_CENTRE), "action_layout": ACTION_LAYOUT,
-                    "generator": "doughtrain.synthetic"})
+                    "generator": "doughtrain.synthetic", **({"gripper": GRIPPER} if gripper else {})})
     (folder / "latest").write_text(version + "\n")
     return folder

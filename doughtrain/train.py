@@ -1,23 +1,34 @@
-"""Training loops: autoencoder pre-training and the dynamics strategies A, B, C.
+"""Training loops: autoencoder pre-training, the thesis dynamics strategies A, B, C, and the
+displacement model.
 
-Determinism: the initial weights come from torch.manual_seed(seed); the batch and the
-augmentation of step t come from a generator seeded with (seed, t). A resumed run
+Determinism: the initial weights come from torch.manual_seed(seed); the batch, the noise
+and the augmentation of step t come from a generator seeded with (seed, t). A resumed run
 therefore repeats exactly what an uninterrupted run would have done (on CPU).
+
+Model selection: a validation split of the training episodes (TrainConfig.val_fraction,
+drawn by episode name, data.validation_episodes) is scored every eval_every steps;
+checkpoints/best.pt is the step with the lowest validation loss. The test split is never
+looked at during training; `doughtrain evaluate` reads it.
 
 Losses:
   cd      Chamfer distance, sum of both directions' mean squared distances (ops.py),
-          between the decoded prediction and the (augmented) target cloud.
+          between the prediction and the (augmented) target cloud.
   latent  the thesis' "MLE" loss: with a Gaussian of fixed variance the likelihood of
           the target latent is maximised by the mean squared error between the predicted
           latent z_Gl and the frozen encoder's latent of P_t+1. Only with strategy B: if
           the encoder trains too, both latents can collapse to a constant.
+  displacement model: Chamfer + emd_weight x EMD (exact matching on random subsets of
+          emd_points points; volume is conserved and the EMD penalises the clumping that
+          the Chamfer tolerates), unrolled over `horizon` consecutive grasps, feeding the
+          prediction back, with Gaussian input noise on the first state.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import torch
@@ -28,32 +39,62 @@ from .checkpoint import load_checkpoint, save_checkpoint, write_json, read_json
 from .data import (Normaliser, TrainingData, fit_normaliser, load_dataset, random_transforms,
                    transform_action, transform_points)
 from .errors import RunError
-from .models import (AutoEncoder, AutoEncoderConfig, DynamicsModel, DynamicsModelConfig,
-                     count_parameters)
+from .models import (DYNAMICS_MODELS, STRATEGIES, AutoEncoder, AutoEncoderConfig, DisplacementConfig,
+                     DisplacementModel, DynamicsModel, DynamicsModelConfig, count_parameters)
 
-STRATEGIES = {
-    "A": "encoder, decoder and dynamics MLPs trained from scratch",
-    "B": "pre-trained autoencoder frozen; only Action-MLP and Global-MLP train",
-    "C": "pre-trained autoencoder fine-tuned together with the dynamics MLPs",
-}
 LOSSES = ("cd", "latent")
+
+
+def _opt(default, help: str):
+    return field(default=default, metadata={"help": help})
 
 
 @dataclass
 class TrainConfig:
-    steps: int = 2000
-    batch_size: int = 32          # the thesis used 1024 (PointNet) and 128 (PointNet++, PT) on a GPU
-    lr: float = 1e-4              # Adam, no schedule (A.2)
-    eval_every: int = 100         # test loss, history and checkpoints at this cadence
-    seed: int = 0
-    augment: bool = True
-    rotation_steps: int = 60      # 6 degree steps
-    mirror: bool = True
-    max_eval: int = 256           # test samples per evaluation
-    eval_batch: int = 64
-    device: str = "auto"
-    chamfer: str = "auto"         # kdtree (CPU), brute, auto
-    ae_states: str = "inputs"     # AE pre-training on states before a grasp (thesis) or "all"
+    """Every training setting. The CLI makes one option per field (cli.train_options);
+    MODEL_DEFAULTS holds the settings that differ per model."""
+
+    steps: int = _opt(2000, "Adam steps in total (a resumed run continues to this)")
+    batch_size: int = _opt(32, "samples per step (the thesis used 1024 / 128 on a GPU)")
+    lr: float = _opt(1e-4, "Adam learning rate (thesis A.2: 1e-4, no schedule)")
+    lr_schedule: str = _opt("constant", "constant, or cosine (to 5 % of lr at the last step)")
+    eval_every: int = _opt(100, "validation loss, history and checkpoints at this cadence, in steps")
+    seed: int = _opt(0, "seed of the initial weights, batches, noise and augmentation")
+    augment: bool = _opt(True, "random 6-degree z-rotations and YZ mirroring of cloud and action")
+    rotation_steps: int = _opt(60, "augmentation rotations per turn (60: 6-degree steps)")
+    mirror: bool = _opt(True, "augmentation mirrors in the YZ plane")
+    val_fraction: float = _opt(0.2, "share of the training episodes held out to select checkpoints")
+    val_seed: int = _opt(0, "seed of the validation episodes' draw (by episode name)")
+    max_eval: int = _opt(256, "validation samples per evaluation")
+    eval_batch: int = _opt(32, "batch size of the validation passes")
+    device: str = _opt("auto", "auto, cpu, cuda")
+    chamfer: str = _opt("auto", "nearest neighbours: kdtree (CPU), brute, auto")
+    ae_states: str = _opt("inputs", "states the autoencoder learns: inputs (before a grasp, the thesis) or all")
+    horizon: int = _opt(1, "displacement: grasps unrolled per training sample, predictions fed back")
+    input_noise_m: float = _opt(0.0, "displacement: Gaussian noise (std, metres) on the first input state")
+    emd_weight: float = _opt(0.0, "displacement: weight of the EMD term beside the Chamfer")
+    emd_points: int = _opt(512, "displacement: points per cloud in the EMD term's matching")
+
+
+# Per-model defaults, applied before the user's settings ("latent" is the thesis setting).
+MODEL_DEFAULTS: dict[str, dict] = {
+    "latent": {},
+    # the CPU quick setting: ~2-3 min on 2 cores for a few hundred transitions
+    "displacement": {"steps": 600, "batch_size": 8, "lr": 2e-3, "lr_schedule": "cosine", "eval_every": 50,
+                     "horizon": 2, "input_noise_m": 0.0005, "emd_weight": 0.5, "emd_points": 512},
+}
+
+
+def train_config(model: str = "latent", **overrides) -> TrainConfig:
+    """TrainConfig with `model`'s defaults, then every override that is not None."""
+    if model not in MODEL_DEFAULTS:
+        raise RunError(f"unknown model {model!r}; choose one of {', '.join(MODEL_DEFAULTS)}")
+    names = {f.name for f in fields(TrainConfig)}
+    bad = sorted(set(overrides) - names)
+    if bad:
+        raise RunError(f"unknown training settings {bad}")
+    cfg = replace(TrainConfig(), **MODEL_DEFAULTS[model])
+    return replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
 
 
 def resolve_device(name: str) -> torch.device:
@@ -82,6 +123,11 @@ def augmentation(n: int, g: torch.Generator, cfg: TrainConfig, device):
     return T.to(device), m.to(device)
 
 
+def _val_rows(data: TrainingData, kind: str, cfg: TrainConfig) -> tuple[str, torch.Tensor]:
+    split = data.eval_split(kind, prefer="val")
+    return split, (data.transitions if kind == "transitions" else data.states)[split][: cfg.max_eval]
+
+
 # ------------------------------------------------------------------------------ objectives
 
 
@@ -90,6 +136,7 @@ class AutoEncoderObjective:
 
     def __init__(self, model: AutoEncoder, data: TrainingData, cfg: TrainConfig):
         self.model, self.data, self.cfg = model, data, cfg
+        self.val_split, self.val_rows = _val_rows(data, "states", cfg)
 
     def train_loss(self, g: torch.Generator) -> torch.Tensor:
         rows = sample_rows(self.data.states["train"], self.cfg.batch_size, g)
@@ -101,22 +148,20 @@ class AutoEncoderObjective:
         return ops.chamfer_distance(pred, pts, self.cfg.chamfer).mean()
 
     @torch.no_grad()
-    def test_loss(self) -> float:
-        split = self.data.eval_split("states")
-        rows = self.data.states[split][: self.cfg.max_eval]
+    def val_loss(self) -> float:
         total = 0.0
-        for a in range(0, len(rows), self.cfg.eval_batch):
-            r = rows[a:a + self.cfg.eval_batch]
+        for r in self.val_rows.split(self.cfg.eval_batch):
             pred = self.model(self.data.points[r], self.data.neighbourhoods_of(r))
             total += ops.chamfer_distance(pred, self.data.points[r], self.cfg.chamfer).sum().item()
-        return total / max(len(rows), 1)
+        return total / max(len(self.val_rows), 1)
 
 
 class DynamicsObjective:
-    """Predict the (augmented) next state from the (augmented) state and action."""
+    """Thesis model: predict the (augmented) next state from the (augmented) state and action."""
 
     def __init__(self, model: DynamicsModel, data: TrainingData, cfg: TrainConfig, strategy: str, loss: str):
         self.model, self.data, self.cfg, self.strategy, self.loss = model, data, cfg, strategy, loss
+        self.val_split, self.val_rows = _val_rows(data, "transitions", cfg)
 
     def _latents(self, rows, T=None, mirrored=None):
         d = self.data
@@ -141,42 +186,116 @@ class DynamicsObjective:
         return self._loss(z1, p1, rows).mean()
 
     @torch.no_grad()
-    def test_loss(self) -> float:
-        split = self.data.eval_split("transitions")
-        rows = self.data.transitions[split][: self.cfg.max_eval]
+    def val_loss(self) -> float:
         total = 0.0
-        for a in range(0, len(rows), self.cfg.eval_batch):
-            r = rows[a:a + self.cfg.eval_batch]
+        for r in self.val_rows.split(self.cfg.eval_batch):
             z1, p1 = self._latents(r)
             total += self._loss(z1, p1, r).sum().item()
-        return total / max(len(rows), 1)
+        return total / max(len(self.val_rows), 1)
+
+
+def chain_lengths(data: TrainingData, split: str) -> torch.Tensor:
+    """(S,) for each row the number of consecutive transitions of `split` starting there."""
+    S = len(data.points)
+    is_t = torch.zeros(S + 1, dtype=torch.long)
+    is_t[data.transitions[split].cpu()] = 1
+    out = torch.zeros(S + 1, dtype=torch.long)
+    for i in range(S - 1, -1, -1):
+        out[i] = (out[i + 1] + 1) * is_t[i]
+    return out[:S].to(data.points.device)
+
+
+class DisplacementObjective:
+    """P̂ = P + Δ(P, a), unrolled over up to `horizon` consecutive training grasps.
+
+    Loss per predicted state: CD(P̂_k, P_k) + emd_weight * EMD(P̂_k, P_k); the mean over
+    every (sample, step) pair. The first state gets N(0, input_noise) noise; the same
+    augmentation moves every state and action of a sample."""
+
+    def __init__(self, model: DisplacementModel, data: TrainingData, cfg: TrainConfig):
+        self.model, self.data, self.cfg = model, data, cfg
+        self.chains = chain_lengths(data, "train")
+        self.noise = cfg.input_noise_m / data.normaliser.scale
+        self.val_split, self.val_rows = _val_rows(data, "transitions", cfg)
+
+    def step_loss(self, pred, target, g) -> torch.Tensor:
+        loss = ops.chamfer_distance(pred, target, self.cfg.chamfer)
+        if self.cfg.emd_weight > 0:
+            loss = loss + self.cfg.emd_weight * ops.earth_movers_distance(pred, target, self.cfg.emd_points, g)
+        return loss
+
+    def train_loss(self, g: torch.Generator) -> torch.Tensor:
+        d, cfg = self.data, self.cfg
+        rows = sample_rows(d.transitions["train"], cfg.batch_size, g)
+        steps = self.chains[rows].clamp(max=max(cfg.horizon, 1))
+        aug = augmentation(len(rows), g, cfg, d.points.device)
+        p = d.points[rows]
+        if self.noise > 0:
+            p = p + self.noise * torch.randn(p.shape, generator=g).to(p)
+        if aug is not None:
+            p = transform_points(p, aug[0])
+        losses = []
+        alive = torch.arange(len(rows), device=rows.device)
+        for k in range(int(steps.max())):
+            keep = steps[alive] > k
+            alive, p = alive[keep], p[keep]
+            r = rows[alive] + k
+            a, target = d.actions[r], d.points[r + 1]
+            if aug is not None:
+                T, m = aug[0][alive], aug[1][alive]
+                a, target = transform_action(a, T, m), transform_points(target, T)
+            p = self.model(p, a)
+            losses.append(self.step_loss(p, target, g))
+        return torch.cat(losses).mean()
+
+    @torch.no_grad()
+    def val_loss(self) -> float:
+        total = 0.0
+        for r in self.val_rows.split(self.cfg.eval_batch):
+            pred = self.model(self.data.points[r], self.data.actions[r])
+            total += ops.chamfer_distance(pred, self.data.points[r + 1], self.cfg.chamfer).sum().item()
+        return total / max(len(self.val_rows), 1)
 
 
 # ------------------------------------------------------------------------------ the loop
 
 
+def _lr_at(cfg: TrainConfig, step: int) -> float:
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    if cfg.lr_schedule == "cosine":
+        frac = step / max(cfg.steps, 1)
+        return cfg.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(frac, 1.0))))
+    raise RunError(f"unknown lr_schedule {cfg.lr_schedule!r}; choose constant or cosine")
+
+
 def run_loop(run_dir: Path, model: torch.nn.Module, objective, cfg: TrainConfig, meta: dict,
              resume: bool, progress: bool = True) -> dict:
-    """Adam on the parameters that require grad, with periodic test loss and checkpoints.
+    """Adam on the parameters that require grad, with periodic validation loss and checkpoints.
 
+    checkpoints/best.pt is the lowest validation loss (selected_on "val"); a dataset too
+    small for validation episodes selects on the training split's loss, and says so.
     meta (kind, model_config, normaliser, cloud, ...) is stored in every checkpoint."""
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=cfg.lr)
-    history = {"train": [], "test": []}
+    history = {"train": [], "val": [], "val_split": objective.val_split}
     start, best = 0, float("inf")
     last = run_dir / "checkpoints" / "last.pt"
     if resume:
         ckpt = load_checkpoint(last, "last")
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
-        start, history, best = int(ckpt["step"]), ckpt["history"], float(ckpt["best_test"])
+        start, history, best = int(ckpt["step"]), ckpt["history"], float(ckpt["best_val"])
         if start >= cfg.steps:
             return history
+    meta = {**meta, "selected_on": objective.val_split}
     bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, disable=not progress,
                desc=meta["kind"], dynamic_ncols=True, leave=False)
-    t0 = time.perf_counter()
+    t0 = time.perf_counter() - (history["val"][-1][2] if history["val"] else 0.0)
     for step in bar:
         model.train()
+        for group in opt.param_groups:
+            group["lr"] = _lr_at(cfg, step)
         loss = objective.train_loss(step_generator(cfg.seed, step))
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -185,17 +304,17 @@ def run_loop(run_dir: Path, model: torch.nn.Module, objective, cfg: TrainConfig,
         bar.set_postfix(loss=f"{loss.item():.4g}")
         if (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.steps:
             model.eval()
-            test = objective.test_loss()
-            history["test"].append([step + 1, test, time.perf_counter() - t0])
+            val = objective.val_loss()
+            history["val"].append([step + 1, val, time.perf_counter() - t0])
             state = {**meta, "model": model.state_dict(), "optimizer": opt.state_dict(), "step": step + 1,
-                     "history": history, "best_test": min(best, test), "test_loss": test}
-            if test < best:
-                best = test
+                     "history": history, "best_val": min(best, val), "val_loss": val}
+            if val < best:
+                best = val
                 save_checkpoint(run_dir / "checkpoints" / "best.pt", state)
             save_checkpoint(last, state)
             write_json(run_dir / "history.json", history)
             if progress:
-                bar.write(f"step {step + 1}: train {loss.item():.5g}  test {test:.5g}")
+                bar.write(f"step {step + 1}: train {loss.item():.5g}  {objective.val_split} {val:.5g}")
     return history
 
 
@@ -217,6 +336,10 @@ def _prepare_run(out: Path, resume: bool, config: dict) -> None:
     write_json(cfg_file, config)
 
 
+def _data(ds, cloud, normaliser, device, cfg: TrainConfig) -> TrainingData:
+    return TrainingData.build(ds, cloud, normaliser, device, cfg.ae_states, cfg.val_fraction, cfg.val_seed)
+
+
 def fit_autoencoder(dataset: str | Path, out: str | Path, model_cfg: AutoEncoderConfig | None = None,
                     cfg: TrainConfig | None = None, cloud: str = "volumetric", resume: bool = False,
                     progress: bool = True) -> Path:
@@ -235,7 +358,7 @@ def fit_autoencoder(dataset: str | Path, out: str | Path, model_cfg: AutoEncoder
     _prepare_run(out, resume, config)
     torch.manual_seed(cfg.seed)
     model = AutoEncoder(model_cfg).to(device)
-    data = TrainingData.build(ds, cloud, normaliser, device, cfg.ae_states)
+    data = _data(ds, cloud, normaliser, device, cfg)
     data.cache_neighbourhoods(model.encoder)
     meta = {"kind": "autoencoder", "model_config": model_cfg.to_dict(), "normaliser": normaliser.to_dict(),
             "cloud": cloud, "train_config": asdict(cfg), "dataset": ds.summary(),
@@ -245,16 +368,23 @@ def fit_autoencoder(dataset: str | Path, out: str | Path, model_cfg: AutoEncoder
 
 
 def fit_dynamics(dataset: str | Path, out: str | Path, strategy: str = "B", loss: str = "cd",
-                 autoencoder: str | Path | None = None, model_cfg: DynamicsModelConfig | None = None,
+                 autoencoder: str | Path | None = None, model_cfg=None,
                  cfg: TrainConfig | None = None, cloud: str | None = None, resume: bool = False,
-                 progress: bool = True) -> Path:
-    """Train the dynamics model with strategy A (scratch), B (frozen pre-trained AE) or
-    C (fine-tuned pre-trained AE). B and C take `autoencoder`, a fit-ae run or checkpoint,
-    whose architecture, normaliser and cloud kind are reused."""
+                 progress: bool = True, model: str = "latent") -> Path:
+    """Train a dynamics model. model="latent" (the thesis): strategy A (scratch), B (frozen
+    pre-trained AE) or C (fine-tuned pre-trained AE); B and C take `autoencoder`, a fit-ae
+    run or checkpoint, whose architecture, normaliser and cloud kind are reused.
+    model="displacement": P_t + Δ(P_t, gripper), model_cfg a DisplacementConfig."""
+    if model not in DYNAMICS_MODELS:
+        raise RunError(f"unknown dynamics model {model!r}; choose one of {', '.join(DYNAMICS_MODELS)}")
+    if model == "displacement":
+        if autoencoder is not None or loss != "cd":
+            raise RunError("--model displacement takes no --ae and no --loss latent (it keeps the points of P_t)")
+        return fit_displacement(dataset, out, model_cfg, cfg or train_config("displacement"), cloud, resume, progress)
     cfg = cfg or TrainConfig()
     out = Path(out)
     if strategy not in STRATEGIES:
-        raise RunError(f"unknown strategy {strategy!r}; choose A, B or C")
+        raise RunError(f"unknown strategy {strategy!r}; choose one of {', '.join(STRATEGIES)}")
     if loss not in LOSSES:
         raise RunError(f"unknown loss {loss!r}; choose cd or latent")
     if loss == "latent" and strategy != "B":
@@ -290,18 +420,55 @@ def fit_dynamics(dataset: str | Path, out: str | Path, strategy: str = "B", loss
               "normaliser": normaliser.to_dict()}
     _prepare_run(out, resume, config)
     torch.manual_seed(cfg.seed)
-    model = DynamicsModel(model_cfg)
+    net = DynamicsModel(model_cfg)
     if ae_state is not None:
-        model.autoencoder.load_state_dict(ae_state)
+        net.autoencoder.load_state_dict(ae_state)
     if strategy == "B":
-        model.autoencoder.requires_grad_(False)
-    model.to(device)
-    data = TrainingData.build(ds, cloud, normaliser, device)
-    data.cache_neighbourhoods(model.encoder)
+        net.autoencoder.requires_grad_(False)
+    net.to(device)
+    data = _data(ds, cloud, normaliser, device, cfg)
+    data.cache_neighbourhoods(net.encoder)
     meta = {"kind": "dynamics", "model_config": model_cfg.to_dict(), "normaliser": normaliser.to_dict(),
             "cloud": cloud, "strategy": strategy, "loss": loss, "train_config": asdict(cfg),
             "dataset": ds.summary(), "autoencoder": ae_ref,
-            "parameters": count_parameters(model),
-            "trainable_parameters": sum(p.numel() for p in model.parameters() if p.requires_grad)}
-    run_loop(out, model, DynamicsObjective(model, data, cfg, strategy, loss), cfg, meta, resume, progress)
+            "parameters": count_parameters(net),
+            "trainable_parameters": sum(p.numel() for p in net.parameters() if p.requires_grad)}
+    run_loop(out, net, DynamicsObjective(net, data, cfg, strategy, loss), cfg, meta, resume, progress)
     return out
+
+
+def fit_displacement(dataset: str | Path, out: str | Path, model_cfg: DisplacementConfig | None = None,
+                     cfg: TrainConfig | None = None, cloud: str | None = None, resume: bool = False,
+                     progress: bool = True) -> Path:
+    """Train the displacement model P̂_t+1 = P_t + Δ(P_t, gripper). Needs the dataset's
+    `gripper` attribute (the finger geometry). Returns the run folder."""
+    cfg = cfg or train_config("displacement")
+    out = Path(out)
+    ds = load_dataset(dataset)
+    gripper = ds.gripper
+    device = resolve_device(cfg.device)
+    cloud = cloud or "volumetric"
+    normaliser = fit_normaliser(ds, cloud)
+    model_cfg = replace(model_cfg or DisplacementConfig(), gripper_m=gripper.to_dict(), scale=normaliser.scale)
+    config = {"kind": "displacement", "dataset": str(ds.path), "cloud": cloud, "model": model_cfg.to_dict(),
+              "train": asdict(cfg), "normaliser": normaliser.to_dict()}
+    _prepare_run(out, resume, config)
+    torch.manual_seed(cfg.seed)
+    net = DisplacementModel(model_cfg).to(device)
+    data = _data(ds, cloud, normaliser, device, cfg)
+    if len(data.transitions["train"]) == 0:
+        raise RunError(f"{ds.path}: no training transitions (after holding out the validation episodes)")
+    meta = {"kind": "displacement", "model_config": model_cfg.to_dict(), "normaliser": normaliser.to_dict(),
+            "cloud": cloud, "train_config": asdict(cfg), "dataset": ds.summary(),
+            "parameters": count_parameters(net)}
+    run_loop(out, net, DisplacementObjective(net, data, cfg), cfg, meta, resume, progress)
+    return out
+
+
+def config_fields() -> list:
+    """TrainConfig's fields with their help texts (for the CLI)."""
+    return [(f.name, f.type, f.default, f.metadata.get("help", "")) for f in fields(TrainConfig)]
+
+
+__all__ = ["TrainConfig", "MODEL_DEFAULTS", "train_config", "fit_autoencoder", "fit_dynamics", "fit_displacement",
+           "STRATEGIES", "LOSSES", "resolve_device"]
