@@ -16,6 +16,8 @@ sources:
   # ../shared/real/dough/robocook/<episode>/<state>_raw.ply; each file is one state.
   captures: {glob: "../../shared/real/dough/robocook/{episode}/{state}_raw.ply"}
 
+# The geometry chain reads its inputs' arrays only (STAGE#arrays), as pipeline.yaml does: a
+# metrics-only change (fps_mesh's flag, a QA setting) re-runs nothing downstream.
 stages:
   pointcloud:
     function: stages.pointcloud:pointcloud
@@ -35,7 +37,7 @@ stages:
     view: {kind: cloud}
     partition: state
     states_from: source.captures
-    inputs: {cloud: pointcloud}
+    inputs: {cloud: pointcloud#arrays}
     params: {platform: *platform, z_min: 0.0, z_max: 0.1}
   hsv_mask:
     # RoboCook's dough is beige to pink (hue 172-40, wrapping through red); the table is
@@ -44,21 +46,21 @@ stages:
     view: {kind: cloud}
     partition: state
     states_from: source.captures
-    inputs: {cloud: crop}
+    inputs: {cloud: crop#arrays}
     params: {low: [172, 20, 60], high: [40, 255, 255]}
   outliers:
     function: stages.outliers:outliers
     view: {kind: cloud}
     partition: state
     states_from: source.captures
-    inputs: {cloud: hsv_mask}
+    inputs: {cloud: hsv_mask#arrays}
   fps_shell:
     # 1024 points, as published; RoboCook's captures keep 1,151-1,971 dough points.
     function: stages.fps:fps_shell
     view: {kind: cloud}
     partition: state
     states_from: source.captures
-    inputs: {cloud: outliers}
+    inputs: {cloud: outliers#arrays}
   fps_mesh:
     # The floor and mesh's denser cloud: 4096 points on the simulated rig's six cameras, more
     # than a RoboCook capture holds; `too_few: all` meshes every dough point instead (and
@@ -66,39 +68,39 @@ stages:
     function: stages.fps:fps_shell
     partition: state
     states_from: source.captures
-    inputs: {cloud: outliers}
+    inputs: {cloud: outliers#arrays}
     params: {n_points: 4096, too_few: all}
   floor:
     function: stages.floor:floor
     view: {kind: cloud}
     partition: state
     states_from: source.captures
-    inputs: {cloud: fps_mesh}
+    inputs: {cloud: fps_mesh#arrays}
     params: {platform: *platform}
   mesh:
     function: stages.mesh:mesh
     view: {kind: mesh}
     partition: state
     states_from: source.captures
-    inputs: {cloud: floor}
+    inputs: {cloud: floor#arrays}
   inside_sample:
     function: stages.inside_sample:inside_sample
     view: {kind: cloud}
     partition: state
     states_from: source.captures
-    inputs: {mesh: mesh}
+    inputs: {mesh: mesh#arrays}
   refine:
     function: stages.refine:refine
     view: {kind: cloud}
     partition: state
     states_from: source.captures
-    inputs: {cloud: inside_sample, floor: floor}
+    inputs: {cloud: inside_sample#arrays, floor: floor#arrays}
   fps_volume:
     function: stages.fps:fps_volume
     view: {kind: cloud, thumbnail: true}
     partition: state
     states_from: source.captures
-    inputs: {cloud: refine}
+    inputs: {cloud: refine#arrays}
   qa:
     # Volume, mesh and retention flags; no calibrate or ingest here, so no calibration or
     # skew checks (attrs `checks` lists those that ran).
@@ -109,7 +111,7 @@ stages:
     # The gripper attribute keeps its default: the captures carry no actions to pair it with.
     function: stages.publish:publish
     partition: dataset
-    inputs: {keyframes: states, shell: fps_shell, volumetric: fps_volume, dense: refine, qa: qa#attrs}
+    inputs: {keyframes: states, shell: fps_shell#arrays, volumetric: fps_volume#arrays, dense: refine#arrays, qa: qa#attrs}
     params: {platform: *platform}
 
 overrides: []

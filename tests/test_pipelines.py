@@ -47,7 +47,7 @@ def test_pointcloud_pipeline_wiring():
     assert stages["fps_shell"].params.get("too_few", "fail") == "fail"
     assert stages["fps_shell"].params.get("n_points", 1024) == 1024
     assert stages["fps_mesh"].params == {"n_points": 4096, "too_few": "all"}
-    assert stages["floor"].inputs["cloud"] == "fps_mesh"
+    assert stages["floor"].inputs["cloud"] == "fps_mesh#arrays"
     # No calibration stage and no camera frames: qa leaves those inputs unwired.
     assert set(stages["qa"].inputs) == {"mesh", "retention"}
     assert {"calibrate", "ingest"} <= describe(stages["qa"].function).optional
