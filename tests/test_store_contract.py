@@ -165,10 +165,10 @@ def test_provenance_round_trip(backend):
             "code_digest": "c0de", "input_digests": {"read": "d1"},
             "input_keys": {"read": "read/k0", "fan": {"e1": "s/k"}}, "overrides": {"voxel": "--set"},
             "started": 1.5, "ended": 2.25, "seconds": 0.75}
-    d = s.write_artifact("a", "k1", result(), prov)
+    d, views = s.write("a", "k1", result(), prov)
     p = backend.open().provenance("a", "k1")
-    assert set(p) == {"metrics", "doughbuild"}
-    assert p["doughbuild"] == {**prov, "output_digest": d, "doughbuild_version": __version__,
+    assert set(p) == {"metrics", "doughbuild"} and set(views) == {"arrays", "attrs"}
+    assert p["doughbuild"] == {**prov, "output_digest": d, "output_views": views, "doughbuild_version": __version__,
                                "host": socket.gethostname()}
     assert p["metrics"] == ATTRS_BACK
 
