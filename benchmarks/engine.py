@@ -19,7 +19,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import doughbuild, make_project, timed, timings  # noqa: E402
 from doughbuild.cli import Project  # noqa: E402
-from doughbuild.run import SyncExecutor, build, make_executor  # noqa: E402
+from doughbuild.executors import SyncExecutor, make_executor  # noqa: E402
+from doughbuild.run import build  # noqa: E402
 
 
 def noop_seconds(p: Path, repeats: int = 3) -> tuple[float, float]:

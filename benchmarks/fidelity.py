@@ -165,9 +165,9 @@ def volumetric_reference(truth, k: int, rng) -> tuple[np.ndarray, float]:
     vertices, faces = truth[f"mesh_vertices_{k}"].astype(np.float64), truth[f"mesh_faces_{k}"]
     params = FpsParams()
     true_dense = true_volume_sample(vertices, faces, rng)
-    true_state = true_dense[farthest_points(true_dense, params, "fidelity")]
+    true_state = true_dense[farthest_points(true_dense, params)]
     other = true_volume_sample(vertices, faces, rng)
-    return true_state, chamfer_mm(other[farthest_points(other, params, "fidelity")], true_state)
+    return true_state, chamfer_mm(other[farthest_points(other, params)], true_state)
 
 
 def state_metrics(result: dict, truth, k: int, rng, reference: tuple[np.ndarray, float]) -> dict[str, float]:

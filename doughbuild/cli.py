@@ -2,7 +2,8 @@
 
 Exit codes: 0 success; 1 some units failed (or a check found problems); 2 bad
 specification or usage; 3 the store is locked and --no-wait was given; 4 `verify` found
-corrupt artifacts; 5 `bag` was given a damaged recording.
+corrupt artifacts; 5 `bag` was given a damaged recording; 130 interrupted (Ctrl-C; what was
+committed is kept).
 """
 
 from __future__ import annotations
@@ -19,14 +20,15 @@ from .config import SpecError, UsageError, json_schema, load
 from .lock import LockBusy, StoreNotWritable
 from .partitions import discover
 from .plan import Planner, render_plan, status_word
+from .executors import parse_scheduler
 from .project import Project, build_locked, can_write, quality_flags
-from .run import BuildResult, Reporter
+from .run import BuildResult, Interrupted, Reporter
 from .store import StoreError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="A make-like builder for dough-manipulation datasets. See README.md.")
 
-EXIT_FAILED, EXIT_SPEC, EXIT_LOCKED, EXIT_CORRUPT, EXIT_INPUT = 1, 2, 3, 4, 5
+EXIT_FAILED, EXIT_SPEC, EXIT_LOCKED, EXIT_CORRUPT, EXIT_INPUT, EXIT_INTERRUPTED = 1, 2, 3, 4, 5, 130
 BAG_SUMMARY = "stages.lib.bagio:bag_summary"
 PIPELINE_OPT = typer.Option(Path("pipeline.yaml"), "--pipeline", "-p", help="The pipeline file.")
 
@@ -49,13 +51,17 @@ def _guard(fn):
         except LockBusy as e:
             err(f"error: {e}")
             raise typer.Exit(EXIT_LOCKED)
+        except Interrupted as e:
+            err(f"interrupted: {e.result.committed} units committed this run; run the command again to "
+                "continue from them")
+            raise typer.Exit(EXIT_INTERRUPTED)
     return wrapper
 
 
 # --- rendering ----------------------------------------------------------------------------
 
 class RichReporter(Reporter):
-    def __init__(self, totals: dict[str, int], enabled: bool):
+    def __init__(self, totals: dict[str, int], enabled: bool = True):
         self.enabled = enabled and sum(totals.values()) > 0
         if not self.enabled:
             return
@@ -69,16 +75,22 @@ class RichReporter(Reporter):
         self.estimate = dict(totals)  # refined as each stage learns its real unit count
         self.overall = self.progress.add_task("all", total=sum(totals.values()), failed=0)
         self.tasks = {}
+        self.queued_n: Counter = Counter()
         self.failed = Counter()
         self.progress.start()
 
-    def stage_started(self, stage, todo, total):
+    def queued(self, d):
+        """A unit joins the run queue: its stage's bar appears, and grows past the plan's
+        estimate when dynamic state partitions turn out more."""
         if not self.enabled:
             return
-        self.estimate[stage] = todo
-        self.progress.update(self.overall, total=sum(self.estimate.values()))
-        if todo:
-            self.tasks[stage] = self.progress.add_task(stage, total=todo, failed=0)
+        self.queued_n[d.stage] += 1
+        if d.stage not in self.tasks:
+            self.tasks[d.stage] = self.progress.add_task(d.stage, total=max(self.estimate.get(d.stage, 0), 1), failed=0)
+        if self.queued_n[d.stage] > self.estimate.get(d.stage, 0):
+            self.estimate[d.stage] = self.queued_n[d.stage]
+            self.progress.update(self.tasks[d.stage], total=self.estimate[d.stage])
+            self.progress.update(self.overall, total=sum(self.estimate.values()))
 
     def unit_done(self, d, result):
         if not self.enabled:
@@ -109,6 +121,7 @@ def build(pipeline: Path = PIPELINE_OPT,
           no_wait: bool = typer.Option(False, "--no-wait", help="Fail at once if another build holds the store."),
           quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars.")):
     """Build every stale (stage, partition) unit, and say why each one ran."""
+    parse_scheduler(scheduler, jobs)  # a bad --scheduler or -j fails before any work
     proj = Project(pipeline, episodes, set_)
     if dry_run:
         planner = proj.planner()
@@ -354,6 +367,7 @@ def publish(pipeline: Path = PIPELINE_OPT, name: str = typer.Option("dough", "--
     from .project import publish_blockers
     from .publish import export, lineage
 
+    parse_scheduler(scheduler, jobs)
     if stage not in load(pipeline).spec.stages:
         raise UsageError(f"no stage '{stage}' in {pipeline}")
     proj = Project(pipeline)

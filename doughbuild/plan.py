@@ -209,23 +209,31 @@ class Planner:
             else:
                 out = [Scope("dataset", "all")]
         else:
-            sf = self.p.spec.stages[stage].states_from
-            for e, ep in self.parts.episodes.items():
-                if sf.startswith("source."):
-                    states = sorted(ep.state_files.get(sf[7:], {}), key=state_sort_key)
-                else:
-                    d = self.decided.get((sf, e))
-                    if d is not None and d.status != "fresh":
-                        status = "pending" if d.status in ("stale", "pending") else "blocked"
-                        why = (Reason("upstream", f"states of {e} are known after '{sf}' runs") if status == "pending"
-                               else Reason("blocked", f"'{sf}' failed for {e}"))
-                        placeholders.append(Decision(stage, Scope("state", f"{e}/*", ep.session, e, "*"), status, why))
-                        continue
-                    ref = self.store.refs.get((sf, e))
-                    states = list(ref.partitions or []) if ref is not None and ref.status == "ok" else []
-                out += [Scope("state", f"{e}/{s}", ep.session, e, s) for s in states]
+            for e in self.parts.episodes:
+                states, placeholder = self.episode_states(stage, e)
+                out += states
+                if placeholder is not None:
+                    placeholders.append(placeholder)
         self._scopes[stage] = (out, placeholders)
         return out, placeholders
+
+    def episode_states(self, stage: str, episode: str) -> tuple[list[Scope], Decision | None]:
+        """The state scopes of a state-level stage in one episode, or a placeholder decision
+        while its states_from stage has not run there (pending) or failed there (blocked)."""
+        ep = self.parts.episodes[episode]
+        sf = self.p.spec.stages[stage].states_from
+        if sf.startswith("source."):
+            states = sorted(ep.state_files.get(sf[7:], {}), key=state_sort_key)
+        else:
+            d = self.decided.get((sf, episode))
+            if d is not None and d.status != "fresh":
+                status = "pending" if d.status in ("stale", "pending") else "blocked"
+                why = (Reason("upstream", f"states of {episode} are known after '{sf}' runs") if status == "pending"
+                       else Reason("blocked", f"'{sf}' failed for {episode}"))
+                return [], Decision(stage, Scope("state", f"{episode}/*", ep.session, episode, "*"), status, why)
+            ref = self.store.refs.get((sf, episode))
+            states = list(ref.partitions or []) if ref is not None and ref.status == "ok" else []
+        return [Scope("state", f"{episode}/{s}", ep.session, episode, s) for s in states], None
 
     @property
     def parts_filtered(self) -> bool:
@@ -318,8 +326,12 @@ class Planner:
                 return None, None, got
             return _view_digest(got, view), Load("artifact", artifacts={part: (up, got.key)}, view=view), None
         # fan-in: every partition of the finer upstream stage inside this scope
-        scopes, placeholders = self.scopes(up)
-        inside = [s for s in scopes if _within(s, scope)]
+        if scope.level == "episode" and upinfo.level == "state":  # one episode's states: no scan of all
+            inside, ph = self.episode_states(up, scope.episode)
+            placeholders = [ph] if ph is not None else []
+        else:
+            scopes, placeholders = self.scopes(up)
+            inside = [s for s in scopes if _within(s, scope)]
         for ph in placeholders:
             if _within(ph.scope, scope) and ph.status == "pending":
                 return None, None, Reason("upstream", f"'{up}' partitions of {ph.scope.episode} are not known yet")

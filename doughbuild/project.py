@@ -12,7 +12,8 @@ from .keys import StatCache
 from .lock import Lease
 from .partitions import discover
 from .plan import Planner, render_plan
-from .run import BuildResult, Reporter, build as run_build, make_executor
+from .executors import make_executor
+from .run import BuildResult, Interrupted, Reporter, build as run_build
 from .store import Store
 
 
@@ -54,14 +55,19 @@ def build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, prog
         res = BuildResult(fresh=sum(d.status == "fresh" for d in initial),
                           skipped=[d for d in initial if d.status == "blocked"], seconds=time.time() - started)
     else:
-        reporter = make_reporter(dict(totals)) if progress else Reporter()
+        reporter = make_reporter(dict(totals)) if progress and make_reporter else Reporter()
         executor = make_executor(scheduler, jobs)
+        interrupted = False
         try:
             res = run_build(proj.planner(), executor, reporter)
+        except Interrupted:
+            interrupted = True
+            raise
         finally:
-            executor.close()
+            executor.close(now=interrupted)
             reporter.close()
-        proj.store.clear_staging()  # what workers that died mid-write left (live writers' dirs are spared)
+            proj.store.clear_staging()  # what workers that died mid-write left (live writers' dirs are spared)
+            proj.statcache.save()
     proj.statcache.save()
     # Early cutoff: units that waited on an upstream rebuild and then turned out fresh.
     waited = {(d.stage, d.partition) for d in initial if d.status == "pending" and d.scope.state != "*"}

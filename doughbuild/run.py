@@ -1,23 +1,34 @@
-"""The runner: executes a plan wave by wave on a dask scheduler.
+"""The runner: a ready queue over the unit DAG, on an executor (executors.py).
 
-Each (stage, partition) unit is one task. Workers load their inputs from the store, call
-the stage function, and write the artifact themselves (staging + rename); only a small
-result record comes back, and the client appends the ref. One unit's failure is recorded
-with its message; units downstream of it are skipped; everything else builds.
+Each (stage, partition) unit is decided the moment the units it reads are final (fresh,
+committed, failed or skipped): its key holds their output digests, so it cannot be decided
+sooner, and it need not wait for anything else (no waves). State partitions appear as their
+episode's `states_from` unit commits, so episode 2's ingest runs while episode 1 meshes.
+Stale units queue by the longest path below them, weighted by each stage's measured
+seconds (HLFET list scheduling): what the tail waits on starts first.
+
+Workers load their inputs from the store, call the stage function, and write the artifact
+themselves (staging + rename); only a small result record comes back, and the client
+appends the ref as each unit finishes, so a killed build keeps every finished unit. One
+unit's failure is recorded with its message; units that read it are skipped; everything
+else builds.
 """
 
 from __future__ import annotations
 
+import heapq
 import os
 import sys
 import time
 import traceback
+from collections import OrderedDict, defaultdict, deque
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
 
-from .config import UsageError
+import numpy as np
+
+from .executors import Executor
 from .keys import seed_from
-from .plan import Decision, Planner
+from .plan import RANK, Decision, Planner, Scope, _ancestor
 from .stageapi import add_pythonpath, describe
 from .store import Ref, Store
 
@@ -42,7 +53,7 @@ def execute(task: dict) -> dict:
     out = {"stage": task["stage"], "partition": task["partition"], "key": task["key"]}
     try:
         add_pythonpath(reversed(task["pythonpath"]))
-        store = Store(task["store"], create=False, load_logs=False)
+        store = _store(task["store"])
         desc = describe(task["function"])
         kwargs, excluded = {}, {}
         for arg, load in task["loads"].items():
@@ -79,15 +90,45 @@ def execute(task: dict) -> dict:
     return out
 
 
+# Per worker process: the store opened once, and the last artifacts read (immutable under
+# their key), so units that share an input (fps_shell and fps_mesh read one cloud) read it once.
+_STORES: dict[str, Store] = {}
+_READ: OrderedDict = OrderedDict()
+READ_CACHE_BYTES = 256 << 20
+
+
+def _store(root: str) -> Store:
+    st = _STORES.get(root)
+    if st is None:
+        st = _STORES[root] = Store(root, create=False, load_logs=False)
+    return st
+
+
 def _read(store: Store, stage: str, key: str, view: str) -> dict:
     """One input as the stage sees it: the whole artifact, its attrs only, or its arrays only
-    (with empty attrs, so a stage may still ask for them)."""
+    (with empty attrs, so a stage may still ask for them). Arrays come read-only: they may be
+    shared with the next unit that reads the same artifact."""
     if view == "attrs":
         return {"attrs": dict(store.provenance(stage, key).get("metrics", {}))}
-    art = store.read_artifact(stage, key)
-    if view == "arrays":
-        art["attrs"] = {}
-    return art
+    cache_key = (str(store.root), stage, key)
+    art = _READ.get(cache_key)
+    if art is None:
+        art = store.read_artifact(stage, key)
+        for a in art.values():
+            if isinstance(a, np.ndarray):
+                a.flags.writeable = False
+        _READ[cache_key] = art
+        while len(_READ) > 1 and sum(_nbytes(v) for v in _READ.values()) > READ_CACHE_BYTES:
+            _READ.popitem(last=False)
+    else:
+        _READ.move_to_end(cache_key)
+    out = dict(art)
+    out["attrs"] = {} if view == "arrays" else dict(art.get("attrs", {}))
+    return out
+
+
+def _nbytes(art: dict) -> int:
+    return sum(getattr(a, "nbytes", 0) for a in art.values())
 
 
 def format_error(e: BaseException) -> str:
@@ -103,110 +144,6 @@ def format_error(e: BaseException) -> str:
     return f"{type(e).__name__}: {e}{where}"
 
 
-# --- executors ----------------------------------------------------------------------------
-
-class Executor(Protocol):
-    def run(self, tasks: list[dict], on_done: Callable[[dict, dict], None]) -> None: ...
-    def close(self) -> None: ...
-
-
-class SyncExecutor:
-    """In-process, one at a time (--jobs 1, and unit tests)."""
-
-    def run(self, tasks, on_done):
-        for t in tasks:
-            on_done(t, execute(t))
-
-    def close(self):
-        pass
-
-
-class DaskLocalExecutor:
-    """dask's threaded or multiprocessing scheduler. Process pools use spawn: Open3D's
-    OpenMP deadlocks in forked children once the parent has used it."""
-
-    def __init__(self, kind: str, jobs: int):
-        self.kind, self.jobs = kind, jobs
-        self.pool = None
-        if kind == "processes":
-            import multiprocessing
-            from concurrent.futures import ProcessPoolExecutor
-
-            from .workerenv import limit_threads, threads_per_worker
-
-            self.pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                                            initializer=limit_threads, initargs=(threads_per_worker(jobs),))
-
-    def run(self, tasks, on_done):
-        from dask.callbacks import Callback
-
-        if not tasks:
-            return
-        by_key = {f"unit-{i}": t for i, t in enumerate(tasks)}
-
-        class _Commit(Callback):
-            def _posttask(self, key, result, dsk, state, worker_id):
-                if key in by_key:
-                    on_done(by_key[key], result)
-
-        graph = {k: (execute, t) for k, t in by_key.items()}
-        kw = {"num_workers": self.jobs}
-        if self.pool is not None:
-            kw["pool"] = self.pool
-        with _Commit():
-            if self.kind == "threads":
-                from dask.threaded import get
-            else:
-                from dask.multiprocessing import get
-            get(graph, list(by_key), **kw)
-
-    def close(self):
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
-
-
-class DistributedExecutor:
-    """dask.distributed: an existing scheduler (tcp://HOST:PORT) or local-cluster:N."""
-
-    def __init__(self, address: str, jobs: int):
-        from distributed import Client, LocalCluster
-
-        self.cluster = None
-        if address.startswith("local-cluster"):
-            n = int(address.split(":", 1)[1]) if ":" in address else jobs
-            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                        dashboard_address=None)
-            self.client = Client(self.cluster)
-        else:
-            self.client = Client(address, timeout="20s")
-
-    def run(self, tasks, on_done):
-        from distributed import as_completed
-
-        if not tasks:
-            return
-        keys = [f"{t['stage']}-{t['key']}" for t in tasks]
-        futs = self.client.map(execute, tasks, key=keys, pure=False, retries=2)
-        by_key = dict(zip(keys, tasks))
-        for fut, res in as_completed(futs, with_results=True):
-            on_done(by_key[fut.key], res)
-
-    def close(self):
-        self.client.close()
-        if self.cluster is not None:
-            self.cluster.close()
-
-
-def make_executor(scheduler: str, jobs: int) -> Executor:
-    if scheduler in ("sync", "synchronous") or (scheduler in ("threads", "processes") and jobs <= 1):
-        return SyncExecutor()  # one job: run in this process, no pool to start
-    if scheduler in ("threads", "processes"):
-        return DaskLocalExecutor(scheduler, jobs)
-    if scheduler.startswith(("tcp://", "tls://", "local-cluster")):
-        return DistributedExecutor(scheduler, jobs)
-    raise UsageError(f"--scheduler '{scheduler}': expected threads, processes, local-cluster:N or tcp://HOST:PORT")
-
-
 # --- the build loop -----------------------------------------------------------------------
 
 @dataclass
@@ -218,71 +155,233 @@ class BuildResult:
     fresh: int = 0
     seconds: float = 0.0
 
+    @property
+    def committed(self) -> int:
+        return len(self.built) + len(self.restored) + len(self.failed)
+
     def to_json(self) -> dict:
         return {"built": len(self.built), "restored": len(self.restored), "failed": len(self.failed),
                 "skipped": len(self.skipped), "fresh": self.fresh, "seconds": round(self.seconds, 3),
                 "failures": [{"stage": d.stage, "partition": d.partition, "error": err} for d, err in self.failed]}
 
 
+class Interrupted(Exception):
+    """Ctrl-C: the units committed so far are kept (`result`); a rerun continues from them."""
+
+    def __init__(self, result: BuildResult):
+        super().__init__("interrupted")
+        self.result = result
+
+
 class Reporter:
     """What the runner tells the outside world; the CLI renders it with rich."""
 
-    def stage_started(self, stage: str, todo: int, total: int) -> None: ...
+    def queued(self, d: Decision) -> None: ...
     def unit_done(self, d: Decision, result: dict) -> None: ...
     def close(self) -> None: ...
 
 
 def build(planner: Planner, executor: Executor, reporter: Reporter | None = None) -> BuildResult:
-    """Plan and run wave by wave (Pipeline.levels): a unit's key depends on its inputs'
-    output digests, so a stage is planned once every stage it reads has finished."""
-    reporter = reporter or Reporter()
-    store = planner.store
-    res = BuildResult()
-    t0 = time.time()
-    for wave in planner.p.levels():
-        by_key: dict[str, Decision] = {}
-        for stage in wave:
-            by_key.update((d.key, d) for d in _plan_stage(planner, stage, store, res, reporter))
-        if not by_key:
-            continue
-
-        def on_done(task: dict, result: dict) -> None:
-            d = by_key[task["key"]]
-            ok = result.get("status") == "ok"
-            store.commit_ref(Ref.of(d, "ok" if ok else "failed", digest=result.get("digest"), views=result.get("views"),
-                                    partitions=result.get("partitions"), flags=result.get("flags"),
-                                    error=result.get("error"), seconds=result.get("seconds", 0.0)))
-            d.status = "fresh" if ok else "failed"
-            (res.built.append(d) if ok else res.failed.append((d, result.get("error", "?"))))
-            reporter.unit_done(d, result)
-
-        executor.run([make_task(planner, d) for d in by_key.values()], on_done)
-    res.seconds = time.time() - t0
-    return res
+    """Decide and run every unit (module docstring). Ctrl-C raises Interrupted."""
+    return _Build(planner, executor, reporter or Reporter()).run()
 
 
-def _plan_stage(planner: Planner, stage: str, store: Store, res: BuildResult, reporter: Reporter) -> list[Decision]:
-    """Decide a stage's units; count the fresh, skip the blocked, restore run-cache hits.
-    Returns the units to run."""
-    decisions = planner.plan_stage(stage)
-    todo: list[Decision] = []
-    for d in decisions:
+class _Build:
+    """The ready queue. Events: ("u", stage, partition) a unit is final; ("g", stage, episode)
+    every unit of a state-level stage in one episode is final (what a fan-in waits for)."""
+
+    def __init__(self, planner: Planner, executor: Executor, reporter: Reporter):
+        self.p, self.ex, self.rep = planner, executor, reporter
+        self.store = planner.store
+        self.res = BuildResult()
+        self.final: set[tuple[str, str]] = set()
+        self.group_left: dict[tuple[str, str], int] = {}
+        self.waiting: dict[tuple, list] = defaultdict(list)     # event -> units or expansions
+        self.left: dict[tuple[str, str], int] = {}              # unit -> events it still waits for
+        self.scopes: dict[tuple[str, str], Scope] = {}
+        self.decide_next: deque = deque()
+        self.runq: list = []                                    # (-priority, seq, decision)
+        self.seq = 0
+        self.priority = _priorities(planner)
+        levels = {name: info.level for name, info in planner.stages.items()}
+        self.levels = levels
+        self.eps_of_session: dict[str, list[str]] = defaultdict(list)
+        for e, ep in planner.parts.episodes.items():
+            self.eps_of_session[ep.session].append(e)
+
+    # --- the unit DAG, as it becomes known ---------------------------------------------
+    def seed(self) -> None:
+        for stage in self.p.p.order:
+            info = self.p.stages[stage]
+            if info.level != "state":
+                for sc in self.p.scopes(stage)[0]:
+                    self.add_unit(stage, sc)
+                continue
+            sf = self.p.p.spec.stages[stage].states_from
+            for e in self.p.parts.episodes:
+                if sf.startswith("source.") or (sf, e) in self.final:
+                    self.expand(stage, e)
+                else:
+                    self.waiting[("u", sf, e)].append(("expand", stage, e))
+
+    def expand(self, stage: str, episode: str) -> None:
+        states, placeholder = self.p.episode_states(stage, episode)
+        if placeholder is not None:  # its states_from unit failed there
+            self.p.decided[(stage, placeholder.partition)] = placeholder
+            self.res.skipped.append(placeholder)
+        self.group_left[(stage, episode)] = len(states)
+        for sc in states:
+            self.add_unit(stage, sc)
+        if not states:
+            self.fire(("g", stage, episode))
+
+    def deps(self, stage: str, sc: Scope) -> list[tuple]:
+        out = []
+        for _, (kind, up) in self.p.stages[stage].sorted_inputs:
+            if kind != "stage":
+                continue
+            ul = self.levels[up]
+            if not (RANK[ul] > RANK[sc.level] or (sc.level == "dataset" and ul != "dataset")):
+                out.append(("u", up, _ancestor(sc, ul)))
+                continue
+            episodes = ([sc.episode] if sc.level == "episode" else self.eps_of_session[sc.session]
+                        if sc.level == "session" else list(self.p.parts.episodes))
+            if ul == "state":
+                out += [("g", up, e) for e in episodes]
+            elif ul == "episode":
+                out += [("u", up, e) for e in episodes]
+            else:  # a dataset unit reading a session stage
+                out += [("u", up, s) for s in self.p.parts.sessions]
+        return out
+
+    def add_unit(self, stage: str, sc: Scope) -> None:
+        unit = (stage, sc.name)
+        self.scopes[unit] = sc
+        n = 0
+        for ev in self.deps(stage, sc):
+            if not self.happened(ev):
+                self.waiting[ev].append(("unit", stage, sc.name))
+                n += 1
+        self.left[unit] = n
+        if n == 0:
+            self.decide_next.append(unit)
+
+    def happened(self, ev: tuple) -> bool:
+        if ev[0] == "u":
+            return (ev[1], ev[2]) in self.final
+        return self.group_left.get((ev[1], ev[2])) == 0
+
+    def fire(self, ev: tuple) -> None:
+        for what, stage, name in self.waiting.pop(ev, ()):
+            if what == "expand":
+                self.expand(stage, name)
+                continue
+            unit = (stage, name)
+            self.left[unit] -= 1
+            if self.left[unit] == 0:
+                self.decide_next.append(unit)
+
+    def finalize(self, d: Decision) -> None:
+        unit = (d.stage, d.partition)
+        self.final.add(unit)
+        self.fire(("u",) + unit)
+        if d.scope.level == "state":
+            g = (d.stage, d.scope.episode)
+            self.group_left[g] -= 1
+            if self.group_left[g] == 0:
+                self.fire(("g",) + g)
+
+    # --- deciding and running -------------------------------------------------------------
+    def decide(self, unit: tuple[str, str]) -> None:
+        stage, name = unit
+        sc = self.scopes[unit]
+        if sc.level == "dataset":  # its fan-in scans every upstream scope: read them afresh
+            for _, (kind, up) in self.p.stages[stage].sorted_inputs:
+                if kind == "stage":
+                    self.p.forget_scopes(up)
+        d = self.p.decide(stage, sc)
+        self.p.decided[unit] = d
         if d.status == "fresh":
-            res.fresh += 1
-            continue
-        if d.status in ("blocked", "pending"):
-            res.skipped.append(d)
-            continue
-        planner.remember(d)
-        if d.reason is not None and d.reason.kind == "corrupt":
-            store.remove_artifact(d.stage, d.key)  # never restore bytes that failed verify
-            todo.append(d)
-        elif _restore(store, d):
-            res.restored.append(d)
+            self.res.fresh += 1
+            self.finalize(d)
+        elif d.status == "blocked":
+            self.res.skipped.append(d)
+            self.finalize(d)
+        elif d.status == "pending":  # every input was final: a bug, never a silent hang
+            raise RuntimeError(f"{stage} {name}: decided while an input is pending ({d.reason})")
         else:
-            todo.append(d)
-    reporter.stage_started(stage, len(todo), len(decisions))
-    return todo
+            self.p.remember(d)
+            if d.reason is not None and d.reason.kind == "corrupt":
+                self.store.remove_artifact(d.stage, d.key)  # never restore bytes that failed verify
+            elif _restore(self.store, d):
+                self.res.restored.append(d)
+                self.finalize(d)
+                return
+            heapq.heappush(self.runq, (-self.priority[stage], self.seq, d))
+            self.seq += 1
+            self.rep.queued(d)
+
+    def commit(self, d: Decision, result: dict) -> None:
+        ok = result.get("status") == "ok"
+        self.store.commit_ref(Ref.of(d, "ok" if ok else "failed", digest=result.get("digest"), views=result.get("views"),
+                                     partitions=result.get("partitions"), flags=result.get("flags"),
+                                     error=result.get("error"), seconds=result.get("seconds", 0.0)))
+        d.status = "fresh" if ok else "failed"
+        (self.res.built.append(d) if ok else self.res.failed.append((d, result.get("error", "?"))))
+        self.rep.unit_done(d, result)
+        self.finalize(d)
+
+    def run(self) -> BuildResult:
+        t0 = time.time()
+        inflight: dict = {}
+        try:
+            self.seed()
+            while True:
+                while self.decide_next:
+                    self.decide(self.decide_next.popleft())
+                while self.runq and len(inflight) < self.ex.slots:
+                    prio, _, d = heapq.heappop(self.runq)
+                    inflight[self.ex.submit(execute, make_task(self.p, d), int(-prio * 1000))] = d
+                if not inflight:
+                    break
+                for fut in self.ex.wait(set(inflight)):
+                    d = inflight.pop(fut)
+                    try:
+                        result = self.ex.result(fut)
+                    except Exception as e:  # the worker itself died (a distributed retry ran out)
+                        result = {"status": "failed", "error": f"worker lost: {format_error(e)}"}
+                    self.commit(d, result)
+        except KeyboardInterrupt:
+            self.res.seconds = time.time() - t0
+            raise Interrupted(self.res) from None
+        stuck = [u for u, n in self.left.items() if n > 0]
+        if stuck:  # an event that never fired: a bug in the DAG, said plainly
+            raise RuntimeError(f"{len(stuck)} units never became ready, e.g. {stuck[:3]}")
+        self.res.seconds = time.time() - t0
+        return self.res
+
+
+def _priorities(planner: Planner) -> dict[str, float]:
+    """Each stage's longest path to the end of the pipeline, in seconds: its own measured mean
+    unit time (from the refs; 1 s where none is known yet) plus the longest path of the stages
+    that read it."""
+    total: dict[str, float] = defaultdict(float)
+    count: dict[str, int] = defaultdict(int)
+    for (stage, _), ref in planner.store.refs.items():
+        if ref.seconds:
+            total[stage] += ref.seconds
+            count[stage] += 1
+    known = [total[s] / count[s] for s in count]
+    default = sum(known) / len(known) if known else 1.0
+    readers: dict[str, list[str]] = defaultdict(list)
+    for stage in planner.p.order:
+        for up in planner.p.deps[stage]:
+            readers[up].append(stage)
+    out: dict[str, float] = {}
+    for stage in reversed(planner.p.order):  # readers come later in the order
+        own = total[stage] / count[stage] if count[stage] else default
+        out[stage] = own + max((out[r] for r in readers[stage]), default=0.0)
+    return out
 
 
 def _restore(store: Store, d: Decision) -> bool:
@@ -300,4 +399,3 @@ def _restore(store: Store, d: Decision) -> bool:
                             flags=flags))
     d.status = "fresh"
     return True
-

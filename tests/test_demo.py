@@ -117,7 +117,7 @@ def test_review_set_reject_and_injected_defect(demo_dir):
 
     try:
         before = planned()  # states that already failed are retried anyway; they are not this change
-        cli(demo_dir, "review", "s00_e001/2", "--set", "crop.size=[0.15,0.03]", "--reason", "inject defect",
+        cli(demo_dir, "review", "s00_e001/2", "--set", "crop.platform.size=[0.15,0.03]", "--reason", "inject defect",
             check=True)
         stale = planned() - before
         downstream = ["crop", "hsv_mask", "outliers", "fps_shell", "floor", "mesh", "inside_sample", "refine",

@@ -110,3 +110,97 @@ def test_local_cluster_and_threads_match_the_one_process_build(tmp_path):
         assert out.returncode == 0, out.stderr
         got = {k: r.digest for k, r in Store(tmp_path / name / "artifacts" / "store.zarr").refs.items()}
         assert got == want, sched
+
+
+def doughbuild(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "doughbuild.cli", *args], capture_output=True, text=True, **kw)
+
+
+def test_bad_scheduler_or_jobs_fail_before_any_work(engine_project):
+    for args, msg in ((["--scheduler", "foo"], "--scheduler 'foo': expected threads, processes"),
+                      (["-j", "0"], "--jobs 0: expected 1 or more"), (["-j", "-3"], "--jobs -3: expected 1 or more"),
+                      (["--scheduler", "local-cluster:x"], "expected local-cluster:N")):
+        out = doughbuild("build", *args, "-p", str(engine_project))
+        assert out.returncode == 2 and msg in out.stderr and "Traceback" not in out.stderr, (args, out.stderr)
+    assert not (engine_project.parent / "artifacts").exists()  # nothing was planned, let alone built
+
+
+def test_an_unreachable_scheduler_fails_fast_naming_it(engine_project):
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t = time.time()
+    out = doughbuild("build", "-q", "--scheduler", f"tcp://127.0.0.1:{port}", "-p", str(engine_project), timeout=60)
+    assert out.returncode == 2 and f"tcp://127.0.0.1:{port}" in out.stderr and "Traceback" not in out.stderr
+    assert time.time() - t < 10 + 5  # 10 s, plus the interpreter's start on a loaded machine
+
+
+def _children(pid: int) -> set[int]:
+    """Every live descendant of pid (from /proc)."""
+    parent = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    parent[int(d)] = int(f.read().rsplit(")", 1)[1].split()[1])
+            except OSError:
+                pass
+    out, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        kids = [c for c, pp in parent.items() if pp == p]
+        out.update(kids)
+        todo += kids
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_kill9_of_the_client_leaves_no_worker_behind(engine_project):
+    engine_project.write_text(engine_project.read_text().replace(
+        "inputs: {read: read}", "inputs: {read: read}\n    params: {delay: 2.0}"))
+    proc = cli("build", "-q", "-j", "2", "--scheduler", "processes", "-p", str(engine_project))
+    workers: set[int] = set()
+    for _ in range(300):  # the spawned workers and the resource tracker
+        workers = _children(proc.pid)
+        if len(workers) >= 2:
+            break
+        time.sleep(0.1)
+    assert len(workers) >= 2, "the build started no workers"
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    deadline = time.time() + 10
+    while time.time() < deadline and any(_alive(w) for w in workers):
+        time.sleep(0.2)
+    assert not [w for w in workers if _alive(w)], "workers outlived the killed client"
+
+
+def test_ctrl_c_prints_one_line_and_a_rerun_continues(engine_project):
+    engine_project.write_text(engine_project.read_text().replace(
+        "inputs: {read: read}", "inputs: {read: read}\n    params: {delay: 1.0}"))
+    proc = cli("build", "-q", "-j", "2", "--scheduler", "processes", "-p", str(engine_project),
+               start_new_session=True)  # its own process group, as a terminal's foreground job
+    log = engine_project.parent / "artifacts" / "store.zarr" / "refs.log"
+    for _ in range(600):  # until a few units are committed (the three reads, then states)
+        if log.exists() and log.read_text().count("\n") >= 4:
+            break
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the client and its workers
+    out, errs = proc.communicate(timeout=60)
+    assert proc.returncode == 130, errs
+    lines = [l for l in errs.splitlines() if l.strip()]
+    assert len(lines) == 1 and "Traceback" not in errs, errs
+    committed = int(lines[0].split("interrupted: ")[1].split()[0])
+    assert committed >= 1 and "run the command again to continue" in lines[0]
+    again = doughbuild("build", "-q", "--json", "-p", str(engine_project))
+    j = json.loads(again.stdout)
+    assert again.returncode == 0 and j["built"] + j["restored"] == 22 - committed, (committed, j)

@@ -396,7 +396,8 @@ def test_an_unknown_url_scheme_is_an_error(tmp_path, monkeypatch):
 
 def test_the_engine_builds_on_a_memory_store_with_the_digests_of_a_local_build(engine_project):
     from doughbuild.cli import Project
-    from doughbuild.run import SyncExecutor, build
+    from doughbuild.executors import SyncExecutor
+    from doughbuild.run import build
 
     local = Project(engine_project)
     res = build(local.planner(), SyncExecutor())

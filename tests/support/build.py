@@ -1,7 +1,8 @@
 """Build a test project in process, as `doughbuild build` does, and see what was built."""
 
 from doughbuild.cli import Project
-from doughbuild.run import SyncExecutor, build
+from doughbuild.executors import SyncExecutor
+from doughbuild.run import build
 
 
 def run(path, sets=(), episodes=None):

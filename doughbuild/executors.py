@@ -1,0 +1,167 @@
+"""Where units run: in this process, a local pool of threads or processes, or a dask.distributed
+cluster. Each executor takes one unit at a time (`submit`) and says which finished (`wait`);
+the runner decides what to submit next, so the order is the runner's (longest path first),
+not a pool's FIFO, and every result is committed as it arrives.
+
+Local pools are `concurrent.futures` pools: dask's local schedulers take only a static
+graph, and a unit's key is known only once its inputs are committed. Process pools use
+spawn (Open3D's OpenMP deadlocks in forked children once the parent has used it). Their
+workers ignore SIGINT (the client handles Ctrl-C once, for everyone) and exit within a
+second of the client's death (a watchdog on the parent pid), so `kill -9` of a build leaves
+no worker behind. Distributed workers of `local-cluster:N` have a short death timeout for
+the same reason."""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import os
+import signal
+import threading
+import time
+from typing import Any, Callable, Protocol
+
+from .config import UsageError
+
+CONNECT_TIMEOUT_S = 5  # a tcp:// scheduler that does not answer within this is a usage error
+WORKER_DEATH_TIMEOUT_S = 5
+
+
+class Executor(Protocol):
+    slots: int                                  # units worth keeping in flight
+
+    def submit(self, fn: Callable, task: dict, priority: int) -> Any: ...
+    def wait(self, pending: set) -> set: ...    # blocks until at least one is done; returns the done
+    def result(self, fut) -> dict: ...
+    def close(self, now: bool = False) -> None: ...   # now: do not wait for running units
+
+
+def parse_scheduler(scheduler: str, jobs: int) -> tuple[str, int]:
+    """(kind, workers), checked before any work: `-j 0` or an unknown scheduler is a usage error."""
+    if jobs < 1:
+        raise UsageError(f"--jobs {jobs}: expected 1 or more")
+    if scheduler in ("sync", "synchronous") or (scheduler in ("threads", "processes") and jobs == 1):
+        return "sync", 1
+    if scheduler in ("threads", "processes"):
+        return scheduler, jobs
+    if scheduler.startswith("local-cluster"):
+        n = scheduler.partition(":")[2]
+        if n and not (n.isdigit() and int(n) >= 1):
+            raise UsageError(f"--scheduler '{scheduler}': expected local-cluster:N with N ≥ 1")
+        return "local-cluster", int(n) if n else jobs
+    if scheduler.startswith(("tcp://", "tls://")) and scheduler.split("://", 1)[1]:
+        return "address", jobs
+    raise UsageError(f"--scheduler '{scheduler}': expected threads, processes, local-cluster:N or tcp://HOST:PORT")
+
+
+def make_executor(scheduler: str, jobs: int) -> Executor:
+    kind, n = parse_scheduler(scheduler, jobs)
+    if kind == "sync":
+        return SyncExecutor()
+    if kind in ("threads", "processes"):
+        return PoolExecutor(kind, n)
+    return DistributedExecutor(scheduler, kind, n)
+
+
+class SyncExecutor:
+    """In this process, one unit at a time (--jobs 1, and unit tests)."""
+
+    slots = 1
+
+    def submit(self, fn, task, priority):
+        fut: cf.Future = cf.Future()
+        fut.set_result(fn(task))
+        return fut
+
+    def wait(self, pending):
+        return set(pending)
+
+    def result(self, fut):
+        return fut.result()
+
+    def close(self, now=False):
+        pass
+
+
+class PoolExecutor:
+    """A local pool of threads or spawned processes."""
+
+    def __init__(self, kind: str, jobs: int):
+        self.slots = jobs + 1  # one queued behind the running ones hides the round trip
+        if kind == "threads":
+            self.pool: cf.Executor = cf.ThreadPoolExecutor(max_workers=jobs)
+        else:
+            import multiprocessing
+
+            from .workerenv import threads_per_worker
+
+            self.pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                                               initializer=init_worker,
+                                               initargs=(threads_per_worker(jobs), os.getpid()))
+
+    def submit(self, fn, task, priority):
+        return self.pool.submit(fn, task)
+
+    def wait(self, pending):
+        return cf.wait(pending, return_when=cf.FIRST_COMPLETED).done
+
+    def result(self, fut):
+        return fut.result()
+
+    def close(self, now=False):
+        if now:  # Ctrl-C: a running unit's artifact may be half-staged; the next build clears it
+            for proc in list(getattr(self.pool, "_processes", {}).values()):
+                proc.terminate()
+        self.pool.shutdown(wait=not now, cancel_futures=True)
+
+
+class DistributedExecutor:
+    """dask.distributed: an existing scheduler (tcp://HOST:PORT) or a local-cluster:N."""
+
+    def __init__(self, address: str, kind: str, workers: int):
+        from distributed import Client, LocalCluster
+
+        self.cluster = None
+        if kind == "local-cluster":
+            self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                        dashboard_address=None, death_timeout=WORKER_DEATH_TIMEOUT_S)
+            self.client = Client(self.cluster)
+        else:
+            try:
+                self.client = Client(address, timeout=f"{CONNECT_TIMEOUT_S}s")
+            except (OSError, TimeoutError) as e:
+                raise UsageError(f"--scheduler {address}: no dask scheduler answered within {CONNECT_TIMEOUT_S} s "
+                                 f"({type(e).__name__})") from None
+        self.slots = max(1, sum(self.client.nthreads().values())) + 1
+
+    def submit(self, fn, task, priority):
+        return self.client.submit(fn, task, key=f"{task['stage']}-{task['key']}", pure=False, retries=2,
+                                  priority=priority)
+
+    def wait(self, pending):
+        from distributed import wait
+
+        return set(wait(list(pending), return_when="FIRST_COMPLETED").done)
+
+    def result(self, fut):
+        return fut.result()
+
+    def close(self, now=False):
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+def init_worker(threads: int, parent: int) -> None:
+    """A process worker's initializer: thread limits, Ctrl-C left to the client, and a
+    watchdog that ends the worker when the client is gone (reparented: the pid changes)."""
+    from .workerenv import limit_threads
+
+    limit_threads(threads)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="doughbuild-watchdog").start()
