@@ -62,7 +62,7 @@ def train_options(fn):
         decl = [f"{flag}/--no-{name.replace('_', '-')}"] if py is bool else [flag]
         extra.append(inspect.Parameter(
             name, inspect.Parameter.KEYWORD_ONLY, annotation=Optional[py],
-            default=typer.Option(None, *decl, help=f"{help_text} [default: {shown}]", show_default=False,
+            default=typer.Option(None, *decl, help=f"{help_text}; default: {shown}", show_default=False,
                                  rich_help_panel="Training")))
 
     @functools.wraps(fn)

@@ -50,7 +50,7 @@ from torch import nn
 from . import ops
 from .gripper import (Gripper, finger_particles_tcp, finger_signed_distance, push_prior_tcp, swept_distance,
                       tcp_frame, to_tcp, vectors_to_base, widths)
-from .models import mlp
+from .layers import mlp
 
 FLIPS = torch.tensor([[1.0, 1.0, 1.0], [-1.0, 1.0, 1.0], [1.0, -1.0, 1.0], [-1.0, -1.0, 1.0]])
 N_VEC, N_SCALAR, N_GVEC, N_GSCALAR = 3, 6, 1, 4   # per point: 3 vectors, 6 scalars; per grasp: 1 vector, 4 scalars
@@ -158,8 +158,8 @@ class DisplacementModel(nn.Module):
         """(R, t) of the frame the features and Δ live in."""
         if self.cfg.action_input:
             return tcp_frame(action)
-        t = points.mean(1) * torch.tensor([1.0, 1.0, 0.0], device=points.device)
-        return torch.eye(3, device=points.device).expand(len(points), 3, 3), t
+        t = points.mean(1) * torch.tensor([1.0, 1.0, 0.0]).to(points)
+        return torch.eye(3).to(points).expand(len(points), 3, 3), t
 
     def select(self, points, action, q):
         """Indices (B,M) of the points allowed to move, nearest to the swept volume first,
@@ -206,8 +206,8 @@ class DisplacementModel(nn.Module):
         else:
             push = torch.zeros_like(qa)
             scal = torch.cat([h, torch.zeros_like(h).expand(-1, -1, 4), spread], -1)
-            gvec = torch.zeros(B, 1, 3, device=q.device)
-            gscal = torch.zeros(B, N_GSCALAR, device=q.device)
+            gvec = q.new_zeros(B, 1, 3)
+            gscal = q.new_zeros(B, N_GSCALAR)
             fingers = None
         vec = torch.stack([qa, push, local], 2)                               # (B,M,3,3)
         return vec, scal, gvec, gscal, nbr, fingers

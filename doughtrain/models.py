@@ -19,15 +19,8 @@ import torch
 from torch import nn
 
 from . import ops
-
-
-def mlp(*sizes: int, last_relu: bool = False) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-        layers.append(nn.Linear(a, b))
-        if i < len(sizes) - 2 or last_relu:
-            layers.append(nn.ReLU())
-    return nn.Sequential(*layers)
+from .displacement import BACKBONES, DisplacementConfig, DisplacementModel
+from .layers import mlp
 
 
 # ------------------------------------------------------------------------------ PointNet
@@ -414,7 +407,6 @@ STRATEGIES = {
     "C": "pre-trained autoencoder fine-tuned together with the dynamics MLPs",
 }
 
-from .displacement import BACKBONES, DisplacementConfig, DisplacementModel  # noqa: E402
 
 DYNAMICS_MODELS = {
     "latent": (DynamicsModelConfig, DynamicsModel),            # the thesis: decode P_t+1 from a latent

@@ -43,6 +43,25 @@ def squeeze(points: np.ndarray, action: np.ndarray, reference: np.ndarray, floor
     return out
 
 
+def planar(points: np.ndarray, action: np.ndarray, reference: np.ndarray, floor_z: float) -> np.ndarray:
+    """A horizontal deformation whose mean over the grasp direction is the identity: along
+    the finger axis d by f (as `squeeze`), across it by 2 - f, heights unchanged. With
+    directions drawn uniformly (write_synthetic does), no model that does not see the
+    action can predict anything but no change on average."""
+    t = action[POS]
+    d = action[COL2] / np.linalg.norm(action[COL2])
+    d = np.array([d[0], d[1], 0.0]) / max(np.hypot(d[0], d[1]), 1e-12)
+    e = np.array([-d[1], d[0], 0.0])
+    f = min(1.0, action[WIDTH_MIN] / 2 / np.abs((reference - t) @ d).max())
+    rel = points - t
+    out = t + np.outer((rel @ d) * f, d) + np.outer((rel @ e) * (2 - f), e)
+    out[:, 2] = points[:, 2]
+    return out
+
+
+PHYSICS = {"squeeze": squeeze, "planar": planar}
+
+
 def _blob(rng: np.random.Generator, centre: np.ndarray, n_dense: int, n_surface: int):
     """Dense interior and surface samples of a union of two ellipsoids resting on z = centre z."""
     parts = []
@@ -97,7 +116,7 @@ def _action(rng: np.random.Generator, dense: np.ndarray, centre: np.ndarray) -> 
 def write_synthetic(root: str | Path, name: str = "synthetic", episodes: int = 6, states_per_episode: int = 4,
                     n_points: int = 128, n_dense: int = 1500, test_episodes: int = 2, seed: int = 0,
                     version: str = "v1", sample_split: bool = False, corresponding: bool = False,
-                    gripper: bool = True) -> Path:
+                    gripper: bool = True, physics: str = "squeeze") -> Path:
     """Write root/name/version.zarr and root/name/latest; return the name folder.
 
     The last `test_episodes` episodes are "test". With sample_split, as doughbuild's
@@ -105,9 +124,11 @@ def write_synthetic(root: str | Path, name: str = "synthetic", episodes: int = 6
     other state of those episodes "test". With corresponding, state k+1's clouds are
     state k's points moved by the squeeze (point i of P_t+1 is point i of P_t: a
     supervised check for per-point models), not fresh samples of the squeezed dough.
-    gripper=False leaves out the root attribute `gripper` (as older publishers did)."""
+    gripper=False leaves out the root attribute `gripper` (as older publishers did).
+    physics: "squeeze" (volume-preserving) or "planar" (zero mean over directions)."""
     import zarr
 
+    move = PHYSICS[physics]
     rng = np.random.default_rng(seed)
     centre = np.asarray(PLATFORM_CENTRE)
     shell, vol, action, has_action, state_index, dense_all = [], [], [], [], [], []
@@ -125,8 +146,8 @@ def write_synthetic(root: str | Path, name: str = "synthetic", episodes: int = 6
             state_index.append(k)
             if k < T - 1:
                 a = _action(rng, dense, centre)
-                v_k, s_k = squeeze(v_k, a, dense, centre[2]), squeeze(s_k, a, dense, centre[2])
-                dense, surface = (squeeze(dense, a, dense, centre[2]), squeeze(surface, a, dense, centre[2]))
+                v_k, s_k = move(v_k, a, dense, centre[2]), move(s_k, a, dense, centre[2])
+                dense, surface = move(dense, a, dense, centre[2]), move(surface, a, dense, centre[2])
                 action.append(a)
                 has_action.append(True)
             else:

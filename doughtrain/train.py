@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
@@ -74,6 +75,8 @@ class TrainConfig:
     input_noise_m: float = _opt(0.0, "displacement: Gaussian noise (std, metres) on the first input state")
     emd_weight: float = _opt(0.0, "displacement: weight of the EMD term beside the Chamfer")
     emd_points: int = _opt(512, "displacement: points per cloud in the EMD term's matching")
+    threads: int = _opt(0, "torch CPU threads while training (0: torch's default, one per core); small "
+                           "models run faster on one thread, most of all on a busy machine")
 
 
 # Per-model defaults, applied before the user's settings ("latent" is the thesis setting).
@@ -81,7 +84,8 @@ MODEL_DEFAULTS: dict[str, dict] = {
     "latent": {},
     # the CPU quick setting: ~2-3 min on 2 cores for a few hundred transitions
     "displacement": {"steps": 600, "batch_size": 8, "lr": 2e-3, "lr_schedule": "cosine", "eval_every": 50,
-                     "horizon": 2, "input_noise_m": 0.0005, "emd_weight": 0.5, "emd_points": 512},
+                     "horizon": 2, "input_noise_m": 0.0005, "emd_weight": 0.5, "emd_points": 512,
+                     "threads": 1},
 }
 
 
@@ -95,6 +99,18 @@ def train_config(model: str = "latent", **overrides) -> TrainConfig:
         raise RunError(f"unknown training settings {bad}")
     cfg = replace(TrainConfig(), **MODEL_DEFAULTS[model])
     return replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
+
+
+@contextmanager
+def torch_threads(n: int):
+    """Run a block with n torch intra-op threads (0: leave torch's setting)."""
+    before = torch.get_num_threads()
+    if n > 0:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def resolve_device(name: str) -> torch.device:
@@ -289,6 +305,11 @@ def run_loop(run_dir: Path, model: torch.nn.Module, objective, cfg: TrainConfig,
         if start >= cfg.steps:
             return history
     meta = {**meta, "selected_on": objective.val_split}
+    with torch_threads(cfg.threads):
+        return _loop(run_dir, model, objective, cfg, meta, opt, history, start, best, last, progress)
+
+
+def _loop(run_dir, model, objective, cfg, meta, opt, history, start, best, last, progress):
     bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, disable=not progress,
                desc=meta["kind"], dynamic_ncols=True, leave=False)
     t0 = time.perf_counter() - (history["val"][-1][2] if history["val"] else 0.0)
@@ -326,10 +347,10 @@ def _prepare_run(out: Path, resume: bool, config: dict) -> None:
         old, new = read_json(cfg_file), json.loads(json.dumps(config))   # tuples -> lists, as stored
         changed = sorted(k for k in new if k not in ("train", "dataset") and old.get(k) != new[k])
         changed += sorted(f"train.{k}" for k in new["train"]
-                          if k not in ("steps", "eval_every", "device") and old["train"].get(k) != new["train"][k])
+                          if k not in ("steps", "eval_every", "device", "threads") and old["train"].get(k) != new["train"][k])
         if changed:
             raise RunError(f"--resume: settings differ from the run in {out}: {', '.join(changed)}; "
-                           "only --steps, --eval-every and --device may change")
+                           "only --steps, --eval-every, --device and --threads may change")
     elif (out / "checkpoints").exists():
         raise RunError(f"run folder {out} already has checkpoints; pass --resume to continue it "
                        "or choose another --out")

@@ -32,6 +32,22 @@ def test_help(cmd, capsys):
             assert name in out
 
 
+def test_choices_and_defaults_come_from_the_registries_and_train_config(capsys, monkeypatch):
+    from doughtrain.models import BACKBONES, DECODERS, DYNAMICS_MODELS, ENCODERS, STRATEGIES
+    from doughtrain.train import MODEL_DEFAULTS, TrainConfig
+    monkeypatch.setenv("COLUMNS", "250")
+    _, out, _ = _run(["fit-dynamics", "--help"], capsys)
+    flat = " ".join(out.split())
+    for names in (ENCODERS, DECODERS, DYNAMICS_MODELS, BACKBONES, STRATEGIES):
+        for name in names:
+            assert name in flat
+    assert f"{TrainConfig().steps} (latent), {MODEL_DEFAULTS['displacement']['steps']} (displacement)" in flat
+    assert "--val-fraction" in flat and "--horizon" in flat and "--emd-weight" in flat
+    import doughtrain.cli as cli
+    src = open(cli.__file__).read()
+    assert '"point-transformer"' not in src and "steps: int = typer.Option" not in src
+
+
 def test_bad_dataset_is_one_line_without_traceback(tmp_path, capsys):
     target = tmp_path / "missing"
     r = subprocess.run([sys.executable, "-m", "doughtrain", "fit-ae", "--dataset", str(target)],
@@ -45,26 +61,41 @@ def test_bad_dataset_is_one_line_without_traceback(tmp_path, capsys):
 
 def test_fit_evaluate_rollout(dataset, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    common = ["--dataset", str(dataset), "--steps", "2", "--eval-every", "1", "--batch-size", "4", "--device", "cpu"]
+    common = ["--dataset", str(dataset), "--steps", "2", "--eval-every", "1", "--batch-size", "4", "--device", "cpu",
+              "--val-fraction", "0.3"]
     code, out, _ = _run(["fit-ae", *common, "--latent-size", "32"], capsys)
     assert code in (0, None) and "resampling floor" in out
     ae = tmp_path / "runs" / "ae-pointnet-mlp-volumetric"
-    for f in ("config.json", "checkpoints/best.pt", "checkpoints/last.pt", "history.json", "metrics.json",
-              "plots/examples.png", "plots/training.png"):
+    for f in ("config.json", "checkpoints/best.pt", "checkpoints/last.pt", "history.json", "metrics.json"):
         assert (ae / f).is_file(), f
     code, out, _ = _run(["fit-dynamics", *common, "--strategy", "B", "--ae", str(ae), "--out", "dyn"], capsys)
-    assert "no change" in out and "baseline" in out
+    assert "no change" in out and "push prior" in out and "splice oracle" in out
     m = json.loads((tmp_path / "dyn" / "metrics.json").read_text())
-    assert {"model", "no_change", "resampling_floor", "beats_no_change", "verdict"} <= set(m)
-    assert m["model"]["cd_mm2"] == pytest.approx(m["model"]["cd"] * (m_scale(tmp_path / "dyn") * 1000) ** 2)
+    rows = {r["label"]: r for r in m["table"]}
+    assert {"no change", "push prior", "resampling floor", "splice oracle (10 mm)"} <= set(rows)
+    assert rows["no change"]["ratio_to_no_change"] == 1.0 and rows["no change"]["gap_closed"] == 0.0
+    model = next(r for r in m["table"] if r["kind"] == "model")
+    assert model["cd_mm2"] == pytest.approx(model["cd"] * (m_scale(tmp_path / "dyn") * 1000) ** 2)
+    assert model["selected_on"] == "val"
+    for f in ("plots/examples.png", "plots/training.png"):
+        assert (tmp_path / "dyn" / f).is_file(), f
     code, out, _ = _run(["fit-dynamics", *common, "--strategy", "B", "--ae", str(ae), "--out", "dyn", "--steps", "3",
                          "--resume"], capsys)
-    assert json.loads((tmp_path / "dyn" / "history.json").read_text())["test"][-1][0] == 3
-    code, out, _ = _run(["evaluate", "dyn", "--checkpoint", "last"], capsys)
-    assert "step 3" in out
-    code, out, _ = _run(["rollout", "dyn", "--dataset", str(dataset)], capsys)
+    assert json.loads((tmp_path / "dyn" / "history.json").read_text())["val"][-1][0] == 3
+    code, out, _ = _run(["evaluate", "dyn", "--checkpoint", "last", "--json"], capsys)
+    got = json.loads(out)
+    assert next(r for r in got["table"] if r["kind"] == "model")["step"] == 3
+    code, out, _ = _run(["fit-dynamics", *common, "--model", "displacement", "--out", "disp"], capsys)
+    assert "displacement mlp" in out
+    code, out, _ = _run(["evaluate", "disp", "dyn", str(ae), "--save-predictions", "p.npz"], capsys)
+    assert code == 2
+    code, out, _ = _run(["evaluate", "disp", "dyn", str(ae), "--out", "all.json"], capsys)
+    labels = [r["label"] for r in json.loads((tmp_path / "all.json").read_text())["table"]]
+    assert any(x.startswith("AE cap") for x in labels) and any(x.startswith("latent B") for x in labels)
+    code, out, _ = _run(["rollout", "dyn", "disp", "--dataset", str(dataset), "--horizon", "2"], capsys)
     r = json.loads((tmp_path / "dyn" / "rollout.json").read_text())
-    assert r["split"] == "test" and len(r["per_step"]["cloud"]) == 2
+    assert r["split"] == "test" and r["horizon"] == 2 and len(r["per_step"]["no_change"]) == 2
+    assert {"push_prior", "no_change"} <= set(r["per_step"]) and len(r["per_step"]) == 4
     assert (tmp_path / "dyn" / "plots" / "rollout_cd.png").is_file()
     code, _, err = _run(["fit-dynamics", *common, "--strategy", "A", "--loss", "latent", "--out", "x"], capsys)
     assert code == 2 and "needs --strategy B" in err

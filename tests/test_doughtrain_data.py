@@ -7,11 +7,14 @@ import numpy as np
 import pytest
 import torch
 
-from doughtrain.data import (COL1, COL2, Normaliser, fit_normaliser, gripper_points, load_dataset,
-                             make_transforms, random_transforms, resolve_store, rotation_from_action,
-                             transform_action, transform_points)
+from doughtrain.data import (COL1, COL2, Normaliser, TrainingData, fit_normaliser, gripper_points, load_dataset,
+                             make_transforms, random_transforms, resolve_store, rotation_from_action, row_splits,
+                             transform_action, transform_points, validation_episodes)
 from doughtrain.errors import DatasetError
+from doughtrain.gripper import Gripper
 from doughtrain.synthetic import PLATFORM_CENTRE, squeeze, write_synthetic
+
+LONG_FINGERS = Gripper(0.009, -0.4, 0.0)   # 0.4 long, tips at the TCP
 
 
 @pytest.fixture(scope="module")
@@ -102,8 +105,8 @@ def test_action_transform_commutes_with_gripper_geometry():
         assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-5)
         assert np.allclose(R.T @ R, np.eye(3), atol=1e-5)
         assert np.allclose(R[:, 2], Td[i] @ rotation_from_action(actions[i])[:, 2], atol=1e-5)  # approach axis
-        want = gripper_points(actions[i], finger_length=0.4) @ Td[i].T
-        assert _same_set(gripper_points(moved[i], finger_length=0.4), want)
+        want = gripper_points(actions[i], LONG_FINGERS) @ Td[i].T
+        assert _same_set(gripper_points(moved[i], LONG_FINGERS), want)
 
 
 def test_naive_mirror_of_both_columns_breaks_the_gripper():
@@ -118,8 +121,8 @@ def test_naive_mirror_of_both_columns_breaks_the_gripper():
     c3 = rotation_from_action(a[0])[:, 2]
     assert np.linalg.det(np.stack([naive[0, COL1], naive[0, COL2], M @ c3], -1)) == pytest.approx(-1.0)
     assert np.allclose(rotation_from_action(naive[0])[:, 2], -M @ c3)
-    want = gripper_points(a[0], finger_length=0.4) @ T[0].double().numpy().T
-    assert not _same_set(gripper_points(naive[0], finger_length=0.4), want)
+    want = gripper_points(a[0], LONG_FINGERS) @ T[0].double().numpy().T
+    assert not _same_set(gripper_points(naive[0], LONG_FINGERS), want)
 
 
 def test_augmentation_commutes_with_the_squeeze(published):
@@ -139,7 +142,8 @@ def test_augmentation_commutes_with_the_squeeze(published):
 
 
 def test_doughtrain_never_imports_the_engine():
-    """The published format is the contract: no module of doughtrain imports doughbuild or stages."""
+    """The published format is the contract: no module of doughtrain imports doughbuild, stages
+    or the simulator (doughrig)."""
     import ast
     from pathlib import Path
 
@@ -148,7 +152,7 @@ def test_doughtrain_never_imports_the_engine():
         for node in ast.walk(ast.parse(f.read_text())):
             names = ([a.name for a in node.names] if isinstance(node, ast.Import)
                      else [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else [])
-            assert not any(n.split(".")[0] in ("doughbuild", "stages") for n in names), f"{f.name} imports {names}"
+            assert not any(n.split(".")[0] in ("doughbuild", "stages", "doughrig") for n in names), f"{f.name} imports {names}"
 
 
 def test_per_sample_split_uses_state_split(tmp_path):
@@ -157,3 +161,55 @@ def test_per_sample_split_uses_state_split(tmp_path):
     assert ds.split_mode == "sample" and set(ds.split) == {"mixed"}
     assert list(ds.state_split()) == ["train"] * 8 + ["test", "train", "test", "train"]
     assert list(ds.transitions("test")) == [8, 10] and 9 in ds.transitions("train")
+
+
+def test_format_module_is_plain_constants_and_the_loader_uses_it():
+    import ast
+    from pathlib import Path
+
+    from doughtrain import format as fmt
+    tree = ast.parse(Path(fmt.__file__).read_text())
+    assert not [n for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom, ast.FunctionDef, ast.ClassDef))]
+    assert fmt.SCHEMA_VERSION == 1 and set(fmt.REQUIRED_ARRAYS) <= set(fmt.ARRAYS)
+    assert fmt.ARRAYS["data/shell"] == ("state", "point", "xyz") and "gripper" in fmt.READ_ATTRS
+    assert len(fmt.ACTION_LAYOUT) == 11 and fmt.ACTION_LAYOUT[9:] == fmt.GRIPPER_FRAME["width_columns"]
+
+
+def test_a_dataset_without_the_gripper_attribute_says_so_where_it_is_needed(tmp_path):
+    pub = write_synthetic(tmp_path, episodes=3, states_per_episode=3, n_points=32, n_dense=100, test_episodes=1,
+                          gripper=False)
+    ds = load_dataset(pub)                     # the arrays still load (the thesis models do not need it)
+    with pytest.raises(DatasetError, match=rf"{ds.path}.*'gripper' is missing"):
+        ds.gripper
+
+
+def test_published_gripper_is_checked_at_load(tmp_path):
+    import zarr
+    pub = write_synthetic(tmp_path, episodes=3, states_per_episode=3, n_points=32, n_dense=100, test_episodes=1)
+    g = zarr.open_group(str(pub / "v1.zarr"), mode="r+")
+    g.attrs["gripper"] = {**g.attrs["gripper"], "finger_shape": "box"}
+    with pytest.raises(DatasetError, match="finger_shape 'box'"):
+        load_dataset(pub)
+
+
+def test_validation_episodes_come_from_train_by_name_and_stay_put(tmp_path):
+    small = load_dataset(write_synthetic(tmp_path / "a", episodes=10, states_per_episode=3, n_points=32,
+                                         n_dense=100, test_episodes=2))
+    big = load_dataset(write_synthetic(tmp_path / "b", episodes=16, states_per_episode=3, n_points=32,
+                                       n_dense=100, test_episodes=2))
+    val = validation_episodes(small, 0.25)
+    train_names = {str(n) for n, s in zip(small.episode_name, small.split) if s == "train"}
+    assert val and val < train_names
+    assert validation_episodes(small, 0.25) == val                       # deterministic
+    assert val <= validation_episodes(big, 0.25)                         # adding episodes moves none
+    rows = row_splits(small, 0.25)
+    assert set(rows) == {"train", "val", "test"}
+    assert (rows == "test").sum() == (small.state_split() == "test").sum()   # test rows never move
+    data = TrainingData.build(small, "volumetric", fit_normaliser(small, "volumetric"), torch.device("cpu"),
+                              val_fraction=0.25)
+    ep = small.episode_of_state
+    for split in ("train", "val", "test"):
+        names = {str(small.episode_name[ep[i]]) for i in data.transitions[split].tolist()}
+        assert names <= (val if split == "val" else train_names - val if split == "train"
+                         else {str(n) for n, s in zip(small.episode_name, small.split) if s == "test"})
+    assert validation_episodes(small, 0.0) == set()

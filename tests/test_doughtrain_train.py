@@ -59,9 +59,9 @@ def test_checkpoint_reloads_and_reproduces_its_test_loss(ae_run, dataset):
     ds = load_dataset(dataset)
     pts = ds.volumetric[:3]
     assert np.array_equal(a.reconstruct(pts), b.reconstruct(pts))
-    data = TrainingData.build(ds, a.cloud, a.normaliser, torch.device("cpu"))
+    data = TrainingData.build(ds, a.cloud, a.normaliser, torch.device("cpu"), val_fraction=ckpt["train_config"]["val_fraction"])
     data.cache_neighbourhoods(a.model.encoder)
-    assert AutoEncoderObjective(a.model, data, TrainConfig(**ckpt["train_config"])).test_loss() == ckpt["test_loss"]
+    assert AutoEncoderObjective(a.model, data, TrainConfig(**ckpt["train_config"])).val_loss() == ckpt["val_loss"]
 
 
 def test_resume_equals_uninterrupted_run(dataset, tmp_path):
@@ -123,3 +123,23 @@ def test_prediction_in_metres(dataset, ae_run, tmp_path):
     assert pred.shape == (N, 3)
     assert np.linalg.norm(pred.mean(0) - ds.platform_centre) < 2 * tm.normaliser.scale   # metres, near the platform
     assert tm.predict(ds.volumetric[[i, i]], ds.action[[i, i]]).shape == (2, N, 3)
+
+
+def test_checkpoints_are_selected_on_validation_and_never_read_the_test_split(tmp_path):
+    """Poison every test state with NaN: a loop that looked at the test split would record NaN."""
+    import zarr
+    pub = write_synthetic(tmp_path / "pub", episodes=6, states_per_episode=3, n_points=N, n_dense=300, test_episodes=2)
+    g = zarr.open_group(str(pub / "v1.zarr"), mode="r+")
+    test = np.repeat(g["meta/split"][:] == "test", np.diff(np.r_[0, g["meta/episode_ends"][:]]))
+    for name in ("data/volumetric", "data/shell"):
+        a = g[name][:]
+        a[test] = np.nan
+        g[name][:] = a
+    run = fit_dynamics(pub, tmp_path / "dynA", "A", "cd", model_cfg=DynamicsModelConfig(_ae_cfg()),
+                       cfg=_cfg(steps=6, eval_every=3, val_fraction=0.3), progress=False)
+    hist = read_json(run / "history.json")
+    assert hist["val_split"] == "val" and "test" not in hist
+    assert all(np.isfinite(v) for _, v, _ in hist["val"])
+    best, last = load_checkpoint(run, "best"), load_checkpoint(run, "last")
+    assert best["selected_on"] == "val" and best["val_loss"] == min(v for _, v, _ in hist["val"])
+    assert last["step"] == 6
