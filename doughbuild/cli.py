@@ -444,11 +444,30 @@ def simulate(outdir: Path = typer.Argument(..., help="Where recordings/, calibra
              seed: int = typer.Option(0, "--seed"),
              resolution: Optional[str] = typer.Option(None, "--resolution", help="WxH, e.g. 320x240"),
              fps: Optional[float] = typer.Option(None, "--fps", help="Image rate (robot state is >= 100 Hz)."),
-             json_out: bool = typer.Option(False, "--json")):
-    """Simulate the 6-camera rig: real ROS1 bags of a robot squeezing dough, with ground truth."""
+             json_out: bool = typer.Option(False, "--json"),
+             force: bool = typer.Option(False, "--force", help="Replace recordings already in OUTDIR.")):
+    """Simulate the 6-camera rig: real ROS1 bags of a robot squeezing dough, with ground truth.
+
+    Refuses to write over recordings already in OUTDIR unless --force (which replaces them)."""
+    _make_room(outdir, force)
     summary = _simulate(outdir, episodes, sessions, seed, resolution, fps, quiet=json_out)
     if json_out:
         typer.echo(json.dumps(summary, default=str))
+
+
+SIMULATED = ("recordings", "calibration", "ground_truth")
+
+
+def _make_room(outdir: Path, force: bool) -> None:
+    """Never write over recordings unasked: with --force, remove what a simulation writes."""
+    import shutil
+
+    there = [outdir / d for d in SIMULATED if (outdir / d).exists()]
+    if there and not force:
+        raise UsageError(f"{outdir} already holds recordings ({', '.join(d.name for d in there)}); "
+                         "pass --force to replace them, or choose another folder")
+    for d in there:
+        shutil.rmtree(d)
 
 
 def _simulate(outdir, episodes, sessions, seed, resolution, fps, quiet=False) -> dict:
@@ -475,17 +494,27 @@ def _simulate(outdir, episodes, sessions, seed, resolution, fps, quiet=False) ->
 def demo(dir: Path = typer.Argument(Path("demo"), help="Demo folder (default ./demo)."),
          episodes: int = typer.Option(3, "--episodes"), jobs: int = typer.Option(2, "--jobs", "-j"),
          seed: int = typer.Option(0, "--seed"), resolution: Optional[str] = typer.Option(None, "--resolution"),
-         fps: Optional[float] = typer.Option(None, "--fps")):
-    """Simulate recordings into DIR, write DIR/pipeline.yaml, build every stage and publish."""
+         fps: Optional[float] = typer.Option(None, "--fps"),
+         force: bool = typer.Option(False, "--force", help="Simulate afresh over DIR's recordings, and replace "
+                                    "a DIR/pipeline.yaml that differs from the demo's.")):
+    """Simulate recordings into DIR, write DIR/pipeline.yaml, build every stage and publish.
+
+    Run again, it reuses DIR's recordings and store (only what changed rebuilds). It never
+    writes over an edited DIR/pipeline.yaml or existing recordings unless --force."""
     import shutil
 
     template = Path(__file__).with_name("demo.yaml")  # package data: a copy of the repo's pipeline.yaml
+    target = dir / "pipeline.yaml"
+    if target.exists() and target.read_bytes() != template.read_bytes() and not force:
+        raise UsageError(f"{target} exists and differs from the demo's pipeline; pass --force to replace it, "
+                         f"or build it as it is with `doughbuild publish -p {target}`")
     dir.mkdir(parents=True, exist_ok=True)
-    if not (dir / "recordings").exists():
+    if force or not (dir / "recordings").exists():
+        _make_room(dir, force)
         _simulate(dir, episodes, 1, seed, resolution, fps)
     else:
-        err(f"{dir}/recordings exists: reusing it (delete it to simulate afresh)")
-    shutil.copyfile(template, dir / "pipeline.yaml")
+        err(f"{dir}/recordings exists: reusing it (--force simulates afresh)")
+    shutil.copyfile(template, target)
     try:
         publish(pipeline=dir / "pipeline.yaml", name="dough", stage="publish", out=None, jobs=jobs,
                 scheduler="processes", json_out=False, quiet=False, no_wait=False, allow_partial=False)

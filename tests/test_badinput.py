@@ -60,7 +60,8 @@ def test_bad_recordings_fail_alone(demo_dir, tmp_path):
     # Failed units the dataset depends on: nothing is published, `latest` does not move.
     assert out.returncode == 1 and res["path"] is None and res["outcome"] == "withheld"
     assert not (d / "artifacts" / "published" / "dough" / "latest").exists()
-    assert set(res["left_out"]) == {"s00_trunc", "s00_missing", "s00_empty", "s00_offcrop", "s01"}  # s01: a session
+    # s01: its calibrate failed (a session); s01_e000: its ingest read the same broken calibration file
+    assert set(res["left_out"]) == {"s00_trunc", "s00_missing", "s00_empty", "s00_offcrop", "s01", "s01_e000"}
     out = subprocess.run([sys.executable, "-m", "doughbuild.cli", "publish", "--json", "-q", "--allow-partial",
                           "-p", str(p)], capture_output=True, text=True, timeout=900)
     partial = json.loads(out.stdout)

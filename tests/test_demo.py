@@ -106,6 +106,35 @@ def test_bag_command_on_a_simulated_bag(demo_dir):
     assert topics["/joint_states"]["messages"] > 1000 and "/cam1/color/image_raw" in topics
 
 
+def test_bag_command_on_damaged_and_missing_files(demo_dir, tmp_path):
+    cut = tmp_path / "cut.bag"
+    data = (demo_dir / "recordings" / "s00" / "s00_e000" / "pc1.bag").read_bytes()
+    cut.write_bytes(data[: len(data) // 3])
+    for path, code in ((cut, 5), (tmp_path / "nothing.bag", 2)):  # damaged input is not a usage error
+        out = subprocess.run([sys.executable, "-m", "doughbuild.cli", "bag", str(path)], capture_output=True, text=True)
+        assert out.returncode == code and str(path.name) in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+def test_demo_and_simulate_never_overwrite_unasked(demo_dir, tmp_path):
+    def doughbuild(*args):
+        return subprocess.run([sys.executable, "-m", "doughbuild.cli", *args], capture_output=True, text=True,
+                              timeout=300)
+
+    out = doughbuild("simulate", str(demo_dir), "--episodes", "1")
+    assert out.returncode == 2 and "already holds recordings" in out.stderr and "--force" in out.stderr
+    edited = tmp_path / "mine"
+    edited.mkdir()
+    (edited / "pipeline.yaml").write_text("# my own pipeline\n")
+    out = doughbuild("demo", str(edited))
+    assert out.returncode == 2 and "differs from the demo's pipeline" in out.stderr
+    assert (edited / "pipeline.yaml").read_text() == "# my own pipeline\n" and not (edited / "recordings").exists()
+    small = tmp_path / "small"
+    assert doughbuild("simulate", str(small), "--episodes", "1", "--resolution", "64x48", "--fps", "2").returncode == 0
+    first = sorted(p.name for p in (small / "recordings").rglob("*.bag"))
+    out = doughbuild("simulate", str(small), "--episodes", "1", "--resolution", "64x48", "--fps", "2", "--force")
+    assert out.returncode == 0 and sorted(p.name for p in (small / "recordings").rglob("*.bag")) == first
+
+
 def test_review_set_reject_and_injected_defect(demo_dir):
     """A per-state review --set rebuilds only that state's downstream; an injected volume
     defect (a crop that cuts the dough in half) is flagged by qa; a rejection drops the state."""
