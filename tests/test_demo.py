@@ -10,6 +10,7 @@ import pytest
 import zarr
 
 from doughbuild.publish import latest, versions
+from doughbuild.store import Store
 
 
 def cli(demo_dir, *args, check=False):
@@ -133,6 +134,29 @@ def test_demo_and_simulate_never_overwrite_unasked(demo_dir, tmp_path):
     first = sorted(p.name for p in (small / "recordings").rglob("*.bag"))
     out = doughbuild("simulate", str(small), "--episodes", "1", "--resolution", "64x48", "--fps", "2", "--force")
     assert out.returncode == 0 and sorted(p.name for p in (small / "recordings").rglob("*.bag")) == first
+
+
+def test_a_code_edit_rebuilds_only_that_stage_and_publishes_nothing_new(demo_dir):
+    """A new code version of crop and of the seeded mesh (what a comment edit does to their
+    code digest): only their units run; their outputs are bit-identical (mesh's seed comes
+    from its data, not its code), so every other unit is cut off and `latest` stays."""
+    p = demo_dir / "pipeline.yaml"
+    original = p.read_text()
+    edited = original.replace("    function: stages.crop:crop\n", "    function: stages.crop:crop\n    version: edited\n")
+    edited = edited.replace("    function: stages.mesh:mesh\n", "    function: stages.mesh:mesh\n    version: edited\n")
+    assert edited.count("version: edited") == 2
+    latest = (demo_dir / "artifacts" / "published" / "dough" / "latest").read_text()
+    try:
+        p.write_text(edited)
+        out = json.loads(cli(demo_dir, "publish", "--json", "-q", check=True).stdout)
+        assert out["outcome"] == "unchanged" and out["build"]["failed"] == 0
+        states = sum(1 for (s, _) in Store(demo_dir / "artifacts" / "store.zarr").refs if s == "mesh")
+        assert out["build"]["built"] == 2 * states, out["build"]  # crop and mesh of every state, nothing else
+        assert (demo_dir / "artifacts" / "published" / "dough" / "latest").read_text() == latest
+    finally:
+        p.write_text(original)
+    again = json.loads(cli(demo_dir, "build", "--json", "-q", check=True).stdout)
+    assert again["built"] == 0  # back to the old code digests: the run cache holds every unit
 
 
 def test_review_set_reject_and_injected_defect(demo_dir):
