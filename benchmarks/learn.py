@@ -1,37 +1,37 @@
 """Learning benchmark: simulate a dataset big enough to learn from, build and publish it,
-then train on it and print the test figures, all in one run against a time budget.
+train the dynamics models on it and print one evaluation table, all in one run.
 
-    python benchmarks/learn.py [--workdir /tmp/doughbuild-learn] [--episodes 55] [--budget-min 60]
+    python benchmarks/learn.py [--workdir /work/learn100] [--episodes 120] [--seed 0]
+                               [--test-fraction 0.25] [--thesis | --no-thesis] [--budget-min 120]
 
-Phases (each one's wall time is printed, and the total against --budget-min):
-  simulate  `doughrig.simulate(DIR, episodes=N, seed=S)` at the rig's default 320x240,
-            3 Hz (or --resolution / --fps); skipped when DIR/recordings exists
-  publish   copy pipeline.yaml into DIR and `doughbuild publish -p DIR/pipeline.yaml -j J -q
-            --json`: builds every stage; states that fail a stage are excluded (counted)
-  ae        two autoencoders, same PointNet encoder, same steps, batch and seed: the thesis
-            MLP decoder and the folding decoder; test Chamfer on the test episodes'
-            (meta/split) input states, beside the resampling floor
-  dynamics  strategy B (the better autoencoder frozen; Action-MLP + Global-MLP train) with
-            the thesis' plain Global-MLP; test CD(prediction, P_t+1) beside the no-change
-            baseline CD(P_t, P_t+1), the resampling floor, and the autoencoder's own
-            reconstruction of P_t+1 (a frozen-autoencoder model must get near it, and it
-            below CD(P_t, P_t+1), to beat the no-change baseline)
-  extras    while the budget allows: B with a residual Global-MLP (z_t+1 = z_t + f(z_t, a)),
-            strategy C (fine-tuned), strategy A (scratch) -- each is started only when its
-            estimated time (from the measured step times) fits in what is left
+Phases (each one's wall time is printed):
+  simulate  `doughrig.simulate(DIR, episodes=N, seed=S)` at the rig's defaults; skipped
+            when DIR/recordings exists
+  publish   copy pipeline.yaml into DIR with publish.test_fraction set, and
+            `doughbuild publish -p DIR/pipeline.yaml -j J -q --json --allow-partial`: states
+            that fail a stage are left out (counted)
+  displacement  `fit_displacement` with the CPU quick setting (doughtrain's defaults for
+            --model displacement): the per-point MLP, the graph backbone, and the
+            no-action control (the MLP without the action)
+  thesis    (--thesis) the latent models with the fixes: autoencoders pre-trained on
+            every state (ae_states=all) and on input states only (the thesis); strategy
+            B on each, B with a residual Global-MLP, C and A; checkpoints selected on the
+            validation episodes like every run here
+  evaluate  one table on the test transitions (doughtrain.evaluate.evaluate) with the
+            simulator's ground truth (volume, IoU), and rollouts over 1-5 grasps
+  targets   issue 13's targets, each met or not
 
-Figures are on the volumetric clouds, evaluated at the last checkpoint (not `best.pt`,
-which doughtrain picks by the test loss). Chamfer convention (doughtrain.evaluate):
-CD = mean_a min_b |a-b|^2 + mean_b min_a |a-b|^2, in normalised units (the unit sphere of
-the dataset's normaliser) and in mm^2; cd_rms_mm = sqrt(cd_mm2 / 2). The last line of
-output is one JSON object with every figure.
+Chamfer convention (doughtrain.evaluate): CD = mean_a min_b |a-b|^2 + mean_b min_a
+|a-b|^2, in normalised units (the unit sphere of the dataset's normaliser) and in mm^2;
+rms = sqrt(mm^2 / 2). Runs resume: a rerun with the same workdir only evaluates. The last
+line of output is one JSON object with every figure; it is also written to
+WORKDIR/learn-<dataset version>.json.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import subprocess
 import sys
 import time
@@ -42,15 +42,26 @@ sys.path.insert(0, str(REPO))
 
 import torch  # noqa: E402
 
-from doughtrain import ops  # noqa: E402
-from doughtrain.checkpoint import load_model  # noqa: E402
-from doughtrain.data import TrainingData, load_dataset  # noqa: E402
-from doughtrain.evaluate import CONVENTION, evaluate_run, summarise  # noqa: E402
+from doughtrain.data import load_dataset  # noqa: E402
+from doughtrain.displacement import DisplacementConfig  # noqa: E402
+from doughtrain.evaluate import CONVENTION, evaluate, format_rollout, format_table, rollout  # noqa: E402
 from doughtrain.models import DynamicsConfig, DynamicsModelConfig, autoencoder_config  # noqa: E402
-from doughtrain.train import TrainConfig, fit_autoencoder, fit_dynamics, resolve_device  # noqa: E402
+from doughtrain.train import fit_autoencoder, fit_displacement, fit_dynamics, train_config  # noqa: E402
 
 T0 = time.perf_counter()
 PHASES: dict[str, float] = {}
+
+TARGETS = [  # (name, key, test, must, aim)
+    ("single-step test CD / no change (MLP)", "ratio", "<=", 0.85, 0.82),
+    ("paired-difference CI upper end < 0 (MLP)", "ci_high", "<", 0.0, None),
+    ("gap closed G (MLP)", "gap", ">=", 0.70, 0.85),
+    ("transitions improved (MLP)", "improved", ">=", 0.90, 1.00),
+    ("5-step rollout CD / no change (MLP)", "rollout5", "<=", 0.60, 0.50),
+    ("rollout below the push prior at every step (MLP)", "below_push", "==", True, None),
+    ("no-action control / no change", "control", ">=", 0.97, None),
+    ("predicted volume vs ground truth (MLP, mean signed error)", "volume", "abs<=", 0.03, 0.02),
+    ("training wall time, displacement MLP (s)", "train_s", "<=", 300.0, None),
+]
 
 
 def say(msg: str) -> None:
@@ -71,140 +82,145 @@ class phase:
         say(f"--- {self.name}: {PHASES[self.name]:.0f} s")
 
 
-def fmt(s: dict) -> str:
-    return f"{s['cd']:.5f} ({s['cd_mm2']:.3f} mm², rms {s['cd_rms_mm']:.3f} mm, n={s['n']})"
-
-
 # ------------------------------------------------------------------------- dataset
 
 
-def simulate(workdir: Path, episodes: int, seed: int, resolution: str | None, fps: float | None) -> dict:
+def simulate(workdir: Path, episodes: int, seed: int) -> dict:
     rec = workdir / "recordings"
     if rec.exists():
         n = sum(1 for p in rec.glob("*/*") if p.is_dir())
         say(f"{rec} exists ({n} episodes): simulation skipped")
         return {"skipped": True, "episodes": n}
-    from doughrig import DEFAULT_FPS, DEFAULT_RESOLUTION
     from doughrig import simulate as rig_simulate
-    kw = {}
-    if resolution:
-        kw["resolution"] = tuple(int(x) for x in resolution.lower().split("x"))
-    if fps:
-        kw["fps"] = fps
-    res, rate = kw.get("resolution", DEFAULT_RESOLUTION), kw.get("fps", DEFAULT_FPS)
-    say(f"simulating {episodes} episodes, seed {seed}, {res[0]}x{res[1]} px at {rate:g} Hz into {workdir}")
-    s = rig_simulate(workdir, episodes=episodes, seed=seed, progress=lambda m: say("  " + m), **kw)
+    say(f"simulating {episodes} episodes, seed {seed}, into {workdir}")
+    s = rig_simulate(workdir, episodes=episodes, seed=seed, progress=lambda m: say("  " + m))
     eps = s["episodes"]
-    return {"skipped": False, "episodes": len(eps), "resolution": list(res), "fps": float(rate),
-            "grasps": int(sum(e["n_grasps"] for e in eps)), "seconds": s["seconds"],
-            "bytes": s["sizes"]["total_bytes"]}
+    return {"skipped": False, "episodes": len(eps), "grasps": int(sum(e["n_grasps"] for e in eps)),
+            "seconds": s["seconds"]}
 
 
-def publish(workdir: Path, jobs: int) -> dict:
-    shutil.copyfile(REPO / "pipeline.yaml", workdir / "pipeline.yaml")
+def pipeline_with_test_fraction(workdir: Path, test_fraction: float) -> Path:
+    """pipeline.yaml copied into the workdir, with publish.test_fraction set."""
+    import yaml
+    spec = yaml.safe_load((REPO / "pipeline.yaml").read_text())
+    stage = spec.get("stages", {}).get("publish")
+    if stage is None:
+        raise SystemExit(f"{REPO / 'pipeline.yaml'} has no stages.publish to set test_fraction on")
+    stage.setdefault("params", {})["test_fraction"] = test_fraction
+    out = workdir / "pipeline.yaml"
+    out.write_text(yaml.safe_dump(spec, sort_keys=False))
+    return out
+
+
+def publish(workdir: Path, jobs: int, test_fraction: float) -> dict:
+    pipeline = pipeline_with_test_fraction(workdir, test_fraction)
     exe = Path(sys.executable).with_name("doughbuild")
-    cmd = [str(exe if exe.exists() else "doughbuild"), "publish", "-p", str(workdir / "pipeline.yaml"),
-           "-j", str(jobs), "-q", "--json"]
+    cmd = [str(exe if exe.exists() else "doughbuild"), "publish", "-p", str(pipeline), "-j", str(jobs), "-q",
+           "--json", "--allow-partial"]
     say(" ".join(cmd))
     p = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
     if not lines:
         raise SystemExit(f"publish printed no JSON (exit {p.returncode}):\n{p.stdout}")
     info = json.loads(lines[-1])
-    b = info["build"]
-    say(f"publish exit {p.returncode}: built {b['built']}, restored {b['restored']}, fresh {b['fresh']}, "
-        f"failed {b['failed']}, skipped {b['skipped']} units in {b['seconds']:.0f} s -> {info['path']}")
-    by_stage: dict[str, int] = {}
-    for f in b["failures"]:
-        by_stage[f["stage"]] = by_stage.get(f["stage"], 0) + 1
-    if by_stage:
-        say(f"failed units by stage: {by_stage}")
-        for f in b["failures"][:10]:
-            say(f"  {f['stage']} {f['partition']}: {str(f['error']).splitlines()[0][:160]}")
-    return {"exit": p.returncode, "path": info["path"], "created": info["created"],
-            **{k: b[k] for k in ("built", "restored", "failed", "skipped", "fresh", "seconds")},
-            "failed_by_stage": by_stage}
+    b = info.get("build", {})
+    say(f"publish exit {p.returncode}: {info.get('path')}; build: " +
+        ", ".join(f"{k} {b[k]}" for k in ("built", "restored", "fresh", "failed", "skipped") if k in b))
+    return {"exit": p.returncode, "path": info["path"], **{k: b.get(k) for k in ("built", "failed", "seconds")}}
 
 
 def describe(ds) -> dict:
-    excl = ds.attrs.get("excluded", {}) or {}
-    why = excl.get("why", {}) if isinstance(excl, dict) else {}
     s = ds.summary()
+    excl = ds.attrs.get("excluded", {}) or {}
     return {"episodes": s["episodes"], "states": s["states"], "transitions": int(ds.has_action.sum()),
             "train_episodes": s["train_episodes"], "test_episodes": s["test_episodes"],
+            "test_episode_share": s["test_episodes"] / max(s["episodes"], 1),
             "train_transitions": s["train_transitions"], "test_transitions": s["test_transitions"],
-            "train_input_states": len(ds.states("train", True)), "test_input_states": len(ds.states("test", True)),
-            "excluded": int(excl.get("count", len(why))) if isinstance(excl, dict) else None,
-            "excluded_episodes": sorted(k for k in why if "/" not in k), "points": s["points"],
-            "split_mode": s["split_mode"], "test_fraction": ds.attrs.get("test_fraction")}
+            "excluded": excl.get("count") if isinstance(excl, dict) else None, "points": s["points"]}
 
 
 # ------------------------------------------------------------------------ training
-
-
-def _cfg(args, steps: int) -> TrainConfig:
-    return TrainConfig(steps=steps, batch_size=args.batch_size, lr=args.lr, eval_every=max(steps // 5, 1),
-                       seed=args.train_seed, device=args.device)
 
 
 def _resume(run: Path) -> bool:
     return (run / "checkpoints" / "last.pt").exists()
 
 
-def _train_seconds(run: Path) -> float:
+def _seconds(run: Path) -> float:
     h = json.loads((run / "history.json").read_text())
-    return float(h["test"][-1][2]) if h["test"] else float("nan")
+    return float(h["val"][-1][2]) if h["val"] else float("nan")
 
 
-def train_ae(args, ds_path, runs: Path, decoder: str) -> dict:
-    run = runs / f"ae-{args.encoder}-{decoder}"
+def train_displacement(ds_path, runs: Path, name: str, seed: int, **model) -> dict:
+    run = runs / name
+    cfg = train_config("displacement", seed=seed, device="cpu")
     t = time.perf_counter()
-    fit_autoencoder(ds_path, run, autoencoder_config(args.encoder, decoder, 256, args.points, "volumetric"),
-                    _cfg(args, args.ae_steps), "volumetric", resume=_resume(run), progress=False)
-    fit_s = time.perf_counter() - t
-    m = evaluate_run(run, ds_path, which="last", device=args.device)
-    return {"run": str(run), "steps": args.ae_steps, "wall_s": time.perf_counter() - t, "fit_s": fit_s,
-            "loop_s": _train_seconds(run), "s_per_step": _train_seconds(run) / args.ae_steps,
-            "test": m["reconstruction"], "split": m["split"], "resampling_floor": m["resampling_floor"]}
+    fit_displacement(ds_path, run, DisplacementConfig(**model), cfg, resume=_resume(run), progress=False)
+    wall = time.perf_counter() - t
+    say(f"{name}: {cfg.steps} steps, loop {_seconds(run):.0f} s (this call {wall:.0f} s)")
+    return {"run": str(run), "steps": cfg.steps, "train_s": _seconds(run), "call_s": wall}
 
 
-@torch.no_grad()
-def ae_references(ae_run: Path, ds, device) -> dict:
-    """On the test transitions: the autoencoder's reconstruction of P_t+1 (no latent model
-    on this autoencoder can beat it on average by much) and decode(encode(P_t)) vs P_t+1
-    (the no-change prediction made through the autoencoder)."""
-    tm = load_model(ae_run, "last", device)
-    data = TrainingData.build(ds, tm.cloud, tm.normaliser, tm.device)
-    data.cache_neighbourhoods(tm.model.encoder)
-    split = data.eval_split("transitions")
-    rows = data.transitions[split]
-    rec1, rec0 = [], []
-    for a in range(0, len(rows), 64):
-        r = rows[a:a + 64]
-        p1 = data.points[r + 1]
-        rec1.append(ops.chamfer_distance(tm.model(p1, data.neighbourhoods_of(r + 1)), p1).cpu())
-        rec0.append(ops.chamfer_distance(tm.model(data.points[r], data.neighbourhoods_of(r)), p1).cpu())
-    return {"ae_reconstruction_of_next": summarise(torch.cat(rec1).numpy(), tm.normaliser),
-            "ae_no_change": summarise(torch.cat(rec0).numpy(), tm.normaliser)}
+def train_thesis(args, ds_path, runs: Path, n_points: int) -> tuple[list[Path], dict]:
+    """Autoencoders (ae_states all / inputs), then B, B-residual, C, A (validation-selected)."""
+    out, info = [], {}
+    enc, dec = "pointnet", "folding"
+    ae_runs = {}
+    for states in ("all", "inputs"):
+        run = runs / f"ae-{enc}-{dec}-{states}"
+        cfg = train_config("latent", steps=args.ae_steps, batch_size=args.batch_size, lr=args.lr,
+                           eval_every=max(args.ae_steps // 5, 1), ae_states=states, device="cpu", seed=args.train_seed)
+        t = time.perf_counter()
+        fit_autoencoder(ds_path, run, autoencoder_config(enc, dec, 256, n_points, "volumetric"), cfg, "volumetric",
+                        resume=_resume(run), progress=False)
+        info[run.name] = {"train_s": _seconds(run), "call_s": time.perf_counter() - t}
+        say(f"{run.name}: {args.ae_steps} steps, {_seconds(run):.0f} s")
+        ae_runs[states] = run
+        out.append(run)
+    plan = [("B-all", "B", "all", False), ("B-residual-all", "B", "all", True), ("C-all", "C", "all", False),
+            ("B-inputs", "B", "inputs", False), ("A", "A", None, False)]
+    for name, strategy, states, residual in plan:
+        run = runs / f"dyn-{name}"
+        cfg = train_config("latent", steps=args.dyn_steps, batch_size=args.batch_size, lr=args.lr,
+                           eval_every=max(args.dyn_steps // 5, 1), device="cpu", seed=args.train_seed)
+        mcfg = DynamicsModelConfig(autoencoder_config(enc, dec, 256, n_points, "volumetric"),
+                                   DynamicsConfig(residual=residual))
+        t = time.perf_counter()
+        fit_dynamics(ds_path, run, strategy, "cd", autoencoder=ae_runs[states] if states else None, model_cfg=mcfg,
+                     cfg=cfg, cloud="volumetric" if strategy == "A" else None, resume=_resume(run), progress=False)
+        info[run.name] = {"train_s": _seconds(run), "call_s": time.perf_counter() - t}
+        say(f"{run.name}: {args.dyn_steps} steps, {_seconds(run):.0f} s")
+        out.append(run)
+    return out, info
 
 
-def train_dyn(args, ds_path, runs: Path, name: str, strategy: str, ae_run: Path | None, decoder: str,
-              residual: bool) -> dict:
-    run = runs / f"dyn-{name}"
-    mcfg = DynamicsModelConfig(autoencoder_config(args.encoder, decoder, 256, args.points, "volumetric"),
-                               DynamicsConfig(residual=residual))
-    t = time.perf_counter()
-    fit_dynamics(ds_path, run, strategy, "cd", autoencoder=ae_run if strategy != "A" else None,
-                 model_cfg=mcfg, cfg=_cfg(args, args.dyn_steps),
-                 cloud="volumetric" if strategy == "A" else None, resume=_resume(run), progress=False)
-    fit_s = time.perf_counter() - t
-    m = evaluate_run(run, ds_path, which="last", device=args.device)
-    return {"run": str(run), "strategy": strategy, "residual": residual, "decoder": decoder,
-            "autoencoder": str(ae_run) if ae_run else None, "steps": args.dyn_steps,
-            "wall_s": time.perf_counter() - t, "fit_s": fit_s, "s_per_step": _train_seconds(run) / args.dyn_steps,
-            "test": m["model"], "no_change": m["no_change"], "resampling_floor": m["resampling_floor"],
-            "beats_no_change": m["beats_no_change"], "ratio_to_no_change": m["model"]["cd"] / m["no_change"]["cd"],
-            "verdict": m["verdict"], "split": m["split"]}
+# ------------------------------------------------------------------------- targets
+
+
+def targets(table: dict, roll: dict, train_s: float) -> list[dict]:
+    rows = table["table"]
+    mlp = next(r for r in rows if r["label"].startswith("displacement mlp ("))
+    control = next((r for r in rows if "no-action" in r["label"]), None)
+    per = roll["per_step"]
+    key = next(k for k in per if k.startswith("displacement mlp ("))
+    last = per[key][-1] if per[key] else {}
+    got = {"ratio": mlp["ratio_to_no_change"], "ci_high": mlp["diff_ci_mm2"][1], "gap": mlp["gap_closed"],
+           "improved": mlp["improved"],
+           "rollout5": last.get("ratio_to_no_change") if roll["horizon"] >= 5 else None,
+           "below_push": all(s.get("below_push_prior", False) for s in per[key]),
+           "control": control["ratio_to_no_change"] if control else None,
+           "volume": mlp.get("volume_error"), "train_s": train_s}
+    out = []
+    for name, k, op, must, aim in TARGETS:
+        v = got[k]
+        if v is None:
+            out.append({"target": name, "value": None, "met": None, "aim_met": None})
+            continue
+        check = {"<=": lambda x, t: x <= t, "<": lambda x, t: x < t, ">=": lambda x, t: x >= t,
+                 "==": lambda x, t: x == t, "abs<=": lambda x, t: abs(x) <= t}[op]
+        out.append({"target": name, "value": v, "must": must, "met": bool(check(v, must)),
+                    "aim": aim, "aim_met": None if aim is None else bool(check(v, aim))})
+    return out
 
 
 # ---------------------------------------------------------------------------- main
@@ -212,125 +228,70 @@ def train_dyn(args, ds_path, runs: Path, name: str, strategy: str, ae_run: Path 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--workdir", type=Path, default=Path("/tmp/doughbuild-learn"))
-    ap.add_argument("--episodes", type=int, default=55,
-                    help="40 episodes give ~150 transitions (3.7 per episode); 55 give ~200")
+    ap.add_argument("--workdir", type=Path, default=Path("/work/learn100"))
+    ap.add_argument("--episodes", type=int, default=120, help="simulated episodes (>= 100 for the issue's targets)")
     ap.add_argument("--seed", type=int, default=0, help="simulation seed")
-    ap.add_argument("--resolution", help="WxH for the simulated cameras (default: the rig's 320x240)")
-    ap.add_argument("--fps", type=float, help="image rate (default: the rig's 3 Hz)")
+    ap.add_argument("--test-fraction", type=float, default=0.25, help="publish.test_fraction (share of test episodes)")
     ap.add_argument("--jobs", "-j", type=int, default=2)
-    ap.add_argument("--budget-min", type=float, default=60.0, help="stated wall-time budget of the whole run")
-    ap.add_argument("--encoder", default="pointnet", choices=("pointnet", "pointnet2", "point-transformer"))
-    ap.add_argument("--ae-steps", type=int, default=800)
-    ap.add_argument("--dyn-steps", type=int, default=800)
-    ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate (thesis: 1e-4 over many more steps)")
     ap.add_argument("--train-seed", type=int, default=0)
-    ap.add_argument("--extras", nargs="*", default=["B-residual", "C", "A"],
-                    choices=("B-residual", "C", "A"), help="further dynamics runs, in order, while the budget allows")
-    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--thesis", action=argparse.BooleanOptionalAction, default=True,
+                    help="also train and evaluate the thesis latent models (the slow part)")
+    ap.add_argument("--ae-steps", type=int, default=600)
+    ap.add_argument("--dyn-steps", type=int, default=400)
+    ap.add_argument("--batch-size", type=int, default=16, help="thesis models' batch")
+    ap.add_argument("--lr", type=float, default=5e-4, help="thesis models' Adam learning rate")
     args = ap.parse_args()
-    args.device = str(resolve_device(args.device))
     args.workdir = args.workdir.resolve()
     args.workdir.mkdir(parents=True, exist_ok=True)
-    budget_s = args.budget_min * 60
-    report: dict = {"workdir": str(args.workdir), "budget_min": args.budget_min, "torch": torch.__version__,
-                    "threads": torch.get_num_threads(), "device": args.device, "convention": CONVENTION,
-                    "train": {"encoder": args.encoder, "ae_steps": args.ae_steps, "dyn_steps": args.dyn_steps,
-                              "batch_size": args.batch_size, "lr": args.lr, "seed": args.train_seed,
-                              "cloud": "volumetric", "evaluated_at": "last checkpoint"}}
-    say(f"learning benchmark in {args.workdir}; budget {args.budget_min:g} min; torch {torch.__version__}, "
-        f"{torch.get_num_threads()} threads, {args.device}")
-
+    report: dict = {"workdir": str(args.workdir), "torch": torch.__version__, "threads": torch.get_num_threads(),
+                    "convention": CONVENTION, "seeds": {"simulation": args.seed, "training": args.train_seed}}
     with phase("simulate"):
-        report["simulate"] = simulate(args.workdir, args.episodes, args.seed, args.resolution, args.fps)
+        report["simulate"] = simulate(args.workdir, args.episodes, args.seed)
     with phase("publish"):
-        report["publish"] = publish(args.workdir, args.jobs)
+        report["publish"] = publish(args.workdir, args.jobs, args.test_fraction)
     ds = load_dataset(report["publish"]["path"])
-    ds_path = ds.path
-    args.points = ds.n_points
-    report["dataset"] = describe(ds)
-    d = report["dataset"]
-    say(f"dataset {ds_path}: {d['episodes']} episodes ({d['train_episodes']} train / {d['test_episodes']} test), "
-        f"{d['states']} states, {d['transitions']} transitions ({d['train_transitions']} train / "
-        f"{d['test_transitions']} test), {d['excluded']} excluded (whole episodes: {d['excluded_episodes'] or 'none'})")
-
-    runs = args.workdir / "runs" / ds_path.stem   # one folder per published version; reruns resume
-    with phase("ae"):
-        report["autoencoders"] = {}
-        for decoder in ("mlp", "folding"):
-            r = train_ae(args, ds_path, runs, decoder)
-            report["autoencoders"][decoder] = r
-            say(f"AE {args.encoder}+{decoder}: {r['steps']} steps in {r['fit_s']:.0f} s ({r['s_per_step']:.2f} s/step); "
-                f"test CD {fmt(r['test'])}")
-        floor = report["autoencoders"]["mlp"]["resampling_floor"]
-        if floor.get("available"):
-            say(f"resampling floor (test input states): {fmt(floor)}")
-    aes = report["autoencoders"]
-    better = min(aes, key=lambda k: aes[k]["test"]["cd"])
-    report["better_decoder"] = better
-    ae_run = Path(aes[better]["run"])
-
-    report["dynamics"] = {}
-    with phase("dynamics"):
-        r = train_dyn(args, ds_path, runs, f"B-{better}", "B", ae_run, better, False)
-        r.update(ae_references(ae_run, ds, args.device))
-        report["dynamics"][f"B-{better}"] = r
-        say(f"dynamics B ({better} AE frozen, thesis Global-MLP): {r['steps']} steps in {r['fit_s']:.0f} s; "
-            f"test CD {fmt(r['test'])}")
-        say(f"  no-change CD(P_t, P_t+1) {fmt(r['no_change'])}")
-        if r["resampling_floor"].get("available"):
-            say(f"  resampling floor (P_t+1)  {fmt(r['resampling_floor'])}")
-        say(f"  AE reconstruction of P_t+1 {fmt(r['ae_reconstruction_of_next'])}; "
-            f"decode(encode(P_t)) vs P_t+1 {fmt(r['ae_no_change'])}")
-        say(f"  {r['verdict']}")
-
-    with phase("extras"):
-        for extra in args.extras:
-            strategy, residual = extra[0], extra.endswith("residual")
-            # measured (55 episodes, 2 cores): C and A steps cost ~1.5x the AE step
-            per_step = {"B": r["s_per_step"], "C": aes[better]["s_per_step"] * 1.5,
-                        "A": aes[better]["s_per_step"] * 1.5}[strategy]
-            estimate = per_step * args.dyn_steps + 60
-            left = budget_s - (time.perf_counter() - T0)
-            if estimate > left:
-                say(f"{extra}: skipped, needs ~{estimate:.0f} s, {left:.0f} s left in the budget")
-                report["dynamics"][extra] = {"skipped": f"needs ~{estimate:.0f} s, {left:.0f} s left"}
-                continue
-            name = f"{extra}-{better}" if strategy != "A" else f"A-{better}"
-            e = train_dyn(args, ds_path, runs, name, strategy, ae_run if strategy != "A" else None, better, residual)
-            report["dynamics"][name] = e
-            say(f"dynamics {name}: {e['steps']} steps in {e['fit_s']:.0f} s; test CD {fmt(e['test'])}; {e['verdict']}")
-
-    total = time.perf_counter() - T0
+    report["dataset"] = d = describe(ds)
+    say(f"dataset {ds.path}: {d['episodes']} episodes ({d['test_episodes']} test, {d['test_episode_share']:.0%}), "
+        f"{d['transitions']} transitions ({d['train_transitions']} train / {d['test_transitions']} test), "
+        f"{d['excluded']} excluded")
+    runs_dir = args.workdir / "runs" / ds.path.stem
+    runs: list[Path] = []
+    with phase("displacement"):
+        report["training"] = {}
+        for name, model in (("disp-mlp", {}), ("disp-graph", {"backbone": "graph"}),
+                            ("disp-mlp-noaction", {"action_input": False})):
+            report["training"][name] = train_displacement(ds.path, runs_dir, name, args.train_seed, **model)
+            runs.append(runs_dir / name)
+    if args.thesis:
+        with phase("thesis"):
+            thesis_runs, info = train_thesis(args, ds.path, runs_dir, ds.n_points)
+            report["training"].update(info)
+            runs += thesis_runs
+    with phase("evaluate"):
+        gt = args.workdir / "ground_truth"
+        table = evaluate(runs, ds.path, ground_truth=gt if gt.is_dir() else None,
+                         out=args.workdir / f"evaluation-{ds.path.stem}.json", progress=False)
+        roll = rollout(runs[:2], ds.path, horizon=5, progress=False,
+                       out=args.workdir / f"rollout-{ds.path.stem}.json")
+    report["evaluation"] = {k: v for k, v in table.items() if k != "per_transition"}
+    report["rollout"] = roll
+    report["targets"] = targets(table, roll, report["training"]["disp-mlp"]["train_s"])
     report["phases_s"] = {k: round(v, 1) for k, v in PHASES.items()}
-    report["total_s"] = round(total, 1)
-    report["within_budget"] = total <= budget_s
 
-    print("\n=== summary ===")
-    print(f"dataset: {d['episodes']} episodes, {d['states']} states, {d['transitions']} transitions "
-          f"({d['test_episodes']} test episodes, {d['test_transitions']} test transitions, "
-          f"{d['test_input_states']} test input states); {d['excluded']} states excluded")
-    print(f"Chamfer: {CONVENTION}")
-    for k, a in aes.items():
-        print(f"  AE {args.encoder}+{k:8s} test CD {fmt(a['test'])}   [{a['steps']} steps, {a['fit_s']:.0f} s]")
-    if floor.get("available"):
-        print(f"  resampling floor          {fmt(floor)}")
-    for k, v in report["dynamics"].items():
-        if "skipped" in v:
-            print(f"  dynamics {k:18s} skipped ({v['skipped']})")
-            continue
-        print(f"  dynamics {k:18s} test CD {fmt(v['test'])}  = {v['ratio_to_no_change']:.2f}x no-change"
-              f"  ({'BEATS' if v['beats_no_change'] else 'does NOT beat'} no-change)")
-    print(f"  no-change CD(P_t, P_t+1)  {fmt(r['no_change'])}")
-    print(f"  {better} AE's own reconstruction of P_t+1 {fmt(r['ae_reconstruction_of_next'])} "
-          "(decoding the encoder's own latent of P_t+1; B and C must get near it to beat no-change)")
-    if r["resampling_floor"].get("available"):
-        print(f"  resampling floor (P_t+1)  {fmt(r['resampling_floor'])}")
-    print("phases: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in PHASES.items())
-          + f"; total {total / 60:.1f} min against a budget of {args.budget_min:g} min "
-          f"({'within' if total <= budget_s else 'OVER'})")
-    (args.workdir / "learn.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
+    print("\n=== evaluation (test transitions) ===")
+    print(format_table(table))
+    print("\n=== rollouts ===")
+    print(format_rollout(roll))
+    print("\n=== targets (issue 13) ===")
+    for t in report["targets"]:
+        v = t["value"]
+        shown = "n/a" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+        status = "n/a" if t["met"] is None else ("MET" if t["met"] else "NOT MET")
+        aim = "" if t.get("aim") is None or t["met"] is None else f" (aim {t['aim']}: {'met' if t['aim_met'] else 'not met'})"
+        print(f"  {t['target']:<58} {shown:>10}  must {t.get('must')}: {status}{aim}")
+    print("phases: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in PHASES.items()))
+    out = args.workdir / f"learn-{ds.path.stem}.json"
+    out.write_text(json.dumps(report, indent=2, default=str) + "\n")
     print(json.dumps(report, default=str))
 
 

@@ -1,7 +1,8 @@
 """doughtrain benchmark.
 
 Speed (always): per encoder, with the thesis sizes (1024 points, latent 256, MLP decoder;
-the folding decoder with the first encoder):
+the folding decoder with the first encoder), and the displacement model's step (both
+backbones, one thread and all):
   - neighbourhood precompute per cloud (FPS + ball query / kNN), done once per state
   - autoencoder training step (forward, Chamfer, backward, Adam) at --batch-size (32)
   - evaluation throughput (clouds/s, no grad) with cached and with on-the-fly neighbourhoods
@@ -10,11 +11,11 @@ the folding decoder with the first encoder):
 Learning (with --dataset PATH, a published dataset):
   - decoder comparison: autoencoders with the mlp and folding decoders, same steps, test CD
     beside the resampling floor
-  - dynamics vs baselines: strategy B (and A) from each autoencoder, test CD beside the
-    no-change baseline CD(P_t, P_t+1) and the resampling floor
-  Learning figures are of the last checkpoint: doughtrain's best.pt is chosen by the test
-  loss, so reporting it would select on the test split. benchmarks/learn.py runs the whole
-  simulate -> publish -> train comparison in one go.
+  - dynamics vs baselines: strategy B (and A) from each autoencoder and the displacement
+    model, in doughtrain's evaluation table (no change, push prior, splice oracle,
+    resampling floor, AE caps) and rollouts
+  Checkpoints are doughtrain's best.pt, selected on the validation episodes (never on
+  test). benchmarks/learn.py runs the whole simulate -> publish -> train comparison.
 
     python benchmarks/train.py                        # speed only
     python benchmarks/train.py --dataset published/sim40 --ae-steps 3000 --dyn-steps 2000
@@ -93,36 +94,74 @@ def chamfer_speed(batch: int, n_points: int, device) -> dict:
     return out
 
 
+def displacement_speed(backbone: str, batch: int, n_points: int, repeats: int, threads: int) -> dict:
+    """One training step of the displacement model (forward, Chamfer, backward, Adam) on
+    dough-like clouds around a grasp, with `threads` torch threads."""
+    from doughtrain.displacement import DisplacementConfig, DisplacementModel
+    from doughtrain.train import torch_threads
+    torch.manual_seed(0)
+    model = DisplacementModel(DisplacementConfig(backbone=backbone, scale=0.06))
+    with torch.no_grad():
+        model.head[-1].weight.normal_(0, 0.01)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    pts = blobs(batch, n_points) * torch.tensor([0.8, 0.8, 0.4]) + torch.tensor([0.0, 0.0, 0.2])
+    target = blobs(batch, n_points, 1) * torch.tensor([0.8, 0.8, 0.4]) + torch.tensor([0.0, 0.0, 0.2])
+    a = torch.zeros(batch, 11)
+    a[:, 3], a[:, 7], a[:, 2], a[:, 9], a[:, 10] = 1.0, 1.0, 0.5, 0.9, 0.3   # TCP above the dough, closing along y
+
+    def step():
+        loss = ops.chamfer_distance(model(pts, a), target).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch_threads(threads):
+        t = _time(step, repeats, torch.device("cpu"))
+    return {"backbone": backbone, "batch": batch, "points": n_points, "threads": threads, "train_step_s": t,
+            "parameters": count_parameters(model)}
+
+
 def learning(dataset: str, out: Path, encoder: str, ae_steps: int, dyn_steps: int, batch: int,
              cloud: str, device: str, strategies: list[str]) -> dict:
-    from doughtrain.evaluate import evaluate_run, rollout_run
-    from doughtrain.train import TrainConfig, fit_autoencoder, fit_dynamics
+    """Autoencoders with both decoders and the latent strategies on them, and the displacement
+    model with its defaults, all in one evaluation table (validation-selected checkpoints)."""
     from doughtrain.data import load_dataset
+    from doughtrain.displacement import DisplacementConfig
+    from doughtrain.evaluate import evaluate, evaluate_autoencoder, format_table, rollout
     from doughtrain.models import DynamicsModelConfig
+    from doughtrain.train import fit_autoencoder, fit_displacement, fit_dynamics, train_config
 
     ds = load_dataset(dataset)
-    result = {"dataset": ds.summary(), "decoders": {}, "dynamics": {}}
+    result = {"dataset": ds.summary(), "decoders": {}}
+    runs = []
     for decoder in ("mlp", "folding"):
         run = out / f"ae-{encoder}-{decoder}"
-        cfg = TrainConfig(steps=ae_steps, batch_size=batch, eval_every=max(ae_steps // 10, 1), device=device)
+        cfg = train_config("latent", steps=ae_steps, batch_size=batch, eval_every=max(ae_steps // 10, 1), device=device)
         t = time.perf_counter()
         fit_autoencoder(ds.path, run, autoencoder_config(encoder, decoder, 256, ds.n_points, cloud), cfg, cloud,
                         resume=(run / "checkpoints" / "last.pt").exists())
-        m = evaluate_run(run, ds.path, which="last", device=device)
+        m = evaluate_autoencoder(run, ds.path, device=device)
         result["decoders"][decoder] = {"train_s": time.perf_counter() - t, "reconstruction": m["reconstruction"],
                                        "resampling_floor": m["resampling_floor"]}
+        runs.append(run)
         for strategy in strategies:
             drun = out / f"dyn-{strategy}-{encoder}-{decoder}"
-            dcfg = TrainConfig(steps=dyn_steps, batch_size=batch, eval_every=max(dyn_steps // 10, 1), device=device)
+            dcfg = train_config("latent", steps=dyn_steps, batch_size=batch, eval_every=max(dyn_steps // 10, 1),
+                                device=device)
             scratch = DynamicsModelConfig(autoencoder_config(encoder, decoder, 256, ds.n_points, cloud))
             fit_dynamics(ds.path, drun, strategy, "cd", autoencoder=None if strategy == "A" else run,
                          model_cfg=scratch, cloud=cloud if strategy == "A" else None, cfg=dcfg,
                          resume=(drun / "checkpoints" / "last.pt").exists())
-            dm = evaluate_run(drun, ds.path, which="last", device=device)
-            ro = rollout_run(drun, ds.path, which="last", device=device)
-            result["dynamics"][f"{strategy}-{decoder}"] = {
-                **{k: dm[k] for k in ("model", "no_change", "resampling_floor", "beats_no_change", "verdict")},
-                "rollout_cd_mm2": {m: [s["cd_mm2"] for s in ro["per_step"][m]] for m in ro["per_step"]}}
+            runs.append(drun)
+    disp = out / "disp-mlp"
+    fit_displacement(ds.path, disp, DisplacementConfig(), train_config("displacement", device=device),
+                     cloud, resume=(disp / "checkpoints" / "last.pt").exists())
+    runs.insert(0, disp)
+    table = evaluate(runs, ds.path, device=device, out=out / "evaluation.json")
+    print(format_table(table), flush=True)
+    dyn = [r for r in runs if "ae-" not in r.name]
+    roll = rollout(dyn, ds.path, device=device, out=out / "rollout.json")
+    result["evaluation"] = {k: v for k, v in table.items() if k != "per_transition"}
+    result["rollout"] = roll["per_step"]
     return result
 
 
@@ -161,14 +200,19 @@ def main() -> None:
                   f"{r['parameters'] / 1e6:.2f} M params", flush=True)
         report["chamfer"] = chamfer_speed(args.batch_size, args.points, device)
         print(f"chamfer fwd+bwd at batch {args.batch_size}: {report['chamfer']}", flush=True)
+        report["displacement"] = []
+        for backbone in ("mlp", "graph"):
+            for threads in (1, torch.get_num_threads()):
+                r = displacement_speed(backbone, 8, args.points, args.repeats, threads)
+                report["displacement"].append(r)
+                print(f"displacement {backbone}: step {r['train_step_s']:.3f} s at batch 8 with {threads} thread(s), "
+                      f"{r['parameters'] / 1e3:.1f} k params", flush=True)
     if args.dataset:
         report["learning"] = learning(args.dataset, args.out, args.encoder, args.ae_steps, args.dyn_steps,
                                       args.batch_size, args.cloud, str(device), args.strategies)
         for name, r in report["learning"]["decoders"].items():
             print(f"AE {args.encoder}+{name}: test CD {r['reconstruction']['cd']:.5g} "
                   f"({r['reconstruction']['cd_mm2']:.4g} mm²), floor {r['resampling_floor'].get('cd', 'n/a')}")
-        for name, r in report["learning"]["dynamics"].items():
-            print(f"dynamics {name}: {r['verdict']}; floor {r['resampling_floor'].get('cd', 'n/a')}")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "benchmark.json").write_text(json.dumps(report, indent=2) + "\n")
     print(f"written: {args.out / 'benchmark.json'}")

@@ -125,7 +125,12 @@ class TrainedModel:
         p = self._points(points_m)
         a = torch.as_tensor(np.asarray(action_m, np.float32), device=self.device)
         a = self.normaliser.action(a[None] if a.ndim == 1 else a)
-        out = self.normaliser.points_to_metres(self.advance(p, a)).cpu().numpy()
+        nxt = self.advance(p, a)
+        if self.kind == "displacement":   # P_t + Δ in metres: points the model leaves are returned unchanged
+            x = np.asarray(points_m, np.float64)
+            out = (x[None] if x.ndim == 2 else x) + (nxt - p).double().cpu().numpy() * self.normaliser.scale
+        else:
+            out = self.normaliser.points_to_metres(nxt).cpu().numpy()
         return out[0] if np.ndim(points_m) == 2 else out
 
 

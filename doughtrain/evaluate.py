@@ -52,7 +52,7 @@ CONVENTION = ("Chamfer = mean_a min_b |a-b|^2 + mean_b min_a |a-b|^2 (sum of bot
               "cd_rms_mm = sqrt(cd_mm2 / 2)")
 LOCAL_RADIUS_M = 0.010
 ALPHA_SPACINGS = 2.5           # alpha-shape radius, in median nearest-neighbour spacings of the training clouds
-IOU_SAMPLES = 20000
+IOU_SAMPLES = 5000            # Monte-Carlo samples per IoU (standard error ~1 % per transition)
 
 
 def summarise(cd_norm: np.ndarray, normaliser) -> dict:

@@ -74,10 +74,25 @@ class AlphaShape:
             radius = np.where(ok, np.linalg.norm(centre, axis=-1), np.inf)
         self.keep = radius < alpha
         self.volume = float(np.abs(vol6[self.keep]).sum() / 6)
+        self._inverse = None
 
-    def contains(self, q: np.ndarray) -> np.ndarray:
-        s = self.tri.find_simplex(q)
-        return (s >= 0) & self.keep[np.maximum(s, 0)]
+    def contains(self, q: np.ndarray, candidates: int = 48) -> np.ndarray:
+        """Inside any kept tetrahedron: barycentric tests against the `candidates` kept
+        tetrahedra with the nearest centroids (a kept tetrahedron is small, radius < alpha;
+        scipy's find_simplex walk is ~100x slower here)."""
+        keep = np.flatnonzero(self.keep)
+        if len(keep) == 0:
+            return np.zeros(len(q), bool)
+        if self._inverse is None:                     # barycentric maps of the kept tetrahedra
+            v = self.tri.points[self.tri.simplices[keep]]                # (K,4,3)
+            self._inverse = np.linalg.inv(np.transpose(v[:, :3] - v[:, 3:], (0, 2, 1)))
+            self._origin, self._tree = v[:, 3], cKDTree(v.mean(1))
+        k = min(candidates, len(keep))
+        _, near = self._tree.query(q, k=k)
+        near = near.reshape(len(q), k)
+        b = (self._inverse[near] @ (q[:, None, :] - self._origin[near])[..., None])[..., 0]
+        bary = np.concatenate([b, 1 - b.sum(-1, keepdims=True)], -1)
+        return (bary >= -1e-12).all(-1).any(-1)
 
 
 def mesh_contains(vertices: np.ndarray, faces: np.ndarray, q: np.ndarray) -> np.ndarray:
