@@ -4,8 +4,11 @@ the planner and status over many episodes of recorded artifacts.
     python benchmarks/scale.py [--demo DIR] [--skip-demo] [--scale-episodes 10000] [--scale-dir DIR]
 
 1. Speedup: the demo recordings (simulated into DIR if it has none) built from an empty
-   store with `-j 1` and with `-j 2` (spawned processes). Target >= 1.7x on 2 cores.
-2. Distributed overhead: the same build with `--scheduler local-cluster:2`.
+   store with `-j 1` and with `-j 2` (spawned processes), divided by this machine's ceiling
+   measured in the same run (two single-threaded copies of the mesh kernel side by side
+   against one after the other). Target: speedup / ceiling >= 0.90 (aim 0.95).
+2. Distributed overhead: the same build with `--scheduler local-cluster:2`, against `-j 2`.
+   Target <= +5 % (aim +2 %).
 3. Scale: N episodes x 12 cheap stand-in stages (benchmarks/engine_stages.py), built once
    for real (about 17 min at N = 10,000 on 2 cores; --scale-dir keeps and reuses it), then a
    warm no-op build, `status --json` and the status grid. Targets: <= 2 s each at N = 10,000.
@@ -57,13 +60,15 @@ def main() -> None:
         t2, r2 = fresh_build(args.demo, "-j", "2", "--scheduler", "processes")
         td, rd = fresh_build(args.demo, "-j", "2", "--scheduler", "local-cluster:2")
         ceiling = parallel_ceiling(args.demo / "artifacts" / "store.zarr")
-        print(f"demo ({r1['built']} units): -j 1 {t1:.1f} s, -j 2 {t2:.1f} s: speedup {t1 / t2:.2f}x (target >= 1.7x)")
-        print(f"  baseline, no engine: the mesh stage over the demo's states in 1 process, then in 2 at once: "
-              f"throughput x{ceiling:.2f} (this machine's ceiling for such work); engine efficiency "
-              f"{t1 / t2 / ceiling:.0%} of it")
-        print(f"distributed local-cluster:2 {td:.1f} s: overhead over processes {100 * (td / t2 - 1):+.0f} %")
+        eff = t1 / t2 / ceiling
+        over = 100 * (td / t2 - 1)
+        print(f"demo ({r1['built']} units): -j 1 {t1:.1f} s, -j 2 {t2:.1f} s: speedup {t1 / t2:.2f}x")
+        print(f"  ceiling, no engine: the mesh stage over the demo's states in 1 process, then in 2 at once: "
+              f"throughput x{ceiling:.2f}; speedup / ceiling {eff:.2f} (target >= 0.90: {'PASS' if eff >= 0.9 else 'FAIL'})")
+        print(f"distributed local-cluster:2 {td:.1f} s: {over:+.1f} % over -j 2 processes "
+              f"(target <= +5 %: {'PASS' if over <= 5 else 'FAIL'})")
         figures.update(j1_s=round(t1, 2), j2_s=round(t2, 2), speedup=round(t1 / t2, 2), ceiling=round(ceiling, 2),
-                       distributed_s=round(td, 2))
+                       efficiency=round(eff, 3), distributed_s=round(td, 2), distributed_overhead_pct=round(over, 1))
 
     if args.scale_episodes > 0:
         figures.update(scale(args.scale_episodes, args.scale_dir))
