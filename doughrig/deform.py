@@ -20,7 +20,13 @@ Consequences the tests check: the voxel count, hence the volume, is conserved
 exactly (the meshed volume to a fraction of a percent); no dough remains in the
 swept finger volume; nothing changes farther than the final cost level (in
 practice < 2 cm) from the removed material.  Sticking to the fingers while they
-open is not modelled."""
+open is not modelled.
+
+A squeeze can fail (``SqueezeError``): the search box has too few free cells, or
+the fill does not settle (trimming the cheapest connected cells to exactly n can
+cut off cheap cells that hang on a trimmed expensive one; lengthening the prefix
+only adds cells that are trimmed again, so the shortfall never closes).  Such a
+grasp cannot be simulated; ``sample_and_squeeze`` redraws it."""
 
 from __future__ import annotations
 
@@ -31,11 +37,19 @@ from scipy import ndimage
 
 from .dough import Grid
 from .geometry import transform_points
-from .grasps import FINGER_RADIUS, TIP_Z, TOP_Z, Grasp, finger_region
+from .grasps import FINGER_RADIUS, TIP_Z, TOP_Z, Grasp, finger_region, sample_grasp
 
 MARGIN = 0.025  # m: the search box around the swept volume; material never moves farther
 OUTWARD_PENALTY = 0.5
 JITTER_MM = 0.7
+# The fill settles in <= 6 rounds on every squeeze of seeds 0-99; one that has not
+# settled by then is stuck (see the module docstring), each round costs ~50 ms.
+MAX_FILL_ROUNDS = 30
+MAX_REDRAWS = 20  # grasps redrawn in a row before sample_and_squeeze gives up
+
+
+class SqueezeError(RuntimeError):
+    """The squeeze cannot place the displaced dough: the grasp cannot be simulated."""
 
 
 @dataclass(frozen=True)
@@ -68,6 +82,26 @@ def squeeze(grid: Grid, occupancy: np.ndarray, grasp: Grasp, rng: np.random.Gene
     return occ, SqueezeReport(n, reach)
 
 
+def sample_and_squeeze(grid: Grid, occupancy: np.ndarray, rng: np.random.Generator,
+                       redraws: int = MAX_REDRAWS) -> tuple[Grasp, np.ndarray, SqueezeReport, int]:
+    """A grasp sampled on ``occupancy``, the dough after it, its report and how many
+    grasps were redrawn because their squeeze failed (``SqueezeError``).
+
+    Every draw and every squeeze takes its numbers from ``rng`` in turn, so the
+    result is a pure function of the generator's state, and when the first grasp
+    can be squeezed it consumes exactly what ``sample_grasp`` + ``squeeze`` would.
+    After ``redraws`` redraws it raises ``SqueezeError``."""
+    for attempt in range(redraws + 1):
+        grasp = sample_grasp(grid, occupancy, rng)
+        try:
+            after, report = squeeze(grid, occupancy, grasp, rng)
+        except SqueezeError as error:
+            last = error
+            continue
+        return grasp, after, report, attempt
+    raise SqueezeError(f"no simulable grasp in {redraws + 1} draws; the last failed with: {last}")
+
+
 def _search_box(grid: Grid, grasp: Grasp) -> tuple[slice, slice, slice]:
     """Grid index box around the swept finger volume, grown by MARGIN."""
     extent_y = grasp.width_open / 2 + 2 * FINGER_RADIUS
@@ -98,14 +132,19 @@ def _fill(dough: np.ndarray, candidates: np.ndarray, cost: np.ndarray, n: int) -
 
     Each round takes the cheapest ``length`` candidates, keeps those connected to
     the dough and lengthens the prefix by the shortfall; an overshoot (a cell that
-    connects a whole group) is trimmed from the expensive end."""
+    connects a whole group) is trimmed from the expensive end.  Raises
+    ``SqueezeError`` when the candidates run out or after MAX_FILL_ROUNDS rounds."""
     flat = np.flatnonzero(candidates)
     order = flat[np.argsort(cost.ravel()[flat], kind="stable")]
-    length, count = 0, 0
+    length, count, rounds = 0, 0, 0
     while count != n:
+        if rounds == MAX_FILL_ROUNDS:
+            raise SqueezeError(f"squeeze: the displaced dough ({n} voxels) did not settle connected to the rest "
+                               f"in {rounds} rounds ({count} placed)")
+        rounds += 1
         length += max(n - count, 0)
         if length > len(order):
-            raise RuntimeError("squeeze: no room left around the fingers for the displaced dough")
+            raise SqueezeError("squeeze: no room left around the fingers for the displaced dough")
         added = np.zeros(dough.shape, bool)
         added.ravel()[order[:length]] = True
         added = _attached(added, dough)

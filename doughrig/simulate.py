@@ -30,10 +30,10 @@ import numpy as np
 
 from . import calib, groundtruth
 from .cameras import rig_cameras
-from .deform import squeeze
+from .deform import sample_and_squeeze
 from .dough import platform_grid, surface_mesh
 from .geometry import inv_T, make_T, rot_z, transform_points
-from .grasps import rod_points, sample_grasp, tcp_rotation
+from .grasps import rod_points, tcp_rotation
 from .noise import CameraNoise, NoiseModel
 from .recording import Rig, record
 from .render import Scene
@@ -172,14 +172,8 @@ def _episode(outdir, session, name, key, start_ns, rig, grasp_range, true, publi
     seed, s, index = key
     t0 = time.perf_counter()
     static = static_meshes()
-    rng = np.random.default_rng([seed, s, index, _EPISODE])
     grid = platform_grid()
-    shape = SHAPE_NAMES[index % len(SHAPE_NAMES)]
-    states = [make_shape(shape, grid, rng)]
-    grasps = []
-    for _ in range(int(rng.integers(grasp_range[0], grasp_range[1] + 1))):
-        grasps.append(sample_grasp(grid, states[-1], rng))
-        states.append(squeeze(grid, states[-1], grasps[-1], rng)[0])
+    shape, states, grasps, redraws = _episode_states(name, key, grasp_range)
     meshes = [surface_mesh(grid, occ) for occ in states]
     plan = plan_grasps(grasps)
 
@@ -213,12 +207,35 @@ def _episode(outdir, session, name, key, start_ns, rig, grasp_range, true, publi
         "ground_truth": str(gt_path.relative_to(outdir)),
         "n_states": len(states),
         "n_grasps": len(grasps),
+        "grasp_redraws": redraws,
         "duration_s": round(plan.duration, 3),
         "message_counts": {b: info["counts"] for b, info in bags.items()},
         "bytes": size,
         "seconds": seconds,
-        "message": f"{name}: {shape}, {len(grasps)} grasps, {size / 1e6:.1f} MB, {seconds:.1f} s",
+        "message": f"{name}: {shape}, {len(grasps)} grasps{f' ({redraws} redrawn)' if redraws else ''}, "
+                   f"{size / 1e6:.1f} MB, {seconds:.1f} s",
     }
+
+
+def _episode_states(name: str, key: tuple[int, int, int], grasp_range: tuple[int, int]) -> tuple[str, list, list, int]:
+    """The episode's shape name, dough states (occupancies), grasps and the number of
+    grasps redrawn because they could not be squeezed; all from the episode's own
+    random stream, so a redraw changes no other episode."""
+    seed, s, index = key
+    rng = np.random.default_rng([seed, s, index, _EPISODE])
+    grid = platform_grid()
+    shape = SHAPE_NAMES[index % len(SHAPE_NAMES)]
+    states = [make_shape(shape, grid, rng)]
+    grasps, redraws = [], 0
+    for k in range(int(rng.integers(grasp_range[0], grasp_range[1] + 1))):
+        try:
+            grasp, after, _, redrawn = sample_and_squeeze(grid, states[-1], rng)
+        except RuntimeError as error:  # SqueezeError, or sample_grasp finding no grasp at all
+            raise RuntimeError(f"episode {name} (seed {seed}), grasp {k + 1}: {error}") from error
+        grasps.append(grasp)
+        states.append(after)
+        redraws += redrawn
+    return shape, states, grasps, redraws
 
 
 def _block_pose(rng: np.random.Generator) -> np.ndarray:

@@ -1,5 +1,8 @@
 """Unit tests of the rig's models: shapes, grasps, the squeeze, kinematics, noise."""
 
+import importlib
+import time
+
 import numpy as np
 import pytest
 from scipy import ndimage
@@ -12,6 +15,7 @@ from doughrig.scene import FINGER_RADIUS, MAX_FINGER_WIDTH, block_mesh
 from doughrig.spec import PLATFORM
 
 GRID = dough.platform_grid()
+rig_simulate = importlib.import_module("doughrig.simulate")  # the package's `simulate` is the function
 
 
 @pytest.mark.parametrize("name", shapes.SHAPE_NAMES)
@@ -139,3 +143,76 @@ def test_noise_is_seeded_and_realsense_like():
     assert ((edge > 405) & (edge < 495)).any(), "flying pixels between the two depths"
     rgb = noisy_colour(model, CameraNoise.draw(model, np.random.default_rng(1)), np.full((8, 8, 3), 0.5), np.random.default_rng(2))
     assert rgb.dtype == np.uint8 and 100 < rgb.mean() < 155 and rgb.std() > 0.5
+
+
+# Seed 84, episode s00_e001 ("C"): the squeeze of its 3rd grasp never settles.  Before the
+# fix the fill looped for tens of minutes (trimming cut off the same few cheap cells every
+# round) and `doughbuild simulate --seed 84` hung on it; now it fails in MAX_FILL_ROUNDS
+# rounds and the grasp is redrawn from the episode's stream.
+STUCK_KEY, STUCK_EPISODE = (84, 0, 1), "s00_e001"
+
+
+@pytest.fixture(scope="module")
+def before_stuck_grasp():
+    """The episode replayed up to its 3rd grasp: the dough then, the two grasps so far
+    and the generator's state just before the stuck grasp is drawn."""
+    rng = np.random.default_rng([*STUCK_KEY, rig_simulate._EPISODE])
+    occ = shapes.make_shape("C", GRID, rng)
+    assert int(rng.integers(3, 6)) == 3
+    so_far = []
+    for _ in range(2):
+        so_far.append(grasps.sample_grasp(GRID, occ, rng))
+        occ, _ = deform.squeeze(GRID, occ, so_far[-1], rng)
+    return occ, so_far, rng.bit_generator.state
+
+
+def _rng_at(state):
+    rng = np.random.default_rng()
+    rng.bit_generator.state = state
+    return rng
+
+
+def test_stuck_squeeze_fails_fast(before_stuck_grasp):
+    occ, _, state = before_stuck_grasp
+    rng = _rng_at(state)
+    grasp = grasps.sample_grasp(GRID, occ, rng)
+    t = time.perf_counter()
+    with pytest.raises(deform.SqueezeError, match="did not settle"):
+        deform.squeeze(GRID, occ, grasp, rng)
+    assert time.perf_counter() - t < 30
+
+
+def test_unsqueezable_grasp_is_redrawn_deterministically(before_stuck_grasp):
+    occ, _, state = before_stuck_grasp
+    runs = [deform.sample_and_squeeze(GRID, occ, _rng_at(state)) for _ in range(2)]
+    (g1, after1, report1, redraws1), (g2, after2, report2, redraws2) = runs
+    assert redraws1 == redraws2 == 1
+    assert (g1.T_base_tcp == g2.T_base_tcp).all() and (g1.width_open, g1.width_min) == (g2.width_open, g2.width_min)
+    assert (after1 == after2).all() and report1 == report2
+    assert after1.sum() == occ.sum() and report1.removed > 0
+    # The redraw continues the same stream: first grasp (its squeeze fails), then the next draw.
+    rng = _rng_at(state)
+    stuck = grasps.sample_grasp(GRID, occ, rng)
+    with pytest.raises(deform.SqueezeError):
+        deform.squeeze(GRID, occ, stuck, rng)
+    assert (grasps.sample_grasp(GRID, occ, rng).T_base_tcp == g1.T_base_tcp).all()
+    assert not (stuck.T_base_tcp == g1.T_base_tcp).all()
+
+
+def test_episode_with_an_unsqueezable_grasp_simulates(before_stuck_grasp):
+    _, so_far, _ = before_stuck_grasp
+    shape, states, episode_grasps, redraws = rig_simulate._episode_states(STUCK_EPISODE, STUCK_KEY, (3, 5))
+    assert shape == "C" and len(episode_grasps) == 3 and len(states) == 4 and redraws == 1
+    assert len({int(s.sum()) for s in states}) == 1, "every state keeps the voxel count"
+    for a, b in zip(so_far, episode_grasps):  # the grasps before the redraw are unchanged
+        assert (a.T_base_tcp == b.T_base_tcp).all()
+
+
+def test_no_simulable_grasp_names_the_episode(monkeypatch):
+    def never(grid, occupancy, grasp, rng):
+        raise deform.SqueezeError("squeeze: no room left around the fingers for the displaced dough")
+
+    monkeypatch.setattr(deform, "squeeze", never)
+    with pytest.raises(RuntimeError, match=rf"episode s00_e004 \(seed 5\), grasp 1: no simulable grasp in "
+                                           rf"{deform.MAX_REDRAWS + 1} draws.*no room left"):
+        rig_simulate._episode_states("s00_e004", (5, 0, 4), (1, 1))
