@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import time
 from collections import Counter, defaultdict
+from fnmatch import fnmatchcase
 from pathlib import Path
 from typing import Optional
 
@@ -31,6 +32,13 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 EXIT_FAILED, EXIT_SPEC, EXIT_LOCKED, EXIT_CORRUPT, EXIT_INPUT, EXIT_INTERRUPTED = 1, 2, 3, 4, 5, 130
 BAG_SUMMARY = "stages.lib.bagio:bag_summary"
 PIPELINE_OPT = typer.Option(Path("pipeline.yaml"), "--pipeline", "-p", help="The pipeline file.")
+
+
+def _near(name: str, names) -> str:
+    import difflib
+
+    close = difflib.get_close_matches(name, list(names), n=3)
+    return f"; did you mean {', '.join(close)}?" if close else ""
 
 
 def err(msg: str) -> None:
@@ -110,7 +118,14 @@ class RichReporter(Reporter):
 
 @app.command()
 @_guard
-def build(pipeline: Path = PIPELINE_OPT,
+def build(targets: Optional[list[str]] = typer.Argument(None, help="What to build: STAGE, STAGE/PARTITION "
+                                                    "(a glob, e.g. mesh/s00_e001/3) or an episode glob; "
+                                                    "default everything. Only they and what they read are planned."),
+          pipeline: Path = PIPELINE_OPT,
+          force: list[str] = typer.Option([], "--force", help="Rebuild this target even when fresh (repeatable): "
+                                          "a new artifact beside the old, which the run cache keeps."),
+          force_downstream: bool = typer.Option(False, "--force-downstream",
+                                                help="With --force: also rebuild everything that reads it."),
           dry_run: bool = typer.Option(False, "--dry-run", "-n", help="Print the plan; run nothing."),
           json_out: bool = typer.Option(False, "--json", help="Machine-readable output on stdout."),
           jobs: int = typer.Option(1, "--jobs", "-j", help="Parallel units."),
@@ -122,10 +137,17 @@ def build(pipeline: Path = PIPELINE_OPT,
           quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars.")):
     """Build every stale (stage, partition) unit, and say why each one ran."""
     parse_scheduler(scheduler, jobs)  # a bad --scheduler or -j fails before any work
+    if force_downstream and not force:
+        raise UsageError("--force-downstream needs --force TARGET")
     proj = Project(pipeline, episodes, set_)
+    wanted, forced = proj.targets(targets), proj.targets(force)
     if dry_run:
         planner = proj.planner()
         decisions = planner.plan()
+        if wanted or forced:
+            from .targets import closure
+
+            decisions = closure(planner, decisions, (wanted or []) + (forced or []))
         if can_write(proj):  # a dry run may save its hashes, unless a build owns the store now
             proj.statcache.save()
         if json_out:
@@ -134,8 +156,10 @@ def build(pipeline: Path = PIPELINE_OPT,
                                              for d in decisions if d.status != "fresh"],
                                    "fresh": sum(d.status == "fresh" for d in decisions)}))
         else:
-            typer.echo(f"plan for {proj.pipeline.path}:")
-            typer.echo("\n".join(render_plan(decisions)))
+            typer.echo(f"plan for {proj.pipeline.path}" + (f" ({', '.join(targets)})" if targets else "") + ":")
+            typer.echo("\n".join(render_plan(decisions, proj.pipeline.order, _restorable(proj))))
+            if forced:
+                typer.echo(f"  forced: {', '.join(force)}" + (" and what reads it" if force_downstream else ""))
             if planner.skipped_dataset:
                 typer.echo("  (dataset-level stages are skipped when --episodes is given)")
         return
@@ -143,12 +167,24 @@ def build(pipeline: Path = PIPELINE_OPT,
     lease.acquire(wait=not no_wait, say=err)
     try:
         res, cutoff = build_locked(proj, jobs, scheduler, show_plan=not json_out and not quiet,
-                                   progress=not quiet and not json_out, make_reporter=RichReporter, say=err)
+                                   progress=not quiet and not json_out, make_reporter=RichReporter, say=err,
+                                   targets=wanted, force=forced, force_downstream=force_downstream)
     finally:
         lease.release()
     _print_build(res, json_out, cutoff)
     if res.failed:
         raise typer.Exit(EXIT_FAILED)
+
+
+def _restorable(proj):
+    """Whether a stale unit's artifact is already in the store (the run cache restores it)."""
+    keys: dict[str, set] = {}
+
+    def check(d) -> bool:
+        if d.stage not in keys:
+            keys[d.stage] = proj.store.object_keys(d.stage)
+        return d.key in keys[d.stage]
+    return check
 
 
 def _print_build(res: BuildResult, json_out: bool, cutoff: int) -> None:
@@ -158,8 +194,12 @@ def _print_build(res: BuildResult, json_out: bool, cutoff: int) -> None:
     typer.echo(f"built {len(res.built)}, restored {len(res.restored)} from cache, {res.fresh} fresh, "
                f"{len(res.failed)} failed, {len(res.skipped)} skipped, {cutoff} cut off early "
                f"in {res.seconds:.1f} s")
-    for d, e in res.failed:
-        typer.echo(f"  FAILED {d.stage} {d.partition}: {e}")
+    for d, e in res.failed[:20]:  # one line each; the whole story is in the unit's log
+        first = (e or "").strip().splitlines()[0] if e else "?"
+        first = first if len(first) <= 200 else first[:197] + "..."
+        typer.echo(f"  FAILED {d.stage} {d.partition}: {first}  (doughbuild log {d.stage}/{d.partition})")
+    if len(res.failed) > 20:
+        typer.echo(f"  ... and {len(res.failed) - 20} more failed units (doughbuild status lists them)")
     by = Counter(d.reason.detail if d.reason else "" for d in res.skipped)
     for detail, n in by.most_common(5):
         typer.echo(f"  skipped {n}: {detail}")
@@ -170,13 +210,15 @@ GRID_ALL_ROWS = 60
 
 @app.command()
 @_guard
-def status(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json"),
+def status(targets: Optional[list[str]] = typer.Argument(None, help="Only these targets and what they read "
+                                                     "(as `build` takes them)."),
+           pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json"),
            episodes: Optional[str] = typer.Option(None, "--episodes"),
            show_all: bool = typer.Option(False, "--all", help="List every partition, not only those with work left "
                                          f"(the grid lists all anyway up to {GRID_ALL_ROWS} partitions).")):
     """Stage × episode: fresh, stale, failed or missing, with counts."""
     proj = Project(pipeline, episodes)
-    decisions = proj.planner().plan()
+    decisions = proj.plan(proj.targets(targets))
     # One flat count over (row, stage, word), then folded: 10^5 nested-dict updates cost 0.3 s.
     counts = Counter((d.scope.episode or d.scope.session or d.scope.name, d.stage, status_word(d)) for d in decisions)
     cell: dict[str, dict[str, Counter]] = defaultdict(lambda: defaultdict(Counter))
@@ -241,28 +283,29 @@ def status(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
 
 @app.command()
 @_guard
-def why(episode: str = typer.Argument(..., help="Episode name (or EPISODE/STATE)."),
-        stage: Optional[str] = typer.Argument(None, help="Only this stage."),
+def why(targets: list[str] = typer.Argument(..., help="EPISODE[/STATE] [STAGE] as always, or targets as "
+                                             "`build` takes them: STAGE, STAGE/PARTITION, an episode glob."),
         pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json"),
         set_: list[str] = typer.Option([], "--set", help="Explain as if these --set values were given.")):
-    """Explain why each unit of EPISODE is fresh or would rebuild."""
-    ep, _, state = episode.partition("/")
+    """Explain why each unit of the targets is fresh or would rebuild (an episode's units
+    include its session's and the dataset's)."""
     proj = Project(pipeline, None, set_)
-    if ep not in proj.parts.episodes:
-        import difflib
-
-        near = difflib.get_close_matches(ep, list(proj.parts.episodes), n=3)
-        raise UsageError(f"no episode '{ep}' in {proj.pipeline.path}" + (f"; did you mean {near}?" if near else ""))
-    if stage and stage not in proj.pipeline.spec.stages:
-        raise UsageError(f"no stage '{stage}'; stages are {proj.pipeline.order}")
-    session = proj.parts.session_of(ep)
+    stages = proj.pipeline.spec.stages
+    if len(targets) == 2 and targets[1] in stages and targets[0] not in stages:  # EPISODE[/STATE] STAGE
+        ep, _, state = targets[0].partition("/")
+        targets = [f"{targets[1]}/{ep}" + (f"/{state}" if state else ""), f"{targets[1]}/{ep}/*"][: 1 if state else 2]
+        if ep not in proj.parts.episodes:
+            raise UsageError(f"no episode '{ep}' in {proj.pipeline.path}{_near(ep, proj.parts.episodes)}")
+    wanted = proj.targets(targets)
+    episodes = {t.pattern.split("/")[0] for t in wanted if t.stage is None}
+    sessions = {proj.parts.session_of(e) for e in proj.parts.episodes if any(fnmatchcase(e, g) for g in episodes)}
     rows = []
     for d in proj.planner().plan():
         sc = d.scope
-        if stage and d.stage != stage:
-            continue
-        mine = sc.episode == ep or (sc.level == "session" and sc.session == session) or sc.level == "dataset"
-        if not mine or (state and sc.state not in (None, state, "*")):
+        mine = any(t.matches(d.stage, sc) or (t.stage is None and sc.state == "*" and t.could_hold(sc.episode))
+                   for t in wanted)
+        mine = mine or (episodes and ((sc.level == "session" and sc.session in sessions) or sc.level == "dataset"))
+        if not mine:
             continue
         code = proj.pipeline.spec.stages[d.stage]
         rule = f"version {code.version!r}" if code.version else "module source + local imports"
@@ -321,8 +364,13 @@ def verify(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "
 @app.command()
 @_guard
 def gc(pipeline: Path = PIPELINE_OPT, dry_run: bool = typer.Option(False, "--dry-run", "-n"),
+       keep_last: Optional[int] = typer.Option(None, "--keep-last", min=0, help="Keep the N newest unreferenced "
+                                               "artifacts of each unit (what switching back restores at once)."),
+       older_than: Optional[float] = typer.Option(None, "--older-than", min=0, help="Only remove unreferenced "
+                                                  "artifacts made more than DAYS ago."),
        json_out: bool = typer.Option(False, "--json")):
-    """Delete artifacts no ref points at (the run cache), and staging leftovers."""
+    """Delete artifacts no ref points at (the run cache), and staging leftovers. By default
+    all of the run cache; --keep-last and --older-than keep part of it."""
     proj = Project(pipeline)
     lease = proj.lease("gc")
     lease.acquire(wait=True, say=err)
@@ -330,6 +378,8 @@ def gc(pipeline: Path = PIPELINE_OPT, dry_run: bool = typer.Option(False, "--dry
         proj.store.reload()
         live = {(s, r.key) for (s, _), r in proj.store.refs.items()}
         dead = [(s, k) for s, k in proj.store.iter_objects() if (s, k) not in live]
+        if keep_last is not None or older_than is not None:
+            dead = _cache_to_drop(proj.store, dead, keep_last, older_than)
         size = sum(_du(proj.store.artifact_path(s, k)) for s, k in dead)
         if not dry_run:
             for s, k in dead:
@@ -344,8 +394,133 @@ def gc(pipeline: Path = PIPELINE_OPT, dry_run: bool = typer.Option(False, "--dry
         typer.echo(f"{'would remove' if dry_run else 'removed'} {len(dead)} unreferenced artifacts ({size / 1e6:.1f} MB)")
 
 
+def _cache_to_drop(store, dead: list, keep_last: int | None, older_than: float | None) -> list:
+    """The unreferenced artifacts to remove: past the N newest of their (stage, partition)
+    (--keep-last) and made before the cut-off (--older-than); both when both are given."""
+    made = {}
+    for s, k in dead:
+        try:
+            prov = store.provenance(s, k).get("doughbuild", {})
+        except Exception:  # unreadable: nothing worth keeping
+            prov = {}
+        made[(s, k)] = (prov.get("partition", "?"), float(prov.get("ended") or prov.get("started") or 0.0))
+    drop = set(made)
+    if older_than is not None:
+        cut = time.time() - older_than * 86400
+        drop &= {sk for sk, (_, t) in made.items() if t < cut}
+    if keep_last is not None:
+        by_unit: dict = defaultdict(list)
+        for (s, k), (part, t) in made.items():
+            by_unit[(s, part)].append((t, s, k))
+        drop &= {(s, k) for items in by_unit.values() for _, s, k in sorted(items, reverse=True)[keep_last:]}
+    return [sk for sk in dead if sk in drop]
+
+
 def _du(p: Path) -> int:
     return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+
+
+@app.command()
+@_guard
+def log(targets: list[str] = typer.Argument(..., help="STAGE/PARTITION (globs allowed), STAGE or an episode."),
+        pipeline: Path = PIPELINE_OPT):
+    """Print the log of each target unit's current build: what its stage printed, its
+    warnings, and a failure's full traceback."""
+    proj = Project(pipeline)
+    wanted = proj.targets(targets)
+    shown = 0
+    for (stage, part), ref in sorted(proj.store.refs.items()):
+        if ref.status == "removed" or not any(t.stage in (None, stage) and _target_partition(t, part)
+                                              for t in wanted):
+            continue
+        shown += 1
+        text = proj.store.get_log(stage, ref.key)
+        head = f"== {stage} {part}: {ref.status}" + (f" ({ref.seconds:.2f} s)" if ref.seconds else "")
+        typer.echo(head)
+        typer.echo(text.rstrip() if text else ("(no output)" if ref.status == "ok" else ref.error or "(no log)"))
+    if not shown:
+        raise UsageError(f"no built unit matches {' '.join(targets)} (doughbuild status shows what is built)")
+
+
+def _target_partition(t, part: str) -> bool:
+    if t.stage is not None:
+        return fnmatchcase(part, t.pattern)
+    ep, _, state = t.pattern.partition("/")
+    p_ep, _, p_state = part.partition("/")
+    return fnmatchcase(p_ep, ep) and (not state or not p_state or fnmatchcase(p_state, state))
+
+
+@app.command()
+@_guard
+def clean(targets: list[str] = typer.Argument(..., help="STAGE, STAGE/PARTITION or an episode glob."),
+          pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json")):
+    """Remove the refs of the target units: the next build finds them missing (and what
+    reads them stale). Their artifacts stay in the run cache until `gc`."""
+    proj = Project(pipeline)
+    wanted = proj.targets(targets)
+    lease = proj.lease("clean")
+    lease.acquire(wait=True, say=err)
+    try:
+        proj.store.reload()
+        gone = [(s, p) for (s, p) in sorted(proj.store.refs) if any(t.stage in (None, s) and _target_partition(t, p)
+                                                                    for t in wanted)]
+        for s, p in gone:
+            proj.store.remove_ref(s, p)
+    finally:
+        lease.release()
+    if json_out:
+        typer.echo(json.dumps({"cleaned": [f"{s}/{p}" for s, p in gone]}))
+    else:
+        typer.echo(f"cleaned {len(gone)} units (their artifacts stay until `doughbuild gc`)")
+
+
+@app.command()
+@_guard
+def params(stage: str = typer.Argument(..., help="A stage of the pipeline."), pipeline: Path = PIPELINE_OPT,
+           set_: list[str] = typer.Option([], "--set", help="Show as if these --set values were given."),
+           json_out: bool = typer.Option(False, "--json")):
+    """Each parameter of a stage: its default, its value in this pipeline, and where that
+    comes from (default, pipeline.yaml, then each override, review and --set that changes it)."""
+    from .plan import _flatten
+    from .stageapi import describe
+
+    proj = Project(pipeline, None, set_)
+    if stage not in proj.pipeline.spec.stages:
+        raise UsageError(f"no stage '{stage}'{_near(stage, proj.pipeline.spec.stages)}")
+    planner = proj.planner()
+    info = planner.stages[stage]
+    model = describe(info.fn_ref).params_model
+    if model is None:
+        raise UsageError(f"stage '{stage}' ({info.fn_ref}) takes no parameters")
+    default = _flatten(model().model_dump(mode="json"))
+    value = _flatten(info.validate(info.params))
+    given = _flatten(info.params)
+    rows = []
+    for name in default:
+        src = "pipeline.yaml" if name in given or any(k.startswith(name + ".") for k in given) else "default"
+        changes = [{"match": m, "value": v, "from": label} for m, path, v, label in info.patches
+                   if ".".join(path) == name or name.startswith(".".join(path) + ".")]
+        rows.append({"param": name, "default": default[name], "value": value.get(name), "source": src,
+                     "changed_by": changes, "description": _describe(model, name)})
+    if json_out:
+        typer.echo(json.dumps({"stage": stage, "function": info.fn_ref, "params": rows}, default=str))
+        return
+    typer.echo(f"{stage} ({info.fn_ref}); {proj.pipeline.path}")
+    for r in rows:
+        mark = "" if r["value"] == r["default"] else f"   (default {r['default']!r})"
+        typer.echo(f"  {r['param']} = {r['value']!r}   [{r['source']}]{mark}")
+        for c in r["changed_by"]:
+            typer.echo(f"      {c['value']!r} where {c['match']}   [{c['from']}]")
+
+
+def _describe(model, dotted: str) -> str:
+    """The Field description of a (possibly nested) parameter."""
+    for part in dotted.split("."):
+        field = getattr(model, "model_fields", {}).get(part)
+        if field is None:
+            return ""
+        model = field.annotation
+    return field.description or ""
 
 
 @app.command()
@@ -525,15 +700,22 @@ def demo(dir: Path = typer.Argument(Path("demo"), help="Demo folder (default ./d
 
 
 @app.command()
-def schema():
-    """Print the JSON Schema of pipeline.yaml (for editor completion)."""
-    typer.echo(json.dumps(json_schema(), indent=2))
+@_guard
+def schema(pipeline: Path = PIPELINE_OPT):
+    """Print the JSON Schema of pipeline.yaml (for editor completion), with each stage's
+    parameter model when the pipeline file is found."""
+    typer.echo(json.dumps(json_schema(load(pipeline) if pipeline.exists() else None), indent=2))
 
 
 from . import cli_review  # noqa: E402,F401  (registers inspect, report and review on `app`)
 
 
 def main():
+    import os
+    import sys
+
+    if "COLUMNS" not in os.environ and not sys.stdout.isatty():  # a pipe or CI: help at a readable width
+        os.environ["COLUMNS"] = "100"
     app()
 
 

@@ -329,5 +329,27 @@ def load(path: str | Path) -> Pipeline:
     return Pipeline(spec, path, lines)
 
 
-def json_schema() -> dict:
-    return PipelineSpec.model_json_schema()
+def json_schema(pipeline: "Pipeline | None" = None) -> dict:
+    """The schema of pipeline.yaml; given a pipeline, each of its stages' `params` is
+    described by that stage's own parameter model."""
+    schema = PipelineSpec.model_json_schema()
+    if pipeline is None:
+        return schema
+    from .stageapi import StageLoadError, describe
+
+    defs = schema.setdefault("$defs", {})
+    stages = {}
+    for name, st in pipeline.spec.stages.items():
+        try:
+            model = describe(st.function).params_model
+        except StageLoadError:
+            model = None
+        if model is None:
+            continue
+        sub = model.model_json_schema(ref_template="#/$defs/{model}")
+        defs.update(sub.pop("$defs", {}))
+        defs[f"params_{name}"] = sub
+        stages[name] = {"allOf": [{"$ref": "#/$defs/StageSpec"}],
+                        "properties": {"params": {"$ref": f"#/$defs/params_{name}"}}}
+    schema["properties"]["stages"]["properties"] = stages
+    return schema

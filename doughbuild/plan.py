@@ -90,6 +90,7 @@ class Decision:
     inputs: dict[str, str] = field(default_factory=dict)
     loads: dict[str, Load] = field(default_factory=dict)
     overrides: dict[str, str] = field(default_factory=dict)
+    base: str | None = None            # --force: the key this unit has unforced (its own key is salted)
 
     @property
     def partition(self) -> str:
@@ -127,6 +128,7 @@ class Planner:
         self._scopes: dict[str, tuple[list[Scope], list[Decision]]] = {}
         self.skipped_dataset = False
         self._episode_scopes: list[Scope] | None = None  # the same for every episode-level stage
+        self._by_session: dict[str, list[str]] | None = None
         self._root_prefix = os.path.join(os.path.normpath(str(pipeline.root)), "")
         add_pythonpath(str((pipeline.root / d).resolve()) for d in pipeline.spec.pythonpath)
         overrides = [(o.match, o.set, f"overrides[{i}] (match '{o.match}', line {pipeline.line_of('overrides', i)})")
@@ -229,11 +231,40 @@ class Planner:
             if d is not None and d.status != "fresh":
                 status = "pending" if d.status in ("stale", "pending") else "blocked"
                 why = (Reason("upstream", f"states of {episode} are known after '{sf}' runs") if status == "pending"
-                       else Reason("blocked", f"'{sf}' failed for {episode}"))
+                       else Reason("blocked", f"blocked by FAILED {sf} {episode}"))
                 return [], Decision(stage, Scope("state", f"{episode}/*", ep.session, episode, "*"), status, why)
             ref = self.store.refs.get((sf, episode))
             states = list(ref.partitions or []) if ref is not None and ref.status == "ok" else []
         return [Scope("state", f"{episode}/{s}", ep.session, episode, s) for s in states], None
+
+    def unit_deps(self, stage: str, sc: Scope) -> list[tuple[str, str, str]]:
+        """What a unit waits for, by structure alone (before anything is decided): ("u", stage,
+        partition) for one upstream unit, ("g", stage, episode) for every unit of a state-level
+        stage in one episode (a fan-in)."""
+        out = []
+        for _, (kind, up) in self.stages[stage].sorted_inputs:
+            if kind != "stage":
+                continue
+            ul = self.stages[up].level
+            if not (RANK[ul] > RANK[sc.level] or (sc.level == "dataset" and ul != "dataset")):
+                out.append(("u", up, _ancestor(sc, ul)))
+                continue
+            episodes = ([sc.episode] if sc.level == "episode" else self.episodes_of(sc.session)
+                        if sc.level == "session" else list(self.parts.episodes))
+            if ul == "state":
+                out += [("g", up, e) for e in episodes]
+            elif ul == "episode":
+                out += [("u", up, e) for e in episodes]
+            else:  # a dataset unit reading a session stage
+                out += [("u", up, s) for s in self.parts.sessions]
+        return out
+
+    def episodes_of(self, session: str) -> list[str]:
+        if self._by_session is None:
+            self._by_session = {}
+            for e, ep in self.parts.episodes.items():
+                self._by_session.setdefault(ep.session, []).append(e)
+        return self._by_session.get(session, [])
 
     @property
     def parts_filtered(self) -> bool:
@@ -305,6 +336,8 @@ class Planner:
             d.reason = self._own_change(info, d, old) or pending
             return d
         d.key = stage_key(stage, scope.name, info.code, pdigest, d.inputs)
+        if old is not None and old.base == d.key:  # a --force rebuild of exactly this: its artifact stands
+            d.key, d.base = old.key, old.base
         d.reason = self._reason(info, d, old)
         d.status = "fresh" if d.reason is None else "stale"
         return d
@@ -360,7 +393,7 @@ class Planner:
                 return Reason("blocked", d.reason.detail)  # name the root cause, not the messenger
         ref = self.store.refs.get((up, part))
         if ref is not None and ref.status == "failed":
-            return Reason("blocked", f"'{up}' failed for {part}: {_first_line(ref.error)}")
+            return Reason("blocked", f"blocked by FAILED {up} {part}: {_first_line(ref.error)}")
         if ref is None or ref.status != "ok" or (d is not None and d.status != "fresh"):
             return Reason("blocked", f"'{up}' has no output for {part}" +
                           (f" ({ref.status})" if ref is not None else ""))
@@ -402,8 +435,9 @@ class Planner:
         for arg in sorted(set(d.inputs) | set(old.inputs)):
             if d.inputs.get(arg) != old.inputs.get(arg):
                 kind, ref = info.inputs.get(arg, ("?", arg))
-                what = f"output of '{ref}'" if kind == "stage" else f"{kind} files '{ref}'"
-                return Reason("input", f"{arg}: {what} changed")
+                if kind == "stage":
+                    return Reason("input", f"{arg}: output of '{ref}' changed")
+                return Reason("input", f"{arg}: {kind} files '{ref}' changed{self._files_changed(d, arg, old)}")
         return Reason("code", "key recipe changed (doughbuild upgrade)")
 
     def _own_change(self, info: _StageInfo, d: Decision, old) -> Reason | None:
@@ -421,17 +455,40 @@ class Planner:
             text = "; ".join(f"{k}: {_short(a)} → {_short(b)}" for k, a, b in diffs[:3]) or "parameters differ"
             if len(diffs) > 3:
                 text += f"; and {len(diffs) - 3} more"
-            via = {k: d.overrides.get(k) or old.overrides.get(k) for k, _, _ in diffs}
-            labels = sorted({v for v in via.values() if v})
-            if labels and all(via.values()):
-                return Reason("override", f"{info.name}.{text} (from {', '.join(labels)})")
+            keys = [k for k, _, _ in diffs]
+            if keys and all(k.startswith("rejected") for k in keys) and any("reviews.yaml" in (d.overrides.get(k) or
+                                                                            old.overrides.get(k) or "") for k in keys):
+                return Reason("override", f"review: rejections in reviews.yaml changed ({text})")
+            now = sorted({d.overrides[k] for k in keys if k in d.overrides})
+            gone = sorted({old.overrides[k] for k in keys if k in old.overrides and k not in d.overrides})
+            if keys and all(k in d.overrides for k in keys):  # this run's overrides (or --set) are the cause
+                return Reason("override", f"{info.name}.{text} (from {', '.join(now)})")
+            if keys and gone and all(k in d.overrides or k in old.overrides for k in keys):
+                return Reason("override", f"{info.name}.{text} (no longer set by {', '.join(gone)})")
             return Reason("params", f"{info.name}.{text}")
         return None
 
+    def _file_digests(self, d: Decision, arg: str) -> list[list[str]]:
+        return sorted([self._relative(f), self.statcache.digest(f)] for f in d.loads[arg].files)
+
+    def _files_changed(self, d: Decision, arg: str, old) -> str:
+        """': pc1.bag changed, pc3.bag added' from the file digests remembered at the last build."""
+        before = self.store.tables.get(old.inputs.get(arg, ""))
+        if not isinstance(before, list) or arg not in d.loads:
+            return ""
+        a, b = dict(map(tuple, before)), dict(map(tuple, self._file_digests(d, arg)))
+        what = [f"{n} changed" for n in sorted(a.keys() & b.keys()) if a[n] != b[n]]
+        what += [f"{n} added" for n in sorted(b.keys() - a.keys())] + [f"{n} removed" for n in sorted(a.keys() - b.keys())]
+        return ": " + ", ".join(what[:3]) + (f" and {len(what) - 3} more" if len(what) > 3 else "") if what else ""
+
     def remember(self, d: Decision) -> None:
-        """Store what a decision's digests stand for, so a later `why` can show diffs."""
+        """Store what a decision's digests stand for, so a later `why` can show diffs: its
+        parameters, its code files, and the files behind each source input."""
         self.store.remember(d.params_digest, d.params)
         self.store.remember(d.code, [list(x) for x in self.stages[d.stage].code_files])
+        for arg, load in d.loads.items():
+            if load.kind == "files" and arg in d.inputs:
+                self.store.remember(d.inputs[arg], self._file_digests(d, arg))
 
 
 def status_word(d: Decision) -> str:
@@ -550,18 +607,41 @@ def _first_line(s: str | None) -> str:
     return (s or "").strip().splitlines()[0] if s else "(no message)"
 
 
-def render_plan(decisions) -> list[str]:
-    groups: Counter = Counter()
+def render_plan(decisions, order: list[str] | None = None, restorable=None) -> list[str]:
+    """The plan, cause first: each own reason (a parameter, code, source, missing unit) with
+    the units it makes rebuild per stage in pipeline order, then what may rebuild below them
+    (or be cut off), and what a failure blocks; `restorable(d)` says which stale units the
+    run cache holds already."""
+    rank = {s: i for i, s in enumerate(order or [])}
+    causes: dict[tuple[str, str], Counter] = {}
+    downstream, blocked, restore = Counter(), {}, Counter()
     fresh = 0
     for d in decisions:
+        r = d.reason
         if d.status == "fresh":
             fresh += 1
+        elif d.status == "blocked":
+            blocked.setdefault(r.detail if r else "?", Counter())[d.stage] += 1
+        elif r is None or r.kind == "upstream" or d.status == "pending":
+            downstream[d.stage] += 1
         else:
-            r = d.reason
-            groups[(d.stage, d.status, r.kind if r else "?", r.detail if r else "")] += 1
+            causes.setdefault((r.kind, r.detail), Counter())[d.stage] += 1
+            if restorable is not None and d.key and restorable(d):
+                restore[(r.kind, r.detail)] += 1
+
+    def stages(c: Counter) -> str:
+        return ", ".join(f"{n} {s}" for s, n in sorted(c.items(), key=lambda kv: (rank.get(kv[0], 1e9), kv[0])))
+
     lines = []
-    for (stage, status, kind, detail), n in sorted(groups.items(), key=lambda kv: kv[0]):
-        verb = "skip" if status == "blocked" else "run if upstream output changes" if kind == "upstream" else "run"
-        lines.append(f"  {stage:<14} {n:>6} × {verb}  {kind}: {detail}")
+    for (kind, detail), c in sorted(causes.items(), key=lambda kv: min(rank.get(s, 1e9) for s in kv[1])):
+        cached = restore.get((kind, detail), 0)
+        note = "" if not cached else "; all restored from the run cache" if cached == sum(c.values()) else \
+            f"; {cached} restored from the run cache"
+        lines.append(f"  {kind}: {detail}: {sum(c.values())} units ({stages(c)}){note}")
+    if downstream:
+        lines.append(f"  then up to {sum(downstream.values())} downstream units may rebuild or be cut off "
+                     f"({stages(downstream)})")
+    for detail, c in sorted(blocked.items()):
+        lines.append(f"  skipped, {detail}: {sum(c.values())} units ({stages(c)})")
     lines.append(f"  {fresh} fresh")
     return lines

@@ -28,6 +28,21 @@ class Project:
         self.sets = sets or []
         self.extra = review_overrides(self.pipeline)
 
+    def targets(self, texts: list[str] | None):
+        """Parse target strings (targets.py) against this project; None when there are none."""
+        from .targets import parse
+
+        return parse(texts, self.pipeline, self.parts.episodes) if texts else None
+
+    def plan(self, targets=None, force=None) -> list:
+        """The plan, or the part of it the targets (and forced units) need."""
+        from .targets import closure
+
+        planner = self.planner()
+        decisions = planner.plan()
+        wanted = list(targets or []) + list(force or [])
+        return closure(planner, decisions, wanted) if wanted else decisions
+
     def planner(self) -> Planner:
         return Planner(self.pipeline, self.store, self.parts, self.sets, self.extra, self.statcache)
 
@@ -42,15 +57,18 @@ def review_overrides(pipeline) -> list:
 
 
 def build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, progress: bool,
-                 make_reporter=None, say=print):
-    """Plan, then build what is stale; the caller holds the lease. (result, early cutoffs)."""
+                 make_reporter=None, say=print, targets=None, force=None, force_downstream: bool = False):
+    """Plan, then build what is stale (of `targets` and what they read, if given; `force`d
+    units even when fresh); the caller holds the lease. (result, early cutoffs)."""
     proj.store.reload_if_changed()  # another build may have committed while we waited
     proj.store.clear_staging()  # leftovers of a killed build; nothing references them
     started = time.time()
-    initial = proj.planner().plan()
+    initial = proj.plan(targets, force)
     totals = Counter(d.stage for d in initial if d.status in ("stale", "pending"))
+    if force:  # forced units run although the plan calls them fresh
+        totals.update(d.stage for d in initial if d.status == "fresh" and any(t.matches(d.stage, d.scope) for t in force))
     if show_plan:
-        say("\n".join(render_plan(initial)))
+        say("\n".join(render_plan(initial, proj.pipeline.order)))
     if not totals:  # nothing stale: the plan already is the result
         res = BuildResult(fresh=sum(d.status == "fresh" for d in initial),
                           skipped=[d for d in initial if d.status == "blocked"], seconds=time.time() - started)
@@ -59,7 +77,7 @@ def build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, prog
         executor = make_executor(scheduler, jobs)
         interrupted = False
         try:
-            res = run_build(proj.planner(), executor, reporter)
+            res = run_build(proj.planner(), executor, reporter, targets, force, force_downstream)
         except Interrupted:
             interrupted = True
             raise

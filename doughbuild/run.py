@@ -17,18 +17,21 @@ else builds.
 from __future__ import annotations
 
 import heapq
+import io
 import os
 import sys
+import threading
 import time
 import traceback
+import warnings
 from collections import OrderedDict, defaultdict, deque
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .executors import Executor
-from .keys import seed_from
-from .plan import RANK, Decision, Planner, Scope, _ancestor
+from .keys import combine, seed_from
+from .plan import Decision, Planner, Reason, Scope
 from .stageapi import add_pythonpath, describe
 from .store import Ref, Store
 
@@ -48,9 +51,13 @@ def make_task(planner: Planner, d: Decision) -> dict:
 
 
 def execute(task: dict) -> dict:
-    """Run one unit. Never raises for a stage failure: the failure is the result."""
+    """Run one unit. Never raises for a stage failure: the failure is the result. What the
+    stage prints, its warnings and a failure's traceback are kept as the unit's log."""
     t0 = time.time()
     out = {"stage": task["stage"], "partition": task["partition"], "key": task["key"]}
+    buf = _capture_start()
+    store = None
+    failure = None
     try:
         add_pythonpath(reversed(task["pythonpath"]))
         store = _store(task["store"])
@@ -73,7 +80,13 @@ def execute(task: dict) -> dict:
             kwargs["seed"] = task["seed"]
         if desc.wants_excluded:
             kwargs["excluded"] = excluded
-        result = desc.func(**kwargs)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")  # every unit's log shows its own warnings, not just the first's
+            try:
+                result = desc.func(**kwargs)
+            finally:
+                for w in caught:
+                    buf.write(warnings.formatwarning(w.message, w.category, w.filename, w.lineno, w.line))
         t1 = time.time()
         attrs = result.get("attrs", {}) if isinstance(result, dict) else {}
         parts = attrs.get("partitions") if isinstance(attrs, dict) else None
@@ -86,8 +99,65 @@ def execute(task: dict) -> dict:
     except KeyboardInterrupt:
         raise
     except BaseException as e:  # a stage may fail in any way; the build goes on
+        failure = "".join(traceback.format_exception(e))
         out.update(status="failed", error=format_error(e), seconds=time.time() - t0)
+    finally:
+        printed = _capture_stop(buf)
+    if store is not None and (printed or failure):
+        try:
+            store.put_log(task["stage"], task["key"], _log_text(task, printed, failure))
+        except Exception:  # a log that cannot be written must not turn a good unit into a failed one
+            pass
     return out
+
+
+LOG_LIMIT = 1 << 20  # a unit's log keeps its first and last half MB
+
+
+def _log_text(task: dict, printed: str, failure: str | None) -> str:
+    if len(printed) > LOG_LIMIT:
+        printed = printed[: LOG_LIMIT // 2] + f"\n[... {len(printed) - LOG_LIMIT} characters left out ...]\n" + \
+            printed[-LOG_LIMIT // 2:]
+    parts = [f"{task['stage']} {task['partition']} (key {task['key']})\n"]
+    if printed:
+        parts.append("--- output and warnings ---\n" + printed + ("" if printed.endswith("\n") else "\n"))
+    if failure:
+        parts.append("--- failure ---\n" + failure)
+    return "".join(parts)
+
+
+# Stage output is captured per thread: sys.stdout and sys.stderr become proxies that write to
+# the running unit's buffer (a thread pool runs several at once) or, outside a unit, through.
+_UNIT = threading.local()
+
+
+class _ThreadStream:
+    def __init__(self, through):
+        self.through = through
+
+    def write(self, s: str) -> int:
+        buf = getattr(_UNIT, "buf", None)
+        return (buf if buf is not None else self.through).write(s)
+
+    def flush(self) -> None:
+        if getattr(_UNIT, "buf", None) is None:
+            self.through.flush()
+
+    def __getattr__(self, name):
+        return getattr(self.through, name)
+
+
+def _capture_start() -> io.StringIO:
+    for name in ("stdout", "stderr"):
+        if not isinstance(getattr(sys, name), _ThreadStream):
+            setattr(sys, name, _ThreadStream(getattr(sys, name)))
+    _UNIT.buf = io.StringIO()
+    return _UNIT.buf
+
+
+def _capture_stop(buf: io.StringIO) -> str:
+    _UNIT.buf = None
+    return buf.getvalue()
 
 
 # Per worker process: the store opened once, and the last artifacts read (immutable under
@@ -181,17 +251,31 @@ class Reporter:
     def close(self) -> None: ...
 
 
-def build(planner: Planner, executor: Executor, reporter: Reporter | None = None) -> BuildResult:
-    """Decide and run every unit (module docstring). Ctrl-C raises Interrupted."""
-    return _Build(planner, executor, reporter or Reporter()).run()
+def build(planner: Planner, executor: Executor, reporter: Reporter | None = None, targets=None, force=None,
+          force_downstream: bool = False) -> BuildResult:
+    """Decide and run every unit (module docstring), or only `targets` (targets.Target) and
+    what they read. `force`: targets rebuilt even when fresh, under a new key beside the old
+    artifact (the run cache keeps it); `force_downstream`: also every unit that reads them.
+    Ctrl-C raises Interrupted."""
+    return _Build(planner, executor, reporter or Reporter(), targets, force or [], force_downstream).run()
 
 
 class _Build:
     """The ready queue. Events: ("u", stage, partition) a unit is final; ("g", stage, episode)
     every unit of a state-level stage in one episode is final (what a fan-in waits for)."""
 
-    def __init__(self, planner: Planner, executor: Executor, reporter: Reporter):
+    def __init__(self, planner: Planner, executor: Executor, reporter: Reporter, targets=None, force=(),
+                 force_downstream: bool = False):
         self.p, self.ex, self.rep = planner, executor, reporter
+        # Targets: only wanted units are decided; wanting a unit wants every unit it reads.
+        # --force marks units inside what is built (everything, unless targets narrow it).
+        self.targets = list(targets) + list(force) if targets else None
+        self.wanted: set | None = set() if self.targets is not None else None
+        self.want_later: set[tuple[str, str]] = set()           # wanted before they exist
+        self.wanted_groups: set[tuple[str, str]] = set()
+        self.group_units: dict[tuple[str, str], list] = defaultdict(list)
+        self.force, self.force_downstream = list(force), force_downstream
+        self.forced: set[tuple[str, str]] = set()
         self.store = planner.store
         self.res = BuildResult()
         self.final: set[tuple[str, str]] = set()
@@ -203,14 +287,15 @@ class _Build:
         self.runq: list = []                                    # (-priority, seq, decision)
         self.seq = 0
         self.priority = _priorities(planner)
-        levels = {name: info.level for name, info in planner.stages.items()}
-        self.levels = levels
-        self.eps_of_session: dict[str, list[str]] = defaultdict(list)
-        for e, ep in planner.parts.episodes.items():
-            self.eps_of_session[ep.session].append(e)
 
     # --- the unit DAG, as it becomes known ---------------------------------------------
     def seed(self) -> None:
+        if self.targets is not None:  # the episodes whose states a target may name: discover them
+            for stage in self.p.p.order:
+                if self.p.stages[stage].level == "state":
+                    for e in self.p.parts.episodes:
+                        if any(t.stage in (None, stage) and t.could_hold(e) for t in self.targets):
+                            self.want_expansion(stage, e)
         for stage in self.p.p.order:
             info = self.p.stages[stage]
             if info.level != "state":
@@ -231,40 +316,57 @@ class _Build:
             self.res.skipped.append(placeholder)
         self.group_left[(stage, episode)] = len(states)
         for sc in states:
+            self.group_units[(stage, episode)].append((stage, sc.name))
             self.add_unit(stage, sc)
         if not states:
             self.fire(("g", stage, episode))
-
-    def deps(self, stage: str, sc: Scope) -> list[tuple]:
-        out = []
-        for _, (kind, up) in self.p.stages[stage].sorted_inputs:
-            if kind != "stage":
-                continue
-            ul = self.levels[up]
-            if not (RANK[ul] > RANK[sc.level] or (sc.level == "dataset" and ul != "dataset")):
-                out.append(("u", up, _ancestor(sc, ul)))
-                continue
-            episodes = ([sc.episode] if sc.level == "episode" else self.eps_of_session[sc.session]
-                        if sc.level == "session" else list(self.p.parts.episodes))
-            if ul == "state":
-                out += [("g", up, e) for e in episodes]
-            elif ul == "episode":
-                out += [("u", up, e) for e in episodes]
-            else:  # a dataset unit reading a session stage
-                out += [("u", up, s) for s in self.p.parts.sessions]
-        return out
 
     def add_unit(self, stage: str, sc: Scope) -> None:
         unit = (stage, sc.name)
         self.scopes[unit] = sc
         n = 0
-        for ev in self.deps(stage, sc):
+        for ev in self.p.unit_deps(stage, sc):
             if not self.happened(ev):
                 self.waiting[ev].append(("unit", stage, sc.name))
                 n += 1
         self.left[unit] = n
-        if n == 0:
+        if self.wanted is None:
+            if n == 0:
+                self.decide_next.append(unit)
+        elif unit in self.want_later or (stage, sc.episode) in self.wanted_groups or \
+                any(t.matches(stage, sc) for t in self.targets):
+            self.want(unit)
+
+    # --- targets: wanting a unit wants what it reads -------------------------------------
+    def want(self, unit: tuple[str, str]) -> None:
+        if self.wanted is None or unit in self.wanted:
+            return
+        self.wanted.add(unit)
+        for ev in self.p.unit_deps(unit[0], self.scopes[unit]):
+            self.want_event(ev)
+        if self.left[unit] == 0:
             self.decide_next.append(unit)
+
+    def want_event(self, ev: tuple) -> None:
+        kind, stage, name = ev
+        if kind == "u":
+            if (stage, name) in self.scopes:
+                self.want((stage, name))
+            else:
+                self.want_later.add((stage, name))
+                if self.p.stages[stage].level == "state":
+                    self.want_expansion(stage, name.split("/", 1)[0])
+        elif (stage, name) not in self.wanted_groups:
+            self.wanted_groups.add((stage, name))
+            for unit in self.group_units.get((stage, name), ()):
+                self.want(unit)
+            self.want_expansion(stage, name)
+
+    def want_expansion(self, stage: str, episode: str) -> None:
+        """A state-level stage's units in an episode exist once its states_from unit ran there."""
+        sf = self.p.p.spec.stages[stage].states_from
+        if not sf.startswith("source."):
+            self.want_event(("u", sf, episode))
 
     def happened(self, ev: tuple) -> bool:
         if ev[0] == "u":
@@ -278,7 +380,7 @@ class _Build:
                 continue
             unit = (stage, name)
             self.left[unit] -= 1
-            if self.left[unit] == 0:
+            if self.left[unit] == 0 and (self.wanted is None or unit in self.wanted):
                 self.decide_next.append(unit)
 
     def finalize(self, d: Decision) -> None:
@@ -301,6 +403,17 @@ class _Build:
                     self.p.forget_scopes(up)
         d = self.p.decide(stage, sc)
         self.p.decided[unit] = d
+        why = self.forced_now(d) if d.status in ("fresh", "stale") else None
+        if why:
+            d.base = d.base or d.key
+            d.key = combine([("forced", str(time.time_ns())), ("key", d.base)])
+            d.status, d.reason = "stale", Reason("forced", why)
+            self.forced.add(unit)
+            self.p.remember(d)
+            heapq.heappush(self.runq, (-self.priority[stage], self.seq, d))
+            self.seq += 1
+            self.rep.queued(d)
+            return
         if d.status == "fresh":
             self.res.fresh += 1
             self.finalize(d)
@@ -320,6 +433,20 @@ class _Build:
             heapq.heappush(self.runq, (-self.priority[stage], self.seq, d))
             self.seq += 1
             self.rep.queued(d)
+
+    def forced_now(self, d: Decision) -> str | None:
+        """Why this unit is rebuilt although fresh: a --force target, or (--force-downstream)
+        a reader of a forced unit; None if it is not."""
+        for t in self.force:
+            if t.matches(d.stage, d.scope):
+                return f"--force {t.text}"
+        if not self.force_downstream or not self.forced:
+            return None
+        for kind, stage, name in self.p.unit_deps(d.stage, d.scope):
+            ups = [(stage, name)] if kind == "u" else self.group_units.get((stage, name), ())
+            if any(u in self.forced for u in ups):
+                return "--force-downstream: reads a forced unit"
+        return None
 
     def commit(self, d: Decision, result: dict) -> None:
         ok = result.get("status") == "ok"
@@ -354,7 +481,7 @@ class _Build:
         except KeyboardInterrupt:
             self.res.seconds = time.time() - t0
             raise Interrupted(self.res) from None
-        stuck = [u for u, n in self.left.items() if n > 0]
+        stuck = [u for u, n in self.left.items() if n > 0 and (self.wanted is None or u in self.wanted)]
         if stuck:  # an event that never fired: a bug in the DAG, said plainly
             raise RuntimeError(f"{len(stuck)} units never became ready, e.g. {stuck[:3]}")
         self.res.seconds = time.time() - t0

@@ -16,6 +16,7 @@ Local layout (STORE = e.g. artifacts/store.zarr):
   STORE/zarr.json                  root group; attrs carry the store format version
   STORE/objects/<stage>/<key>/     one artifact: a zarr group of arrays, provenance in attrs
   STORE/staging/                   artifacts being written; renamed into objects/ when complete
+  STORE/logs/<stage>/<key>.log     a unit's log: its output, warnings, a failure's traceback
   STORE/refs.log                   append-only JSON lines: (stage, partition) -> key, status
   STORE/tables.log                 append-only: digest -> parameters / code files (for `why` diffs)
   STORE/refs.snapshot              a cache of the refs as of some length of refs.log (marshal);
@@ -67,9 +68,10 @@ class Ref:
     stage: str
     partition: str
     key: str
-    status: str                       # ok | failed | corrupt
+    status: str                       # ok | failed | corrupt | removed (a tombstone: `clean`)
     digest: str | None = None         # output content digest (ok only): arrays and attrs
     views: dict[str, str] | None = None   # digests of the partial views {"arrays": .., "attrs": ..}
+    base: str | None = None           # a --force rebuild: the unforced key (key is salted, beside the old)
     code: str = ""
     params: str = ""                  # params digest; the params themselves are in the tables log
     inputs: dict[str, str] = field(default_factory=dict)
@@ -89,7 +91,8 @@ class Ref:
         the number of flags, none when there are none."""
         n = len(flags) if isinstance(flags, list) else flags if isinstance(flags, int) else None
         return cls(stage=unit.stage, partition=unit.partition, key=unit.key, status=status, digest=digest,
-                   views=views or None, code=unit.code, params=unit.params_digest, inputs=unit.inputs, overrides=unit.overrides,
+                   views=views or None, base=getattr(unit, "base", None), code=unit.code,
+                   params=unit.params_digest, inputs=unit.inputs, overrides=unit.overrides,
                    partitions=[str(p) for p in partitions] if partitions is not None else None,
                    error=error, flags=n or None, seconds=round(seconds, 4) if seconds is not None else None)
 
@@ -99,11 +102,12 @@ class Ref:
         return replace(self, status="corrupt", error=problem, time=0.0)
 
     def to_json(self) -> str:
-        d = {k: v for k, v in self.__dict__.items() if v not in (None, {}, "")}
+        d = {k: v for k, v in self.__dict__.items() if v not in (None, {}, "") or k in _REQUIRED}
         return json.dumps(d, separators=(",", ":"))
 
 
 REF_FIELDS = [f.name for f in fields(Ref)]
+_REQUIRED = ("stage", "partition", "key", "status")
 
 
 # --- the interface ------------------------------------------------------------------------
@@ -134,6 +138,11 @@ class ArtifactStore(Protocol):
 
     def clear_staging(self) -> int:
         """Drop what killed writers left half-written; returns how many."""
+
+    def put_log(self, stage: str, key: str, text: str) -> None:
+        """A unit's log (its output, warnings, a failure's traceback), replaced whole."""
+
+    def get_log(self, stage: str, key: str) -> str | None: ...
 
 
 class RefLog(Protocol):
@@ -241,6 +250,12 @@ class Store:
     def clear_staging(self) -> int:
         return self.artifacts.clear_staging()
 
+    def put_log(self, stage: str, key: str, text: str) -> None:
+        self.artifacts.put_log(stage, key, text)
+
+    def get_log(self, stage: str, key: str) -> str | None:
+        return self.artifacts.get_log(stage, key)
+
     # The local layout, for callers that work with paths (gc's sizes, tests); a memory store has none.
     def artifact_path(self, stage: str, key: str) -> Path:
         return self.artifacts.path(stage, key)
@@ -268,6 +283,12 @@ class Store:
         self.log.append(ref)
         self.refs[(ref.stage, ref.partition)] = ref
 
+    def remove_ref(self, stage: str, partition: str) -> None:
+        """Unname a unit (its artifact stays in the run cache until gc): the next build finds
+        it missing and restores or rebuilds it."""
+        self.log.append(Ref(stage, partition, "", "removed", time=time.time()))
+        self.refs.pop((stage, partition), None)
+
     def remember(self, digest: str, value: Any) -> None:
         """Record what a digest stands for (parameters, code files), once."""
         if digest in self.tables:
@@ -277,7 +298,8 @@ class Store:
 
     def compact(self) -> None:
         """Rewrite the logs with only live lines: the current refs, the tables they name."""
-        live = {r.params for r in self.refs.values()} | {r.code for r in self.refs.values()}
+        live = {r.params for r in self.refs.values()} | {r.code for r in self.refs.values()} | \
+            {d for r in self.refs.values() for d in r.inputs.values()}
         self.log.compact(self.refs.values(), {d: v for d, v in self.tables.items() if d in live})
 
 
@@ -385,7 +407,10 @@ def parse_refs(data: bytes, into: dict[tuple[str, str], Ref]) -> int:
             r = Ref(**d)
         except TypeError:
             continue
-        into[(r.stage, r.partition)] = r
+        if r.status == "removed":  # `doughbuild clean`: a tombstone unnames the unit (its artifact stays)
+            into.pop((r.stage, r.partition), None)
+        else:
+            into[(r.stage, r.partition)] = r
         n += 1
     return n
 

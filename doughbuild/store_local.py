@@ -64,6 +64,7 @@ class LocalArtifacts:
     def __init__(self, root: Path):
         self.objects = root / "objects"
         self.staging = root / "staging"
+        self.logs = root / "logs"
 
     def path(self, stage: str, key: str) -> Path:
         return self.objects / stage / key
@@ -144,6 +145,20 @@ class LocalArtifacts:
         except FileNotFoundError:
             raise self._missing(stage, key) from None
         shutil.rmtree(tmp, ignore_errors=True)
+
+    def put_log(self, stage: str, key: str, text: str) -> None:
+        """logs/<stage>/<key>.log, written whole (staged, then renamed over)."""
+        d = self.logs / stage
+        d.mkdir(parents=True, exist_ok=True)
+        tmp = self.staging / f"log-{stage}-{key}-{uuid.uuid4().hex[:6]}"
+        tmp.write_text(text)
+        os.replace(tmp, d / f"{key}.log")
+
+    def get_log(self, stage: str, key: str) -> str | None:
+        try:
+            return (self.logs / stage / f"{key}.log").read_text()
+        except FileNotFoundError:
+            return None
 
     def clear_staging(self) -> int:
         """Remove what killed writers left in staging/, sparing dirs a live writer still locks."""

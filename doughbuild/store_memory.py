@@ -40,6 +40,7 @@ class MemoryArtifacts:
     def __init__(self, url: str):
         self.url = url
         self.groups: dict[str, dict[str, dict]] = {}   # stage -> key -> the zarr MemoryStore's dict
+        self.logs: dict[tuple[str, str], str] = {}
 
     def _group(self, stage: str, key: str) -> dict:
         try:
@@ -85,6 +86,12 @@ class MemoryArtifacts:
 
     def clear_staging(self) -> int:
         return 0  # a staged artifact is put()'s local: a failed write leaves nothing behind
+
+    def put_log(self, stage: str, key: str, text: str) -> None:
+        self.logs[(stage, key)] = text
+
+    def get_log(self, stage: str, key: str) -> str | None:
+        return self.logs.get((stage, key))
 
 
 class MemoryRefLog:

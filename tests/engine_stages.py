@@ -1,6 +1,7 @@
 """Cheap stages for engine tests: no point clouds, just bytes and counts."""
 
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -22,7 +23,7 @@ def read(files: list[str], partition: dict, params: ScaleParams) -> dict:
     CALLS.append(("read", partition["episode"]))
     if partition["episode"] == params.fail_on:
         raise StageError(f"episode {partition['episode']}: injected failure")
-    data = b"".join(open(f, "rb").read() for f in files)
+    data = b"".join(Path(f).read_bytes() for f in files)
     arr = np.frombuffer(data, dtype=np.uint8).astype(np.float64) * params.factor
     return {"values": arr, "attrs": {"partitions": [str(i) for i in range(params.states)], "n": int(arr.size)}}
 
@@ -52,3 +53,12 @@ def gather(quantize: dict, excluded: dict) -> dict:
     names = sorted(quantize)
     return {"names": np.array(names), "totals": np.array([float(quantize[n]["total"]) for n in names]),
             "attrs": {"excluded": excluded.get("quantize", {})}}
+
+
+def quantize_loudly(per_state: dict, params: ScaleParams, partition: dict) -> dict:
+    """quantize, printing and warning: what a unit's log keeps."""
+    import warnings
+
+    print(f"quantizing {partition['episode']}/{partition['state']} now")
+    warnings.warn("a loud warning", UserWarning)
+    return quantize(per_state, params)
