@@ -52,3 +52,12 @@ def test_publish_writes_the_format_it_declares():
     g = attrs["gripper"]
     assert set(g) == set(dataset.GRIPPER_KEYS)
     assert g["finger_radius"] == 0.01 and g["finger_z_range"] == [-0.045, 0.010] and g["closing_axis"] == "y"
+
+
+def test_doughtrain_reads_the_format_the_publisher_writes():
+    """doughtrain keeps its own copy of the format (it imports nothing of ours): it must agree."""
+    import doughtrain.format as theirs
+
+    for name in ("SCHEMA_VERSION", "ARRAYS", "ACTION_LAYOUT", "GRIPPER_FRAME", "GRIPPER_KEYS", "ROOT_ATTRS"):
+        assert getattr(theirs, name) == getattr(dataset, name), name
+    assert set(theirs.READ_ATTRS) <= set(dataset.ROOT_ATTRS) and set(theirs.REQUIRED_ARRAYS) <= set(dataset.ARRAYS)
