@@ -169,10 +169,14 @@ def _open(root: str, create: bool) -> tuple[Any, ArtifactStore, RefLog]:
     if root.startswith("memory://"):
         from .store_memory import open_memory
         return open_memory(root, create)
+    if root.startswith("s3://"):
+        from .store_s3 import open_s3
+        return open_s3(root, create)
     if root.startswith("file://"):
         root = root[len("file://"):]
     elif "://" in root:
-        raise StoreError(f"store URL scheme of '{root}' is not supported; use a local path, file:// or memory://")
+        raise StoreError(f"store URL scheme of '{root}' is not supported; use a local path, file://, memory:// "
+                         "or s3://BUCKET/PREFIX")
     from .store_local import open_local
     return open_local(Path(root), create)
 

@@ -1,4 +1,4 @@
-"""The store contract: every backend (local directory, memory) must pass all of it.
+"""The store contract: every backend (local directory, memory, S3) must pass all of it.
 
 Each test runs once per backend through the `backend` fixture, which also knows the few
 things only a backend can do to itself (tear its log, alter a stored array, count lines)."""
@@ -17,6 +17,7 @@ from zarr.core.group import Group
 from doughbuild import __version__
 from doughbuild.store import Ref, Store, StoreError
 from doughbuild.store_memory import forget
+from tests.support.s3 import s3_server  # noqa: F401  (the SeaweedFS fixture the S3 backend asks for)
 
 
 class Local:
@@ -66,13 +67,44 @@ class Memory:
         return []  # nothing outlives put(): checked by the same assertions as local's staging/
 
 
+class S3:
+    """A fresh prefix in the test bucket of a real S3 server (SeaweedFS, tests/support/s3.py)."""
+
+    def __init__(self, server):
+        self.url = server.url()
+
+    def open(self, **kw) -> Store:
+        return Store(self.url, **kw)
+
+    def tear(self, s):  # a segment can only be whole: the same torn bytes as a segment of their own
+        from doughbuild.store_s3 import _seg
+
+        s.log.c.put(_seg(s.log.stamp() + 1), TORN, mode="create")
+
+    def zarr_store(self, s, stage, key):
+        from doughbuild.store_s3 import S3Client
+
+        return zarr.storage.ObjectStore(S3Client(s.artifacts.object_url(stage, key)).store)
+
+    def ref_lines(self, s):  # what a reader reads: the newest snapshot and the segments after it
+        return sum(not ln.startswith(b'{"d":') for ln in s.log.lines())
+
+    def table_lines(self, s):
+        return sum(ln.startswith(b'{"d":') for ln in s.log.lines())
+
+    def staged(self, s):
+        return [m["path"] for m in s.artifacts.c.list("staging")]
+
+
 TORN = b'{"stage":"a","partition":"e1","key":"TORN","sta'
 
 
-@pytest.fixture(params=["local", "memory"])
+@pytest.fixture(params=["local", "memory", "s3"])
 def backend(request, tmp_path):
     if request.param == "local":
         yield Local(tmp_path)
+    elif request.param == "s3":
+        yield S3(request.getfixturevalue("s3_server"))
     else:
         b = Memory()
         yield b
@@ -387,8 +419,8 @@ def test_memory_stores_are_named_and_a_missing_one_is_an_error():
 
 def test_an_unknown_url_scheme_is_an_error(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    with pytest.raises(StoreError, match="s3://bucket/store"):
-        Store("s3://bucket/store")
+    with pytest.raises(StoreError, match="gs://bucket/store"):
+        Store("gs://bucket/store")
     assert list(tmp_path.iterdir()) == []
 
 
