@@ -832,9 +832,11 @@ class S3Lease:
 
 # --- gc on S3 ----------------------------------------------------------------------------------
 
-def gc(store, *, grace: float = GC_GRACE_S, dry_run: bool = False) -> dict:
+def gc(store, *, grace: float = GC_GRACE_S, dry_run: bool = False,
+       select: Callable[[Any, list], list] | None = None) -> dict:
     """Delete artifacts no ref names whose manifest is older than `grace` seconds (server clock),
     then what killed writers left (clear_staging with the same grace), then compact the log.
+    `select(store, dead)` may keep part of the run cache (cli's --keep-last / --older-than).
     The caller holds the lease. Returns {"removed" or "would_remove": n, "bytes": b,
     "kept_young": unnamed artifacts spared by the grace, "staging": intents cleared}."""
     arts: S3Artifacts = store.artifacts
@@ -850,6 +852,8 @@ def gc(store, *, grace: float = GC_GRACE_S, dry_run: bool = False) -> dict:
             young += 1
         else:
             dead.append((parts[1], parts[2]))
+    if select is not None:
+        dead = list(select(store, dead))
     manifests = arts.c.get_many([arts._manifest_path(s, k) for s, k in dead])
     size = sum(json.loads(raw).get("bytes", 0) for raw in manifests if raw)
     staged = 0

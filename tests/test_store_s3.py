@@ -1,0 +1,361 @@
+"""The S3 backend on a real S3 server (SeaweedFS, started once per session by tests/support/s3.py):
+what the store contract cannot show from one process: the lease raced by two processes, a
+PUT cut mid-way by the network, a flipped byte found by re-hashing, gc's grace period, log
+segments raced by several writers, snapshots, workers that open the store by its URL."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from doughbuild import store_s3
+from doughbuild.store import MissingArtifact, Ref, Store, StoreError, split_result, write_group
+from doughbuild.store_s3 import (LeaseLost, S3Client, S3Lease, acquire_lease, aws_settings, gc, read_lease,
+                                 release_lease, renew_lease)
+from tests.support.s3 import CuttingProxy, s3_server  # noqa: F401  (the session's SeaweedFS)
+from tests.test_store_contract import GOLDEN, result, same_array
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def url(s3_server):  # noqa: F811
+    return s3_server.url()
+
+
+def python(script: str, *args, env=None, **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", textwrap.dedent(script), *map(str, args)], cwd=REPO,
+                            env={**os.environ, **(env or {})}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, **kw)
+
+
+# --- the same store as the local one ----------------------------------------------------------
+
+def test_s3_returns_the_arrays_provenance_and_digests_of_a_local_store(tmp_path, url):
+    local, s3 = Store(tmp_path / "s.zarr"), Store(url)
+    prov = {"stage": "a", "partition": "e1"}
+    assert local.write_artifact("a", "k1", result(), prov) == s3.write_artifact("a", "k1", result(), prov) == GOLDEN
+    a, b = local.read_artifact("a", "k1"), s3.read_artifact("a", "k1")
+    assert set(a) == set(b)
+    for name in a:
+        assert type(a[name]) is type(b[name]), name
+        if name != "attrs":
+            assert same_array(a[name], b[name]), name
+    assert a["attrs"] == b["attrs"]
+    dump = lambda p: json.dumps(p, sort_keys=True)  # noqa: E731
+    assert dump(local.provenance("a", "k1")) == dump(s3.provenance("a", "k1"))
+    assert s3.rehash("a", "k1") == GOLDEN
+    assert s3.root == url and Store(url + "/", create=False).root == url  # str(root) reopens it
+
+
+def test_a_missing_store_is_an_error_naming_it_and_nothing_is_created(s3_server, url):  # noqa: F811
+    with pytest.raises(StoreError, match=url):
+        Store(url, create=False)
+    assert S3Client(url).list("") == []
+    with pytest.raises(StoreError, match="no-such-bucket-here"):
+        Store("s3://no-such-bucket-here/x")
+    with pytest.raises(StoreError, match="no bucket"):
+        Store("s3:///x")
+    c = S3Client(url)
+    c.put("zarr.json", json.dumps({"zarr_format": 3, "node_type": "group",
+                                   "attributes": {"doughbuild_store_format": 99}}).encode())
+    with pytest.raises(StoreError, match="store format 99"):
+        Store(url)
+
+
+def test_credentials_region_and_endpoint_come_from_aws_profiles(tmp_path):
+    creds, conf = tmp_path / "credentials", tmp_path / "config"
+    creds.write_text("[default]\naws_access_key_id = DEF\naws_secret_access_key = defsecret\n"
+                     "[dev]\naws_access_key_id = DEV\naws_secret_access_key = devsecret\naws_session_token = tok\n")
+    conf.write_text("[default]\nregion = eu-west-1\n[profile dev]\nregion = eu-central-1\nservices = lab\n"
+                    "[services lab]\ns3 =\n  endpoint_url = http://minio.lab:9000\n")
+    files = {"AWS_SHARED_CREDENTIALS_FILE": str(creds), "AWS_CONFIG_FILE": str(conf)}
+    cfg, client = aws_settings({**files, "AWS_PROFILE": "dev"})
+    assert cfg == {"access_key_id": "DEV", "secret_access_key": "devsecret", "session_token": "tok",
+                   "region": "eu-central-1", "endpoint": "http://minio.lab:9000"} and client["allow_http"]
+    cfg, client = aws_settings(files)
+    assert cfg == {"access_key_id": "DEF", "secret_access_key": "defsecret", "region": "eu-west-1"}
+    assert "allow_http" not in client
+    # the environment wins over the files, as in every AWS tool (obstore reads it itself)
+    cfg, client = aws_settings({**files, "AWS_PROFILE": "dev", "AWS_ACCESS_KEY_ID": "ENV", "AWS_REGION": "us-west-2",
+                                "AWS_ENDPOINT_URL": "http://127.0.0.1:9"})
+    assert cfg == {} and client["allow_http"]
+    with pytest.raises(StoreError, match="'nope'"):
+        aws_settings({**files, "AWS_PROFILE": "nope"})
+
+
+def test_a_worker_process_opens_the_store_by_its_url_and_writes_directly(url):
+    s = Store(url)
+    p = python("""
+        import sys, numpy as np
+        from doughbuild.store import Store
+        w = Store(sys.argv[1], create=False, load_logs=False)   # as run.py's workers reopen str(store.root)
+        print(w.write_artifact("a", "k1", {"x": np.arange(5), "attrs": {"n": 5}}, {"stage": "a"}))
+        print(w.read_artifact("a", "k0")["y"].tolist())
+    """, url)
+    s.write_artifact("a", "k0", {"y": np.arange(3)}, {})
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 0, err
+    digest, back = out.splitlines()
+    assert s.has_artifact("a", "k1") and s.read_artifact("a", "k1")["x"].tolist() == [0, 1, 2, 3, 4]
+    assert s.rehash("a", "k1") == digest and back == "[0, 1, 2]"
+
+
+# --- the lease ---------------------------------------------------------------------------------
+
+RACER = """
+    import json, os, sys, time
+    from doughbuild.lock import LockBusy
+    from doughbuild.store_s3 import S3Lease, acquire_lease
+    url, t1, t2, i = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
+    lease = S3Lease(url, "build", ttl=1.0)
+    time.sleep(max(0.0, t1 - time.time()))
+    try:
+        lease.acquire(wait=False)
+    except LockBusy:
+        print(json.dumps({"round": 1, "won": False}), flush=True)
+    else:
+        print(json.dumps({"round": 1, "won": True}), flush=True)
+        os._exit(0)   # a build killed while it held the lease: never released, no more heartbeats
+    time.sleep(max(0.0, t2 - time.time()))
+    # another machine each (so no pid check): only the expiry, by the server's clock, frees it
+    got = acquire_lease(url, {"host": f"machine-{i}", "pid": os.getpid()}, ttl=30)
+    print(json.dumps({"round": 2, "won": got is not None}), flush=True)
+"""
+
+
+def test_two_builds_racing_for_the_lease_from_processes_only_one_wins(url):
+    Store(url)
+    t1 = time.time() + 2.5  # after every racer has imported doughbuild
+    t2 = t1 + 3.5           # after the winner's 1 s lease has expired (Last-Modified + ttl + 1 s, whole seconds)
+    procs = [python(RACER, url, t1, t2, i) for i in range(4)]
+    results = []
+    for p in procs:
+        out, err = p.communicate(timeout=60)
+        assert p.returncode == 0, err
+        results += [json.loads(ln) for ln in out.splitlines()]
+    first = [r["won"] for r in results if r["round"] == 1]
+    second = [r["won"] for r in results if r["round"] == 2]
+    assert sorted(first) == [False, False, False, True]
+    assert sorted(second) == [False, False, True]  # the expired lease was taken over by exactly one
+    assert read_lease(url).body["host"].startswith("machine-")
+
+
+def test_renew_release_take_over_and_a_lost_lease(url):
+    Store(url)
+    a = acquire_lease(url, {"host": "a", "pid": 1}, ttl=0.5)
+    assert a is not None and acquire_lease(url, {"host": "b", "pid": 2}, ttl=30) is None
+    a2 = renew_lease(url, a)
+    assert a2.etag != a.etag
+    with pytest.raises(LeaseLost):
+        renew_lease(url, a)  # an old version is not the lease any more
+    assert release_lease(url, a2) and read_lease(url).free
+    b = acquire_lease(url, {"host": "b", "pid": 2}, ttl=0.5)  # a released lease is free at once
+    assert b is not None and not release_lease(url, a2)        # and the old holder cannot touch it
+    time.sleep(2.2)  # b's lease expires by the server's clock
+    c = acquire_lease(url, {"host": "c", "pid": 3}, ttl=30)
+    assert c is not None and read_lease(url).body["host"] == "c"
+    with pytest.raises(LeaseLost, match="taken over by c:3"):
+        renew_lease(url, b)
+
+
+def test_s3_lease_waits_reports_and_gives_up_like_the_local_one(url):
+    from doughbuild.lock import LockBusy
+
+    Store(url)
+    first = S3Lease(url, "build", ttl=30)
+    first.acquire()
+    assert first.holder()["command"] == "build" and not first.is_stale(first.holder())
+    said = []
+    second = S3Lease(url, "gc", ttl=30)
+    second.POLL_S = 0.2
+    with pytest.raises(LockBusy, match="locked by build"):
+        second.acquire(wait=False)
+    with pytest.raises(LockBusy, match="gave up"):
+        second.acquire(wait=True, say=said.append, timeout=0.5)
+    assert len(said) == 1 and "waiting" in said[0]
+    first.release()
+    assert first.holder() is None
+    second.acquire(wait=False)
+    assert second.holder()["command"] == "gc"
+    second.release()
+
+
+# --- a torn upload -----------------------------------------------------------------------------
+
+WRITER = """
+    import sys, numpy as np
+    from doughbuild.store import Ref, Store
+    s = Store(sys.argv[1], create=False)
+    big = np.random.default_rng(0).random(6_000_000, dtype=np.float32)   # 24 MB: 6 chunks of 4 MB
+    print("writing", flush=True)
+    d = s.write_artifact("big", "k1", {"big": big, "small": np.arange(3)}, {})
+    s.commit_ref(Ref(stage="big", partition="e1", key="k1", status="ok", digest=d))
+    print("committed", flush=True)
+"""
+
+
+def test_a_put_cut_mid_way_never_becomes_visible(s3_server, url):  # noqa: F811
+    s = Store(url)
+    host, port = s3_server.endpoint.rsplit(":", 1)
+    proxy = CuttingProxy(("127.0.0.1", int(port)), cut_after=8_000_000)  # mid-way through the chunks' PUTs
+    try:
+        p = python(WRITER, url, env={"AWS_ENDPOINT_URL": proxy.endpoint})
+        assert proxy.cut.wait(60), p.stderr.read() if p.poll() is not None else "no cut"
+        time.sleep(0.2)
+        p.send_signal(signal.SIGKILL)  # and the writer dies with its retries
+        out, _ = p.communicate(timeout=30)
+    finally:
+        proxy.close()
+    assert "writing" in out and "committed" not in out
+    for t in (s, Store(url, create=False)):
+        assert not t.has_artifact("big", "k1") and t.object_keys("big") == set() and list(t.iter_objects()) == []
+        assert t.refs == {}
+        with pytest.raises(MissingArtifact):
+            t.read_artifact("big", "k1")
+    # what did arrive is whole objects only: each the size a complete write gives it
+    big = np.random.default_rng(0).random(6_000_000, dtype=np.float32)
+    from zarr.storage import MemoryStore
+
+    arrays, _ = split_result({"big": big, "small": np.arange(3)})
+    complete: dict = {}
+    write_group(MemoryStore(complete), arrays, {})
+    sizes = {n: len(b.to_bytes()) for n, b in complete.items() if n != "zarr.json"}
+    arrived = {m["path"].split("objects/big/k1/", 1)[1]: m["size"] for m in s.artifacts.c.list("objects/big/k1")}
+    assert arrived and all(sizes[n] == size for n, size in arrived.items() if n != "zarr.json"), (arrived, sizes)
+    assert len([n for n in arrived if n.startswith("big/c/")]) < 6  # the cut stopped the upload
+    # the killed writer's intent is there; clearing (past the grace) removes its leftovers
+    assert len(s.artifacts.c.list("staging")) == 1
+    assert s.clear_staging() == 0  # younger than the grace period: maybe a live writer
+    assert s.artifacts.clear_staging(grace=0) == 1
+    assert s.artifacts.c.list("staging") == [] and s.artifacts.c.list("objects/big/k1") == []
+    d = s.write_artifact("big", "k1", {"big": big, "small": np.arange(3)}, {})  # the next build writes it whole
+    assert s.has_artifact("big", "k1") and s.provenance("big", "k1")["doughbuild"]["output_digest"] == d
+
+
+# --- verify -------------------------------------------------------------------------------------
+
+def test_rehash_finds_a_flipped_byte_in_an_object_and_verify_marks_it_corrupt(url):
+    s = Store(url)
+    d = s.write_artifact("a", "k1", result(), {})
+    d2 = s.write_artifact("a", "k2", {"x": np.arange(3)}, {})
+    s.commit_ref(Ref(stage="a", partition="e1", key="k1", status="ok", digest=d))
+    s.commit_ref(Ref(stage="a", partition="e2", key="k2", status="ok", digest=d2))
+    c = s.artifacts.c
+    chunk = "objects/a/k1/count/c/0"
+    data = bytearray(c.get(chunk))
+    data[len(data) // 2] ^= 0xFF
+    c.put(chunk, bytes(data))
+    t = Store(url)
+    bad = []
+    for (stage, part), ref in sorted(t.refs.items()):  # what `doughbuild verify` does
+        try:
+            problem = None if t.rehash(stage, ref.key) == ref.digest else "digest changed"
+        except Exception as e:  # a damaged compressed chunk may not decode at all
+            problem = f"unreadable: {e}"
+        if problem:
+            bad.append(part)
+            t.commit_ref(ref.as_corrupt(problem))
+    assert bad == ["e1"]
+    back = Store(url).refs
+    assert back[("a", "e1")].status == "corrupt" and back[("a", "e2")].status == "ok"
+
+
+# --- gc ------------------------------------------------------------------------------------------
+
+def test_gc_keeps_what_a_ref_names_and_what_is_younger_than_the_grace(url):
+    s = Store(url)
+    s.write_artifact("a", "old_dead", {"x": np.arange(1000)}, {})
+    s.write_artifact("a", "live", {"x": np.arange(4)}, {})
+    s.commit_ref(Ref(stage="a", partition="e1", key="live", status="ok"))
+    c = s.artifacts.c
+    c.put("staging/a/torn.0001", b"{}")  # a writer killed mid-upload, long ago
+    c.put("objects/a/torn/x/c/0", b"partial")
+    time.sleep(2.2)
+    s.write_artifact("a", "young_dead", {"x": np.arange(5)}, {})  # a concurrent build may name it soon
+    c.put("staging/a/busy.0002", b"{}")  # a live writer's
+    c.put("objects/a/busy/x/c/0", b"partial")
+    size = s.artifacts.size("a", "old_dead")
+
+    assert gc(s, grace=1.5, dry_run=True) == {"would_remove": 1, "bytes": size, "kept_young": 1, "staging": 0}
+    assert s.has_artifact("a", "old_dead")
+    assert gc(s, grace=3600) == {"removed": 0, "bytes": 0, "kept_young": 2, "staging": 0}
+    assert gc(s, grace=1.5) == {"removed": 1, "bytes": size, "kept_young": 1, "staging": 1}
+    t = Store(url)
+    assert sorted(t.iter_objects()) == [("a", "live"), ("a", "young_dead")]
+    assert t.read_current("a", "e1")["x"].tolist() == [0, 1, 2, 3]
+    assert [m["path"] for m in c.list("staging")] == ["staging/a/busy.0002"]
+    assert c.list("objects/a/torn") == [] and len(c.list("objects/a/busy")) == 1
+    assert gc(s, grace=1.5, select=lambda st, dead: []) == {"removed": 0, "bytes": 0, "kept_young": 1,
+                                                             "staging": 0}
+
+
+# --- the ref log: racing writers, snapshots, compaction ---------------------------------------
+
+def test_racing_writers_never_overwrite_each_others_refs(url):
+    Store(url)
+    handles = [Store(url) for _ in range(4)]
+    go = threading.Barrier(len(handles))
+
+    def write(i, h):
+        go.wait()
+        for j in range(15):
+            h.commit_ref(Ref(stage="a", partition=f"w{i}-{j}", key=f"k{i}-{j}", status="ok"))
+
+    threads = [threading.Thread(target=write, args=(i, h)) for i, h in enumerate(handles)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    back = Store(url).refs
+    assert len(back) == 60 and all(back[("a", f"w{i}-{j}")].key == f"k{i}-{j}" for i in range(4) for j in range(15))
+    segs = [int(m["path"].rsplit("/", 1)[1]) for m in handles[0].log.c.list("log")]
+    assert segs == list(range(1, len(segs) + 1)) and len(segs) >= 60  # one sequence, no gaps
+    for h in handles:  # each handle notices the others' appends
+        before = h.refs
+        h.reload_if_changed()
+        assert h.refs is not before and len(h.refs) == 60
+
+
+def test_snapshots_bound_what_a_reader_reads(url, monkeypatch):
+    monkeypatch.setattr(store_s3, "SNAPSHOT_EVERY", 5)
+    s = Store(url)
+    for i in range(12):
+        s.commit_ref(Ref(stage="a", partition=f"e{i % 7}", key=f"k{i}", status="ok"))
+    s.remember("p", {"v": 1})
+    c = s.log.c
+    assert [m["path"] for m in c.list("snap")] == ["snap/" + "10".zfill(20)]  # the older one was replaced
+    t = Store(url)
+    assert {k: r.key for k, r in t.refs.items()} == {k: r.key for k, r in s.refs.items()} and t.tables == {"p": {"v": 1}}
+    assert len(t.log.lines()) == 7 + 3  # snapshot (7 refs) + 3 segments after it
+
+
+def test_compaction_and_pruning_lose_no_append_of_a_writer_that_knew_an_older_log(url, monkeypatch):
+    monkeypatch.setattr(store_s3, "REFRESH_AFTER_S", 0.5)
+    a, b = Store(url), Store(url)
+    a.commit_ref(Ref(stage="a", partition="e0", key="k0", status="ok"))
+    b.reload()
+    for i in range(1, 4):
+        a.commit_ref(Ref(stage="a", partition=f"e{i}", key=f"k{i}", status="ok"))
+    a.compact()
+    time.sleep(1.1)
+    assert a.log.prune(min_age=1.0) == 4  # every segment the snapshot covers, now old enough
+    assert a.log.c.list("log") == []
+    b.commit_ref(Ref(stage="a", partition="late", key="k9", status="ok"))  # b's knowledge is stale: it relists
+    back = Store(url).refs
+    assert {k[1] for k in back} == {"e0", "e1", "e2", "e3", "late"}
+
+
+def test_unit_logs_round_trip(url):
+    s = Store(url)
+    assert s.get_log("a", "k1") is None
+    s.put_log("a", "k1", "line 1\nline ✓\n")
+    assert Store(url).get_log("a", "k1") == "line 1\nline ✓\n"
