@@ -160,6 +160,10 @@ def _pool() -> ThreadPoolExecutor:
         return _POOL
 
 
+class S3Refused(StoreError):
+    """The server refused the credentials or the access (403 and the like)."""
+
+
 class Exists(Exception):
     """A conditional put found the object there (If-None-Match) or changed (If-Match)."""
 
@@ -187,7 +191,8 @@ class S3Client:
 
         msg = str(e).splitlines()[0][:300]
         if isinstance(e, (PermissionDeniedError, UnauthenticatedError, PermissionError)):
-            return StoreError(f"{self.url}: {what} {path} refused: check AWS credentials ({msg})")
+            return S3Refused(f"{self.url}: {what} {path} refused (does bucket '{self.bucket}' exist, and may these "
+                             f"AWS credentials {'write' if what in ('PUT', 'DELETE') else 'read'} it?): {msg}")
         return StoreError(f"{self.url}: {what} {path} failed: {msg}")
 
     def get(self, path: str) -> bytes | None:
@@ -488,6 +493,7 @@ class S3RefLog:
         self._known = 0              # newest segment (or snapshot) this handle knows exists
         self._known_at = -1e18       # when it learnt that (wall clock: suspend counts)
         self._state: _State | None = None
+        self._read_upto: int | None = None   # the segment the refs this handle last loaded reflect
         self._tables_loaded: dict | None = None
         self._lock = threading.Lock()
 
@@ -535,6 +541,7 @@ class S3RefLog:
             with self._lock:
                 self._learn(upto)
                 self._state = st
+                self._read_upto = upto
             if len(segs) >= SNAPSHOT_EVERY:
                 self._write_snapshot(st)
             return st
@@ -568,6 +575,7 @@ class S3RefLog:
             if st is not None and seq == st.upto + 1:
                 apply(st)
                 st.upto = seq
+                self._read_upto = seq
             else:
                 self._state = None  # someone else appended in between: reload to know the log
         if st is not None and self._state is st and st.upto - st.snap >= SNAPSHOT_EVERY:
@@ -582,6 +590,8 @@ class S3RefLog:
 
     # --- snapshots and compaction --------------------------------------------------------------
     def _write_snapshot(self, st: _State, refs: Iterable[Ref] | None = None, tables: dict | None = None) -> None:
+        if st.upto == 0:
+            return
         refs = list(st.refs.values()) if refs is None else list(refs)
         tables = st.tables if tables is None else tables
         body = "".join([json.dumps({"snapshot": st.upto, "format": 1}) + "\n"] +
@@ -593,13 +603,17 @@ class S3RefLog:
         st.snap = max(st.snap, st.upto)
 
     def compact(self, refs: Iterable[Ref], tables: dict[str, Any]) -> None:
-        """A snapshot of just these at the last segment read; appends after it still apply."""
-        st = self._state or self._load()
+        """A snapshot of just these, at the last segment this handle read (what the caller's refs
+        reflect: appends by others after it are not in them, and still apply after it)."""
+        upto = self._read_upto if self._read_upto is not None else self._load().upto
+        if upto == 0:
+            return  # nothing was ever appended: nothing to replace
         refs = list(refs)
-        new = _State({(r.stage, r.partition): r for r in refs}, dict(tables), st.upto, st.snap)
+        st = self._state
+        new = _State({(r.stage, r.partition): r for r in refs}, dict(tables), upto, st.snap if st else 0)
         self._write_snapshot(new, refs, tables)
         with self._lock:
-            if self._state is st:
+            if self._state is st and st is not None and st.upto == upto:
                 self._state = new
         self.prune(LOG_GRACE_S)
 
@@ -789,10 +803,8 @@ class S3Lease:
                             say(f"store lock: taking over a stale lease from {cur.body.get('host')}:"
                                 f"{cur.body.get('pid')} ({why})")
                             self.held = acquire_lease(self.c, self._body(), self.ttl, take_over=cur)
-            except StoreError as e:
-                if "refused" in str(e):
-                    raise StoreNotWritable(f"store {self.c.url} is not writable: {e}") from None
-                raise
+            except S3Refused as e:
+                raise StoreNotWritable(f"store {self.c.url} is not writable: {e}") from None
             if self.held is not None:
                 break
             h = self.holder() or {}
@@ -861,8 +873,9 @@ def gc(store, *, grace: float = GC_GRACE_S, dry_run: bool = False,
         store.reload_if_changed()  # a ref committed since we looked keeps what it names
         live = {(s, r.key) for (s, _), r in store.refs.items()}
         dead = [d for d in dead if d not in live]
-        for f in [_pool().submit(_remove_quietly, arts, s, k) for s, k in dead]:
-            f.result()
+        with ThreadPoolExecutor(8) as ex:  # not the shared pool: remove() may use it
+            for f in [ex.submit(_remove_quietly, arts, s, k) for s, k in dead]:
+                f.result()
         staged = arts.clear_staging(grace)
         store.compact()
     return {"would_remove" if dry_run else "removed": len(dead), "bytes": size, "kept_young": young,

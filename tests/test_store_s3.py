@@ -359,3 +359,16 @@ def test_unit_logs_round_trip(url):
     assert s.get_log("a", "k1") is None
     s.put_log("a", "k1", "line 1\nline ✓\n")
     assert Store(url).get_log("a", "k1") == "line 1\nline ✓\n"
+
+
+def test_compaction_keeps_what_another_writer_appended_meanwhile(url):
+    a, b = Store(url), Store(url)
+    a.commit_ref(Ref(stage="a", partition="e0", key="k0", status="ok"))
+    a.remember("p-old", {"v": 0})
+    b.reload()
+    b.commit_ref(Ref(stage="a", partition="from-b", key="kb", status="ok"))  # a does not know this one
+    a.commit_ref(Ref(stage="a", partition="e0", key="k1", status="ok"))
+    a.compact()  # a snapshot of a's refs, as of the last segment a read
+    back = Store(url)
+    assert {k[1]: r.key for k, r in back.refs.items()} == {"e0": "k1", "from-b": "kb"}
+    assert back.tables == {}  # p-old is named by no ref: compacted away

@@ -311,11 +311,14 @@ def bench(n: int = 200) -> None:
         t_imp_s3fs = time.time() - t
         print(f"import: obstore {t_imp_obs * 1e3:.0f} ms, s3fs {t_imp_s3fs * 1e3:.0f} ms "
               f"(in one process, the second shares numpy etc.; see subprocess timing below)")
-        for mod in ("obstore", "s3fs"):
-            out = subprocess.run([sys.executable, "-X", "importtime", "-c", f"import {mod}"], capture_output=True,
-                                 text=True)
-            total = sum(int(ln.split("|")[1]) for ln in out.stderr.splitlines()[1:] if ln.count("|") == 2)
-            print(f"  fresh-process import {mod}: {total / 1e3:.0f} ms (cumulative self time)")
+        def wall(code):
+            t = time.perf_counter()
+            subprocess.run([sys.executable, "-c", code], check=True)
+            return time.perf_counter() - t
+
+        base = min(wall("pass") for _ in range(3))
+        for mod in ("obstore", "s3fs"):  # what each spawned worker pays
+            print(f"  fresh-process import {mod}: {(min(wall(f'import {mod}') for _ in range(3)) - base) * 1e3:.0f} ms")
 
         ob = S3Store(BUCKET, prefix="bench-obs", client_options={"allow_http": True})
         fs = s3fs.S3FileSystem(endpoint_url=srv.endpoint, key=srv.env["AWS_ACCESS_KEY_ID"],
@@ -384,6 +387,20 @@ def bench(n: int = 200) -> None:
         print(f"\nzarr 3 artifact (11 arrays, 4.4 MB), {k} each   ObjectStore+obstore   FsspecStore+s3fs")
         print(f"{'write_group median ms':<44} {w_obs[0]:>12.1f} {w_fs[0]:>18.1f}")
         print(f"{'read_group median ms':<44} {r_obs[0]:>12.1f} {r_fs[0]:>18.1f}")
+
+        # The backend as the engine uses it (store_s3: encode in memory, parallel PUTs, manifest).
+        from doughbuild.store import Ref, Store
+        st = Store(srv.url("bench-store"))
+        w = timed(lambda i: st.write_artifact("a", f"k{i}", res, {}), k)
+        r = timed(lambda i: st.read_artifact("a", f"k{i}"), k)
+        p = timed(lambda i: st.provenance("a", f"k{i}"), k)
+        h = timed(lambda i: st.has_artifact("a", f"k{i}"), k)
+        c = timed(lambda i: st.commit_ref(Ref(stage="a", partition=f"e{i}", key=f"k{i}", status="ok")), n)
+        sp = timed(lambda i: st.log.stamp(), 20)
+        ld = timed(lambda i: Store(st.root).refs, 5)
+        print(f"\nstore_s3 on obstore, median ms: write_artifact {w[0]:.1f}, read_artifact {r[0]:.1f}, "
+              f"provenance {p[0]:.2f}, has {h[0]:.2f}; commit_ref {c[0]:.2f}, stamp {sp[0]:.2f}, "
+              f"open + load {n} refs (one segment each) {ld[0]:.0f}")
     finally:
         srv.stop()
         shutil.rmtree(d, ignore_errors=True)
