@@ -172,11 +172,11 @@ def inspect(episode: str = typer.Argument(..., help="EPISODE or EPISODE/STATE.")
     if rerun is not None or rerun_spawn:
         if rerun_spawn:
             _check_display()
-        try:
-            import rerun  # noqa: F401  (only to say clearly that it is missing)
-        except ImportError:
+        import importlib.util
+
+        if importlib.util.find_spec("rerun") is None:
             raise UsageError("--rerun needs the rerun-sdk package (pip install rerun-sdk==0.41.0; "
-                             "the project's test extra installs it)") from None
+                             "the project's test extra installs it)")
         from .rrd import write_rrd
 
         rr_views = views if shown is None else {s: v for s, v in views.items() if s in shown or v.kind == "calibration"}
