@@ -189,6 +189,22 @@ def test_s3_lease_waits_reports_and_gives_up_like_the_local_one(url):
     second.release()
 
 
+def test_a_lease_whose_holder_died_on_this_host_is_taken_over_at_once(url):
+    Store(url)
+    p = python("""
+        import os, sys
+        from doughbuild.store_s3 import S3Lease
+        S3Lease(sys.argv[1], "build", ttl=600).acquire()
+        os._exit(0)   # killed while holding it
+    """, url)
+    assert p.wait(60) == 0, p.stderr.read()
+    said = []
+    lease = S3Lease(url, "build", ttl=600)
+    lease.acquire(wait=False, say=said.append)  # not expired for 10 minutes, but its pid is gone
+    assert len(said) == 1 and "no longer running" in said[0] and lease.holder()["pid"] == os.getpid()
+    lease.release()
+
+
 # --- a torn upload -----------------------------------------------------------------------------
 
 WRITER = """
@@ -372,3 +388,25 @@ def test_compaction_keeps_what_another_writer_appended_meanwhile(url):
     back = Store(url)
     assert {k[1]: r.key for k, r in back.refs.items()} == {"e0": "k1", "from-b": "kb"}
     assert back.tables == {}  # p-old is named by no ref: compacted away
+
+
+def test_the_engine_builds_on_s3_from_worker_processes_with_the_digests_of_a_local_build(engine_project, url):
+    from doughbuild.executors import PoolExecutor, SyncExecutor
+    from doughbuild.project import Project
+    from doughbuild.run import build
+
+    local = Project(engine_project)
+    assert not build(local.planner(), SyncExecutor()).failed
+    remote = Project(engine_project)
+    remote.store = Store(url)  # as `store: s3://...` will open it (Project's statcache and lease stay local here)
+    pool = PoolExecutor("processes", 2)  # spawned workers open str(store.root) and write to S3 themselves
+    try:
+        res = build(remote.planner(), pool)
+    finally:
+        pool.close()
+    assert not res.failed and len(res.built) == len(local.store.refs)
+    again = Store(url)
+    assert {k: (r.key, r.digest) for k, r in again.refs.items()} == \
+        {k: (r.key, r.digest) for k, r in local.store.refs.items()}
+    remote.store = again
+    assert all(d.status == "fresh" for d in remote.planner().plan())
