@@ -51,6 +51,15 @@ Commit protocol:
             past its TTL, on another machine) or a worker orphaned by a killed build may have
             just written it and be about to name it. gc holds the lease, so no live build
             restores from the run cache while it runs; it re-reads the refs before deleting.
+            A build whose lease was taken over learns it at its next heartbeat (S3Lease.lost)
+            and must stop committing: the grace bounds how late such a build may name an
+            artifact it wrote.
+
+Limits: two writers of one key at once (only outside the lease: an orphaned worker and a new
+build) upload to the same object names; each object is replaced whole, and one key means the
+same inputs and code, so the same bytes for a deterministic stage; the first manifest wins, and
+verify finds a mix from a stage that is not deterministic. Each ref is one conditional PUT (one
+round trip). Objects are single PUTs, so at most 5 GB each (chunks are about 4 MB).
 """
 
 from __future__ import annotations
