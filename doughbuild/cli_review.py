@@ -56,7 +56,8 @@ def review(target: Optional[str] = typer.Argument(None, help="EPISODE or EPISODE
            unset: list[str] = typer.Option([], "--unset", help="STAGE.PARAM: drop this --set of the target."),
            list_: bool = typer.Option(False, "--list", help="List the decisions and overrides in force "
                                       "(of TARGET and the states under it, if given)."),
-           pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json")):
+           pipeline: Path = PIPELINE_OPT,
+           json_out: bool = typer.Option(False, "--json", help="Machine-readable output on stdout.")):
     """Record a review decision in reviews.yaml; the next build and publish honour it.
 
     `review T accept|reject [--reason R]`, `review T/S --set STAGE.PARAM=VALUE`; `review T
@@ -134,7 +135,8 @@ def inspect(episode: str = typer.Argument(..., help="EPISODE or EPISODE/STATE.")
                                                  "(FILE.rrd) instead of PNGs (with --out: as well)."),
             rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Send the recording to a Rerun "
                                              "viewer started on this machine (needs a display)."),
-            pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json"),
+            pipeline: Path = PIPELINE_OPT,
+            json_out: bool = typer.Option(False, "--json", help="What was written, as JSON on stdout (no progress bar)."),
             quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar.")):
     """Render PNGs of an episode's artifacts: the thesis figure 4.1 strip per state, top and side
     views with points in and out; the finger-width trace with key frames; camera skew. With
@@ -226,7 +228,7 @@ def _check_display() -> None:
 def report(out: Path = typer.Option(Path("report"), "--out", help="Folder for index.html and its files."),
            pipeline: Path = PIPELINE_OPT,
            thumbnails: bool = typer.Option(True, "--thumbnails/--no-thumbnails", help="Render PNG thumbnails."),
-           json_out: bool = typer.Option(False, "--json", help="Print what was written as JSON."),
+           json_out: bool = typer.Option(False, "--json", help="What was written, as JSON on stdout (no progress bar)."),
            quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar.")):
     """Write a static HTML report (works offline): episodes x stages grid with errors, QA flags,
     timings, calibration residuals, review decisions, thumbnails and a 3-D point-cloud viewer."""
