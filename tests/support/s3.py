@@ -67,6 +67,7 @@ class SeaweedServer:
     def __init__(self, data_dir: Path):
         self.data_dir = Path(data_dir)
         self.proc: subprocess.Popen | None = None
+        self._sockets: list[Path] = []
         self.endpoint = ""
         self.log_path = self.data_dir / "weed.log"
 
@@ -97,6 +98,10 @@ class SeaweedServer:
                    "-s3", f"-s3.port={s3}", f"-s3.port.grpc={s3g}",
                    f"-s3.port.iceberg={ice}", f"-s3.port.lance={lance}"]
             log = open(self.log_path, "ab")
+            # weed's unix sockets: two can go in the data dir; its gRPC ones are always /tmp/seaweedfs-*-grpc-PORT.sock
+            cmd += [f"-filer.localSocket={self.data_dir / 'filer.sock'}", f"-s3.localSocket={self.data_dir / 's3.sock'}"]
+            self._sockets = [Path(f"/tmp/seaweedfs-{name}-grpc-{port}.sock")
+                             for name, port in (("master", mg), ("volume", vg), ("filer", fg), ("s3", s3g))]
             self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                          cwd=self.data_dir, preexec_fn=_die_with_parent)
             log.close()
@@ -145,10 +150,11 @@ class SeaweedServer:
 
     def stop(self) -> None:
         p, self.proc = self.proc, None
-        if p is None or p.poll() is not None:
-            return
-        p.kill()  # its data directory is thrown away: no need for a clean shutdown
-        p.wait(timeout=10)
+        if p is not None and p.poll() is None:
+            p.kill()  # its data directory is thrown away: no need for a clean shutdown
+            p.wait(timeout=10)
+        for sock in self._sockets:  # what a killed weed leaves in /tmp
+            sock.unlink(missing_ok=True)
 
 
 # One server per test process, whichever modules ask for it (a fixture imported into two test
