@@ -186,10 +186,14 @@ def inspect(episode: str = typer.Argument(..., help="EPISODE or EPISODE/STATE.")
             info = write_rrd(proj.store, ep, rr_views, inputs, levels, session, path=rerun, spawn=rerun_spawn,
                              states=states, functions=functions, gripper=_gripper(proj), progress=tick)
         result["rerun"] = {"path": str(rerun) if rerun else None, **info}
+        if not info["entities"]:
+            err(f"nothing to show for {episode}: build it first (doughbuild status)")
+            raise typer.Exit(EXIT_FAILED)
         if not json_out:
             n = sum(1 for e in info["entities"] if e.startswith("states/"))
             where = f"wrote {rerun}" if rerun else "sent to the viewer"
-            typer.echo(f"{where}: {len(info['states'])} states, {n} cloud and mesh entities, "
+            k = len(info["states"])
+            typer.echo(f"{where}: {k} state{'' if k == 1 else 's'}, {n} cloud and mesh entities, "
                        f"{len(info['entities'])} entities in all (open it with: rerun {rerun or ''})")
             for note in info["notes"]:
                 err(f"note: {note}")

@@ -56,12 +56,14 @@ def count_states(decisions) -> int:
 
 
 def review_of(part: str, standing: dict[str, dict]) -> tuple[str, str]:
-    """(decision, detail) in force for a state: its own, or else its episode's ('' if none)."""
+    """(decision, detail) in force for a state, from its own decision and its episode's: a
+    rejection of either wins (publish leaves the state out), then an acceptance; '' if none."""
     ep = part.split("/")[0]
-    for target, whose in ((part, ""), (ep, " (episode)")):
-        r = standing.get(target)
-        if r and r.get("decision"):
-            return r["decision"], (r.get("reason") or "") + whose
+    mine = [(standing.get(t) or {}, whose) for t, whose in ((part, ""), (ep, " (episode)"))]
+    for want in ("reject", "accept"):
+        for r, whose in mine:
+            if r.get("decision") == want:
+                return want, ((r.get("reason") or "") + whose).strip()
     return "", ""
 
 
