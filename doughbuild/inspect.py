@@ -140,7 +140,7 @@ def render_cloud(art: dict, title: str, out: Path, points_in: int | None = None,
         ax.tick_params(labelsize=7)
     if points_in is not None:
         counts = f"{points_in} in → {n} out"
-        if removed is not None:
+        if removed is not None and len(removed):
             counts += f" ({len(removed)} removed, red)"
     else:
         counts = f"{n} vertices" if is_mesh else f"{n} points"
