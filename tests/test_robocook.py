@@ -148,7 +148,8 @@ def test_pointcloud_pipeline_fail_policy_fails_under_the_stage_name(tmp_path):
     pipeline = shipped_copy(tmp_path)
     built = cli(pipeline, "build", "-j", "1", "-q", "--set", "fps_mesh.too_few=fail")
     assert built.returncode == 1, built.stdout[-2000:] + built.stderr[-2000:]
-    failed = [line.strip() for line in built.stdout.splitlines() if line.strip().startswith("FAILED")]
+    failed = [line.strip().split("  (doughbuild log")[0] for line in built.stdout.splitlines()
+              if line.strip().startswith("FAILED")]
     assert "FAILED fps_mesh alphabet_B_000/000: 1971 points, need ≥ 4096 (n_points; too_few: all would keep them all)" \
         in failed, built.stdout
     assert not any("fps_shell" in line for line in failed)  # the message names no function

@@ -21,7 +21,7 @@ from doughbuild.store import MissingArtifact, Ref, Store, StoreError, split_resu
 from doughbuild.store_s3 import (LeaseLost, S3Client, S3Lease, acquire_lease, aws_settings, gc, read_lease,
                                  release_lease, renew_lease)
 from tests.support.s3 import CuttingProxy, s3_server  # noqa: F401  (the session's SeaweedFS)
-from tests.test_store_contract import GOLDEN, result, same_array
+from tests.support.artifacts import GOLDEN, result, same_array
 
 REPO = Path(__file__).resolve().parents[1]
 

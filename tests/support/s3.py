@@ -371,7 +371,7 @@ def bench(n: int = 200) -> None:
 
         from doughbuild.store import _jsonable, read_group, write_group
         sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-        from tests.test_store_contract import result
+        from tests.support.artifacts import result
         res = result()
         arrays = {k: np.asarray(v) for k, v in res.items() if k != "attrs"}
         attrs = {"metrics": _jsonable(res["attrs"])}
