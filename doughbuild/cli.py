@@ -32,6 +32,8 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 EXIT_FAILED, EXIT_SPEC, EXIT_LOCKED, EXIT_CORRUPT, EXIT_INPUT, EXIT_INTERRUPTED = 1, 2, 3, 4, 5, 130
 BAG_SUMMARY = "stages.lib.bagio:bag_summary"
 PIPELINE_OPT = typer.Option(Path("pipeline.yaml"), "--pipeline", "-p", help="The pipeline file.")
+STORE_OPT = typer.Option(None, "--store", help="The store: a folder or s3://BUCKET/PREFIX (default: pipeline.yaml's "
+                         "`store:`). S3 credentials and endpoint come from the AWS variables and config files.")
 
 
 def _near(name: str, names) -> str:
@@ -134,12 +136,13 @@ def build(targets: Optional[list[str]] = typer.Argument(None, help="What to buil
           episodes: Optional[str] = typer.Option(None, "--episodes", help="Only episodes matching this glob."),
           set_: list[str] = typer.Option([], "--set", help="STAGE.PARAM=VALUE for this run (keyed like any change)."),
           no_wait: bool = typer.Option(False, "--no-wait", help="Fail at once if another build holds the store."),
-          quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars.")):
+          quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+          store: Optional[str] = STORE_OPT):
     """Build every stale (stage, partition) unit, and say why each one ran."""
     parse_scheduler(scheduler, jobs)  # a bad --scheduler or -j fails before any work
     if force_downstream and not force:
         raise UsageError("--force-downstream needs --force TARGET")
-    proj = Project(pipeline, episodes, set_)
+    proj = Project(pipeline, episodes, set_, store)
     wanted, forced = proj.targets(targets), proj.targets(force)
     if dry_run:
         planner = proj.planner()
@@ -215,9 +218,10 @@ def status(targets: Optional[list[str]] = typer.Argument(None, help="Only these 
            pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json"),
            episodes: Optional[str] = typer.Option(None, "--episodes"),
            show_all: bool = typer.Option(False, "--all", help="List every partition, not only those with work left "
-                                         f"(the grid lists all anyway up to {GRID_ALL_ROWS} partitions).")):
+                                         f"(the grid lists all anyway up to {GRID_ALL_ROWS} partitions)."),
+           store: Optional[str] = STORE_OPT):
     """Stage × episode: fresh, stale, failed or missing, with counts."""
-    proj = Project(pipeline, episodes)
+    proj = Project(pipeline, episodes, store=store)
     decisions = proj.plan(proj.targets(targets))
     # One flat count over (row, stage, word), then folded: 10^5 nested-dict updates cost 0.3 s.
     counts = Counter((d.scope.episode or d.scope.session or d.scope.name, d.stage, status_word(d)) for d in decisions)
@@ -286,10 +290,11 @@ def status(targets: Optional[list[str]] = typer.Argument(None, help="Only these 
 def why(targets: list[str] = typer.Argument(..., help="EPISODE[/STATE] [STAGE] as always, or targets as "
                                              "`build` takes them: STAGE, STAGE/PARTITION, an episode glob."),
         pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json"),
-        set_: list[str] = typer.Option([], "--set", help="Explain as if these --set values were given.")):
+        set_: list[str] = typer.Option([], "--set", help="Explain as if these --set values were given."),
+        store: Optional[str] = STORE_OPT):
     """Explain why each unit of the targets is fresh or would rebuild (an episode's units
     include its session's and the dataset's)."""
-    proj = Project(pipeline, None, set_)
+    proj = Project(pipeline, None, set_, store)
     stages = proj.pipeline.spec.stages
     if len(targets) == 2 and targets[1] in stages and targets[0] not in stages:  # EPISODE[/STATE] STAGE
         ep, _, state = targets[0].partition("/")
@@ -323,9 +328,10 @@ def why(targets: list[str] = typer.Argument(..., help="EPISODE[/STATE] [STAGE] a
 
 @app.command()
 @_guard
-def verify(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json")):
+def verify(pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json"),
+           store: Optional[str] = STORE_OPT):
     """Re-hash every current artifact against its recorded digest. Corrupt ones rebuild next time."""
-    proj = Project(pipeline)
+    proj = Project(pipeline, store=store)
     lease = proj.lease("verify")
     lease.acquire(wait=True, say=err)
     bad, checked = [], 0
@@ -368,12 +374,30 @@ def gc(pipeline: Path = PIPELINE_OPT, dry_run: bool = typer.Option(False, "--dry
                                                "artifacts of each unit (what switching back restores at once)."),
        older_than: Optional[float] = typer.Option(None, "--older-than", min=0, help="Only remove unreferenced "
                                                   "artifacts made more than DAYS ago."),
-       json_out: bool = typer.Option(False, "--json")):
+       json_out: bool = typer.Option(False, "--json"),
+       store: Optional[str] = STORE_OPT):
     """Delete artifacts no ref points at (the run cache), and staging leftovers. By default
-    all of the run cache; --keep-last and --older-than keep part of it."""
-    proj = Project(pipeline)
+    all of the run cache; --keep-last and --older-than keep part of it. On an object store,
+    artifacts younger than the grace period (1 h) are kept: a concurrent build may still name them."""
+    proj = Project(pipeline, store=store)
     lease = proj.lease("gc")
     lease.acquire(wait=True, say=err)
+    if proj.remote:
+        from .store_s3 import gc as s3_gc
+
+        select = (lambda st, d: _cache_to_drop(st, d, keep_last, older_than)) \
+            if keep_last is not None or older_than is not None else None
+        try:
+            out = s3_gc(proj.store, dry_run=dry_run, select=select)
+        finally:
+            lease.release()
+        n = out.get("removed", out.get("would_remove", 0))
+        if json_out:
+            typer.echo(json.dumps(out))
+        else:
+            typer.echo(f"{'would remove' if dry_run else 'removed'} {n} unreferenced artifacts "
+                       f"({out.get('bytes', 0) / 1e6:.1f} MB); kept {out.get('kept_young', 0)} younger than the grace period")
+        return
     try:
         proj.store.reload()
         live = {(s, r.key) for (s, _), r in proj.store.refs.items()}
@@ -423,10 +447,11 @@ def _du(p: Path) -> int:
 @app.command()
 @_guard
 def log(targets: list[str] = typer.Argument(..., help="STAGE/PARTITION (globs allowed), STAGE or an episode."),
-        pipeline: Path = PIPELINE_OPT):
+        pipeline: Path = PIPELINE_OPT,
+        store: Optional[str] = STORE_OPT):
     """Print the log of each target unit's current build: what its stage printed, its
     warnings, and a failure's full traceback."""
-    proj = Project(pipeline)
+    proj = Project(pipeline, store=store)
     wanted = proj.targets(targets)
     shown = 0
     for (stage, part), ref in sorted(proj.store.refs.items()):
@@ -453,10 +478,11 @@ def _target_partition(t, part: str) -> bool:
 @app.command()
 @_guard
 def clean(targets: list[str] = typer.Argument(..., help="STAGE, STAGE/PARTITION or an episode glob."),
-          pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json")):
+          pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json"),
+          store: Optional[str] = STORE_OPT):
     """Remove the refs of the target units: the next build finds them missing (and what
     reads them stale). Their artifacts stay in the run cache until `gc`."""
-    proj = Project(pipeline)
+    proj = Project(pipeline, store=store)
     wanted = proj.targets(targets)
     lease = proj.lease("clean")
     lease.acquire(wait=True, say=err)
@@ -532,7 +558,8 @@ def publish(pipeline: Path = PIPELINE_OPT, name: str = typer.Option("dough", "--
             json_out: bool = typer.Option(False, "--json"), quiet: bool = typer.Option(False, "--quiet", "-q"),
             no_wait: bool = typer.Option(False, "--no-wait"),
             allow_partial: bool = typer.Option(False, "--allow-partial", help="Publish and move `latest` even "
-                                               "when units the dataset depends on failed; their episodes are listed.")):
+                                               "when units the dataset depends on failed; their episodes are listed."),
+            store: Optional[str] = STORE_OPT):
     """Bring the dataset stage up to date, then write artifacts/published/NAME/vN.zarr and move `latest`.
 
     While a unit the dataset depends on has failed, nothing is published and `latest` stays
@@ -545,7 +572,7 @@ def publish(pipeline: Path = PIPELINE_OPT, name: str = typer.Option("dough", "--
     parse_scheduler(scheduler, jobs)
     if stage not in load(pipeline).spec.stages:
         raise UsageError(f"no stage '{stage}' in {pipeline}")
-    proj = Project(pipeline)
+    proj = Project(pipeline, store=store)
     lease = proj.lease("publish")
     lease.acquire(wait=not no_wait, say=err)
     path, outcome, blockers = None, "withheld", []
@@ -555,7 +582,7 @@ def publish(pipeline: Path = PIPELINE_OPT, name: str = typer.Option("dough", "--
         ref = proj.store.refs.get((stage, "all"))
         blockers = publish_blockers(proj, stage)
         if ref is not None and ref.status == "ok" and (allow_partial or not blockers):
-            dest = out or (proj.store.root.parent / "published")
+            dest = out or proj.published_root()
             path, outcome = export(proj.store, stage, ref.key, dest / name,
                                    lineage(proj.store, proj.pipeline, stage), ref.digest)
     finally:

@@ -7,7 +7,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from .config import load
+from .config import UsageError, load
 from .keys import StatCache
 from .lock import Lease
 from .partitions import discover
@@ -20,10 +20,11 @@ from .store import Store
 class Project:
     """A loaded pipeline with its store, partitions and a planner."""
 
-    def __init__(self, pipeline_path: Path, episodes: str | None = None, sets: list[str] | None = None):
+    def __init__(self, pipeline_path: Path, episodes: str | None = None, sets: list[str] | None = None,
+                 store: str | None = None):
         self.pipeline = load(pipeline_path)
-        self.store = Store(self.pipeline.store_path)
-        self.statcache = StatCache(self.store.root / "statcache.json")
+        self.store = Store(store or self.pipeline.store_path)
+        self.statcache = StatCache(self.statcache_path())
         self.parts = discover(self.pipeline, episodes)
         self.sets = sets or []
         self.extra = review_overrides(self.pipeline)
@@ -46,8 +47,38 @@ class Project:
     def planner(self) -> Planner:
         return Planner(self.pipeline, self.store, self.parts, self.sets, self.extra, self.statcache)
 
-    def lease(self, command: str) -> Lease:
-        return Lease(self.store.root, command)
+    @property
+    def remote(self) -> bool:
+        """The store is not a local folder (an object store): its lease and gc differ."""
+        return isinstance(self.store.root, str)
+
+    def statcache_path(self) -> Path | None:
+        """The stat cache describes this machine's files: beside a local store, and for an object
+        store in the pipeline's folder, one per store URL."""
+        root = self.store.root
+        if not isinstance(root, str):
+            return root / "statcache.json"
+        if root.startswith("memory://"):
+            return None
+        from .keys import digest_text
+
+        folder = self.pipeline.root / "artifacts"
+        folder.mkdir(parents=True, exist_ok=True)
+        return folder / f"statcache-{digest_text(root)[:12]}.json"
+
+    def lease(self, command: str):
+        root = self.store.root
+        if isinstance(root, str) and root.startswith("s3://"):
+            from .store_s3 import S3Lease  # a conditional put with an expiry: one holder across machines
+
+            return S3Lease(root, command)
+        if isinstance(root, str):
+            raise UsageError(f"store {root} lives in one Python process: open it with doughbuild.project, not the CLI")
+        return Lease(root, command)
+
+    def published_root(self) -> Path:
+        """Where `publish` writes by default: next to a local store, else the pipeline's artifacts/."""
+        return (self.pipeline.root / "artifacts" if self.remote else self.store.root.parent) / "published"
 
 
 def review_overrides(pipeline) -> list:
@@ -95,6 +126,9 @@ def build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, prog
 
 
 def can_write(proj) -> bool:
+    """Nobody holds the store's lease (a dry run may then save its hashes)."""
+    if proj.remote:
+        return proj.lease("dry-run").holder() is None
     return not (proj.store.root / "lock.json").exists()
 
 

@@ -410,3 +410,35 @@ def test_the_engine_builds_on_s3_from_worker_processes_with_the_digests_of_a_loc
         {k: (r.key, r.digest) for k, r in local.store.refs.items()}
     remote.store = again
     assert all(d.status == "fresh" for d in remote.planner().plan())
+
+
+# --- the engine on an S3 store, through the CLI ------------------------------------------------
+
+def _cli(*args, env=None, **kw):
+    return subprocess.run([sys.executable, "-m", "doughbuild.cli", *args], capture_output=True, text=True,
+                          env={**os.environ, **(env or {})}, **kw)
+
+
+def test_the_engine_builds_verifies_and_collects_on_an_s3_store(s3_server, tmp_path):  # noqa: F811
+    from tests.conftest import write_engine_project
+
+    p = write_engine_project(tmp_path / "proj")
+    url = s3_server.url()
+    local = write_engine_project(tmp_path / "local")
+    ref = _cli("build", "-q", "--json", "-p", str(local))
+    assert ref.returncode == 0, ref.stderr
+    out = _cli("build", "-q", "--json", "-j", "2", "--scheduler", "processes", "--store", url, "-p", str(p))
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["built"] == 22
+    assert not (tmp_path / "proj" / "artifacts" / "store.zarr").exists()  # nothing went to the local default
+    s3 = Store(url, create=False)
+    want = {k: r.digest for k, r in Store(tmp_path / "local" / "artifacts" / "store.zarr").refs.items()}
+    assert {k: r.digest for k, r in s3.refs.items()} == want  # workers wrote to S3: bit-identical to local
+    again = _cli("build", "-q", "--json", "--store", url, "-p", str(p))
+    assert json.loads(again.stdout)["built"] == 0
+    v = _cli("verify", "--json", "--store", url, "-p", str(p))
+    assert v.returncode == 0 and json.loads(v.stdout)["corrupt"] == []
+    _cli("build", "-q", "--store", url, "--set", "per_state.factor=2", "-p", str(p))
+    g = _cli("gc", "--dry-run", "--json", "--store", url, "-p", str(p))
+    assert g.returncode == 0, g.stderr
+    assert json.loads(g.stdout)["would_remove"] == 0 and json.loads(g.stdout)["kept_young"] >= 9  # the grace period
