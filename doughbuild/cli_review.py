@@ -177,8 +177,8 @@ def inspect(episode: str = typer.Argument(..., help="EPISODE or EPISODE/STATE.")
         import importlib.util
 
         if importlib.util.find_spec("rerun") is None:
-            raise UsageError("--rerun needs the rerun-sdk package (pip install rerun-sdk==0.41.0; "
-                             "the project's test extra installs it)")
+            raise UsageError("--rerun needs the rerun-sdk package (the project's review extra: pip install -e '.[review]'; "
+                             "setup.sh installs it)")
         from .rrd import write_rrd
 
         rr_views = views if shown is None else {s: v for s, v in views.items() if s in shown or v.kind == "calibration"}

@@ -22,7 +22,7 @@ def rerun_cli() -> str:
     exe = Path(sys.executable).with_name("rerun")
     found = str(exe) if exe.exists() else shutil.which("rerun")
     if not found:
-        pytest.fail("the Rerun test needs the rerun-sdk package (pyproject's test extra installs it)")
+        pytest.fail("the Rerun test needs the rerun-sdk package (pyproject's review extra; setup.sh installs it)")
     return found
 
 
