@@ -92,7 +92,7 @@ def readme_review_example() -> list[str]:
 
 
 def test_readme_review_set_example_on_the_demo(demo_dir):
-    """`doughbuild review EPISODE/STATE --set mesh.methods=[alpha]` as the README writes it:
+    """`doughbuild review EPISODE/STATE --set ...` as the README writes it:
     recorded, it makes only that state's mesh and what reads it stale; --unset undoes it."""
     import json
 
@@ -123,9 +123,6 @@ def test_readme_review_set_example_on_the_demo(demo_dir):
         reviews.unlink(missing_ok=True)
 
 
-@pytest.mark.xfail(reason="mesh: alpha shapes fail the mesh's acceptance (cloud-to-mesh p95 > 3 mm) on every "
-                          "demo state, so the README's `--set mesh.methods=[alpha]` example builds no mesh",
-                   strict=False)
 def test_readme_review_set_example_builds_on_the_demo(demo_dir):
     import json
 
