@@ -3,7 +3,6 @@
 import subprocess
 import sys
 
-import pytest
 
 from stages.publish import PublishParams, publish
 from tests.support.build import built, run
