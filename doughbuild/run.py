@@ -164,6 +164,7 @@ def _capture_stop(buf: io.StringIO) -> str:
 # their key), so units that share an input (fps_shell and fps_mesh read one cloud) read it once.
 _STORES: dict[str, Store] = {}
 _READ: OrderedDict = OrderedDict()
+_READ_BYTES = 0
 READ_CACHE_BYTES = 256 << 20
 
 
@@ -180,6 +181,7 @@ def _read(store: Store, stage: str, key: str, view: str) -> dict:
     shared with the next unit that reads the same artifact."""
     if view == "attrs":
         return {"attrs": dict(store.provenance(stage, key).get("metrics", {}))}
+    global _READ_BYTES
     cache_key = (str(store.root), stage, key)
     art = _READ.get(cache_key)
     if art is None:
@@ -188,8 +190,9 @@ def _read(store: Store, stage: str, key: str, view: str) -> dict:
             if isinstance(a, np.ndarray):
                 a.flags.writeable = False
         _READ[cache_key] = art
-        while len(_READ) > 1 and sum(_nbytes(v) for v in _READ.values()) > READ_CACHE_BYTES:
-            _READ.popitem(last=False)
+        _READ_BYTES += _nbytes(art)
+        while len(_READ) > 1 and _READ_BYTES > READ_CACHE_BYTES:
+            _READ_BYTES -= _nbytes(_READ.popitem(last=False)[1])
     else:
         _READ.move_to_end(cache_key)
     out = dict(art)

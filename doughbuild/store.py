@@ -341,11 +341,12 @@ def write_group(zstore, arrays: dict[str, np.ndarray], attrs: dict) -> None:
     """One artifact into an empty zarr store (a staging directory, a MemoryStore)."""
     import zarr
 
-    g = zarr.open_group(store=zstore, mode="w", zarr_format=3)
+    # The attrs go in with the group's creation: a later attrs update is one more metadata
+    # round trip through zarr's event loop per artifact (2.3 ms of a cheap unit's ~10).
+    g = zarr.open_group(store=zstore, mode="w", zarr_format=3, attributes=attrs)
     for name in sorted(arrays):
         a = arrays[name]
         g.create_array(name, data=a, chunks=_chunks(a), write_data=True)
-    g.attrs.update(attrs)
 
 
 def read_group(zstore) -> dict:
