@@ -19,7 +19,21 @@ whose version in 0.20 logs "invalid tetra" and returns a truncated mesh on some 
 and orients its triangles inconsistently, which breaks both volume and winding number.
 Taking each boundary face from its tetrahedron gives a consistent outward orientation.
 Note that on a surface-only cloud alpha must exceed about half the dough's thickness,
-or the interior tetrahedra drop out and the shape is a hollow skin."""
+or the interior tetrahedra drop out and the shape is a hollow skin.
+
+`carved` (the default's first method) is Poisson told what the cameras saw through
+(`stages/lib/volume.py`): given the `scene` (the cropped cloud, platform and table
+included, with the camera of every point), the air along every camera ray is cut out of
+the Poisson solid, wherever it is no closer than `carve_keep` to an observed dough point,
+and Poisson runs again with the cut's boundary added as oriented points. On the simulated
+rig the worst states were squeezed doughs whose finger dents, pockets and the space under
+an overhanging bulge Poisson had filled (the volume up to 9 % high, IoU 0.88); what the
+cameras saw through is most of that. Without a scene (a `pointcloud` source) the method
+is skipped and Poisson is the first.
+
+A state keeps every accepted reconstruction (`alternatives`), so that `choose`, given the
+episode's volume (`volume_prior`: Play-Doh keeps its volume through a squeeze), can prefer
+the one that agrees with the episode's other states."""
 
 from typing import Literal
 
@@ -30,12 +44,18 @@ from scipy.spatial import ConvexHull, Delaunay, QhullError, cKDTree
 
 from doughbuild.stage import StageParams
 from stages.lib.cloud import o3d_cloud, open3d, points_of, surface_spacing
+from stages.lib.volume import Grid, boundary_samples, carve, grow, seen_free
 from doughbuild.stage import StageError
 
 
 class MeshParams(StageParams):
-    methods: list[Literal["poisson", "alpha"]] = Field(
-        ["poisson", "alpha"], min_length=1, description="reconstructions to try, in order, until one is accepted"
+    methods: list[Literal["carved", "poisson", "alpha"]] = Field(
+        ["carved", "poisson", "alpha"], min_length=1,
+        description="reconstructions to try, in order, until one is accepted; carved: Poisson with the air the "
+        "cameras saw through cut out (needs the scene input; skipped without it)",
+    )
+    alternatives: int = Field(
+        2, ge=1, description="keep trying until this many are accepted: the candidates `choose` picks from by volume"
     )
     poisson_depth: int = Field(
         6, ge=1, le=12, description="Poisson octree depth (RoboCraft's value, which the thesis used)"
@@ -56,7 +76,11 @@ class MeshParams(StageParams):
         [0.01, 0.015, 0.02, 0.03], min_length=1, description="alpha values (m) tried in order"
     )
     max_cloud_to_mesh: float = Field(0.003, gt=0, description="accept: 95th percentile cloud-to-mesh distance at most this, m")
-    max_mesh_to_cloud: float = Field(0.004, gt=0, description="accept: 95th percentile mesh-to-cloud distance at most this, m")
+    max_mesh_to_cloud: float = Field(
+        0.005, gt=0,
+        description="accept: 95th percentile mesh-to-cloud distance at most this, m (4 mm rejected a good mesh, "
+        "IoU 0.94, of a dough pierced to the platform: no camera sees the lower walls of the holes)",
+    )
     spacing_allowance: float = Field(
         1.5, gt=0, description="or at most this many cloud point spacings, where that is more (sparse clouds)"
     )
@@ -68,6 +92,19 @@ class MeshParams(StageParams):
         0.2, ge=0, le=1, description="accept: volume over convex-hull volume at least this (rejects hollow skins)"
     )
     agreement_samples: int = Field(5000, ge=100, description="mesh surface samples for the mesh-to-cloud distance")
+    carve_voxel: float = Field(0.001, gt=0, description="carved: voxel of the free-space grid, m")
+    carve_margin: float = Field(
+        0.002, ge=0, description="carved: a ray stops this short of the point it saw (depth noise), m"
+    )
+    carve_keep: float = Field(
+        0.002, ge=0, description="carved: never cut within this of an observed dough point (the measured surface), m"
+    )
+    carve_reach: float = Field(
+        0.0015, ge=0,
+        description="carved: the seen free space grows this far around the rays, which lie about a point spacing "
+        "apart, m; more cuts true dough beside grazing rays (3 mm did, by 3-10 % of the volume)",
+    )
+    carve_min_volume: float = Field(5e-8, ge=0, description="carved: ignore cut pieces smaller than this, m³")
 
 
 def camera_oriented(points: np.ndarray, normals: np.ndarray, camera: np.ndarray, viewpoints: np.ndarray,
@@ -106,15 +143,51 @@ def outward_normals(points: np.ndarray, params: MeshParams, camera: np.ndarray |
     return pcd
 
 
-def poisson(points: np.ndarray, params: MeshParams, camera=None, viewpoints=None) -> tuple[np.ndarray, np.ndarray]:
-    mesh, densities = open3d().geometry.TriangleMesh.create_from_point_cloud_poisson(
-        outward_normals(points, params, camera, viewpoints),
-        depth=params.poisson_depth, scale=params.poisson_scale, n_threads=1,
+def poisson_of(points: np.ndarray, normals: np.ndarray, params: MeshParams) -> tuple[np.ndarray, np.ndarray]:
+    """Poisson of an oriented cloud."""
+    o3d = open3d()
+    pcd = o3d_cloud(points)
+    pcd.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+    mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+        pcd, depth=params.poisson_depth, scale=params.poisson_scale, n_threads=1,
     )
     if params.density_quantile > 0:
         densities = np.asarray(densities)
         mesh.remove_vertices_by_mask(densities < np.quantile(densities, params.density_quantile))
     return np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+
+
+def poisson(points: np.ndarray, params: MeshParams, camera=None, viewpoints=None) -> tuple[np.ndarray, np.ndarray]:
+    normals = np.asarray(outward_normals(points, params, camera, viewpoints).normals)
+    return poisson_of(points, normals, params)
+
+
+def carved(points: np.ndarray, normals: np.ndarray, camera: np.ndarray | None, solid: tuple[np.ndarray, np.ndarray],
+           scene: dict, params: MeshParams, spacing: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict] | None:
+    """The Poisson solid with the seen free space cut out, as Poisson of the cloud plus the
+    cut's boundary; with the points it ran on and what was cut. None when nothing was cut.
+
+    Only points some camera saw (camera >= 0) protect the surface near them; the floor's
+    are a guess, and those that fall in the cut go."""
+    vertices, faces = solid
+    grid = Grid(vertices.min(axis=0), vertices.max(axis=0), params.carve_voxel)
+    inside = pcu.triangle_soup_fast_winding_number(vertices, faces.astype(np.int64), grid.centres()) > 0.5
+    inside = inside.reshape(grid.shape)
+    free = seen_free(grid, scene["points"], scene["camera"], scene["viewpoints"], params.carve_margin)
+    free = grow(free, params.carve_reach, grid.step)
+    observed = points if camera is None else points[camera >= 0]
+    cut = carve(grid, inside, free, observed, params.carve_keep, params.carve_min_volume)
+    info = {"carved_m3": float(cut.sum() * grid.step**3), "rays": int((scene["camera"] >= 0).sum())}
+    if not cut.any():
+        return None
+    extra, extra_normals = boundary_samples(grid, inside & ~cut, cut, spacing)
+    index = grid.flat(points)
+    near_cut = grow(cut, grid.step, grid.step).ravel()
+    kept = (index < 0) | ~near_cut[np.maximum(index, 0)]
+    info["carve_points"] = len(extra)
+    info["points_dropped"] = int((~kept).sum())
+    augmented = np.vstack([points[kept], extra])
+    return (*poisson_of(augmented, np.vstack([normals[kept], extra_normals]), params), augmented, info)
 
 
 # Faces of a positively oriented tetrahedron (a, b, c, d), each wound to face away from
@@ -205,39 +278,76 @@ def rejection(metrics: dict, params: MeshParams, cloud_spacing: float) -> str | 
     return None
 
 
-def candidates(points: np.ndarray, params: MeshParams, camera=None, viewpoints=None):
-    """(method, setting, vertices, faces) for every reconstruction, in the configured order."""
+def candidates(points: np.ndarray, params: MeshParams, camera=None, viewpoints=None, scene=None, spacing=None):
+    """(method, setting, vertices, faces, support, info) for every reconstruction, in the
+    configured order; `support` is the point set the mesh should agree with (None: the
+    cloud), `info` what the method reports. A skipped method yields no faces and a reason."""
     tetrahedra = None
+    solid, normals = None, None
     for method in params.methods:
-        if method == "poisson":
-            yield "poisson", params.poisson_depth, *poisson(points, params, camera, viewpoints)
+        if method in ("poisson", "carved"):
+            if solid is None:
+                normals = np.asarray(outward_normals(points, params, camera, viewpoints).normals)
+                solid = poisson_of(points, normals, params)
+            if method == "poisson":
+                yield "poisson", params.poisson_depth, *solid, None, {}
+                continue
+            if scene is None:
+                yield "carved", params.poisson_depth, None, None, None, {"skipped": "no scene input with cameras"}
+                continue
+            cut = carved(points, normals, camera, solid, scene, params, spacing)
+            if cut is None:  # nothing seen through the solid: the Poisson solid itself
+                yield "carved", params.poisson_depth, *solid, None, {"carved_m3": 0.0}
+                continue
+            vertices, faces, support, info = cut
+            yield "carved", params.poisson_depth, vertices, faces, support, info
             continue
         if tetrahedra is None:
             tetrahedra = Delaunay(points).simplices
         for alpha in params.alphas:
-            yield "alpha", alpha, *alpha_shape(points, alpha, tetrahedra)
+            yield "alpha", alpha, *alpha_shape(points, alpha, tetrahedra), None, {}
 
 
-def cameras_of(cloud: dict, count: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+def cameras_of(cloud: dict, count: int, name: str = "camera") -> tuple[np.ndarray | None, np.ndarray | None]:
     """The per-point camera indices and the cameras' viewpoints, if the cloud has them."""
     if "camera" not in cloud or "viewpoints" not in cloud:
         return None, None
     camera = np.asarray(cloud["camera"], dtype=np.int64)
     viewpoints = np.asarray(cloud["viewpoints"], dtype=np.float64).reshape(-1, 3)
     if camera.shape != (count,) or camera.max(initial=-1) >= len(viewpoints) or camera.min(initial=0) < -1:
-        raise StageError(f"'camera' must be ({count},) indices into the {len(viewpoints)} viewpoints "
+        raise StageError(f"'{name}' must be ({count},) indices into the {len(viewpoints)} viewpoints "
                          f"or -1, got shape {camera.shape}, range [{camera.min(initial=0)}, {camera.max(initial=0)}]")
     return camera, viewpoints
 
 
-def mesh(cloud: dict, params: MeshParams, seed: int = 0) -> dict:
+def scene_of(scene: dict | None) -> dict | None:
+    """The scene cloud's points, cameras and viewpoints, or None where it cannot cast rays."""
+    if scene is None:
+        return None
+    points = points_of(scene).astype(np.float64)
+    camera, viewpoints = cameras_of(scene, len(points), name="scene camera")
+    if camera is None:
+        return None
+    return {"points": points, "camera": camera, "viewpoints": viewpoints}
+
+
+def mesh(cloud: dict, params: MeshParams, seed: int = 0, scene: dict | None = None) -> dict:
+    """Accepted reconstructions of the floored cloud, up to `alternatives`, in the order of
+    `methods`; the first is the state's mesh (`vertices`, `faces`), all are kept as
+    candidates (`candidate_*`, concatenated, `candidate_vertex_counts` and `_face_counts`
+    splitting them) for `choose`."""
     points = points_of(cloud).astype(np.float64)
     tree = cKDTree(points)  # one tree for the spacing and every attempt's agreement
     cloud_spacing = surface_spacing(points, tree=tree)
     camera, viewpoints = cameras_of(cloud, len(points)) if params.orient_by_camera else (None, None)
-    attempts = []
+    rays = scene_of(scene)
+    attempts, accepted = [], []
     try:
-        for method, setting, vertices, faces in candidates(points, params, camera, viewpoints):
+        for method, setting, vertices, faces, support, info in candidates(points, params, camera, viewpoints,
+                                                                          rays, cloud_spacing):
+            if faces is None:
+                attempts.append({"method": method, "setting": setting, "rejected": None, **info})
+                continue
             if len(faces) < 4:
                 attempts.append({"method": method, "setting": setting, "rejected": f"{len(faces)} faces"})
                 continue
@@ -245,15 +355,120 @@ def mesh(cloud: dict, params: MeshParams, seed: int = 0) -> dict:
             if volume < 0:
                 faces, volume = faces[:, ::-1], -volume
             # The same seed for every attempt, so an attempt's metrics don't depend on its place in the order.
-            metrics = assess(points, vertices, faces, params, np.random.default_rng(seed), tree, volume)
+            # A carved mesh's cut lies where no dough was seen: it agrees with the cut's boundary points.
+            agree = tree if support is None else cKDTree(support)
+            metrics = assess(points, vertices, faces, params, np.random.default_rng(seed), agree, volume)
             reason = rejection(metrics, params, cloud_spacing)
-            attempts.append({"method": method, "setting": setting, "rejected": reason})
+            attempts.append({"method": method, "setting": setting, "rejected": reason, **info,
+                             "volume_m3": volume})
             if reason is None:
-                attrs = {"points_in": len(points), "points_out": len(vertices), "method": method, "setting": setting,
-                         "normals": "camera" if camera is not None else "propagated",
-                         **metrics, "faces": len(faces), "cloud_spacing_mm": cloud_spacing * 1000, "attempts": attempts}
-                return {"vertices": vertices.astype(np.float32), "faces": faces.astype(np.int32), "attrs": attrs}
+                accepted.append((method, setting, vertices, faces, metrics, info))
+                if len(accepted) == params.alternatives:
+                    break
     except QhullError as error:
         raise StageError(f"Delaunay of {len(points)} points failed: {error}") from error
-    tried = "; ".join(f"{a['method']} {a['setting']}: {a['rejected']}" for a in attempts)
-    raise StageError(f"no reconstruction of {len(points)} points accepted ({tried})")
+    if not accepted:
+        tried = "; ".join(f"{a['method']} {a['setting']}: {a['rejected'] or a.get('skipped')}" for a in attempts)
+        raise StageError(f"no reconstruction of {len(points)} points accepted ({tried})")
+    method, setting, vertices, faces, metrics, info = accepted[0]
+    attrs = {"points_in": len(points), "points_out": len(vertices), "method": method, "setting": setting,
+             "normals": "camera" if camera is not None else "propagated",
+             **metrics, **info, "faces": len(faces), "cloud_spacing_mm": cloud_spacing * 1000, "attempts": attempts,
+             "candidates": [{"method": m, "setting": st, **mt, **inf} for m, st, _, _, mt, inf in accepted]}
+    return {"vertices": vertices.astype(np.float32), "faces": faces.astype(np.int32),
+            "candidate_vertices": np.concatenate([a[2] for a in accepted]).astype(np.float32),
+            "candidate_faces": np.concatenate([a[3] for a in accepted]).astype(np.int32),
+            "candidate_vertex_counts": np.array([len(a[2]) for a in accepted], dtype=np.int64),
+            "candidate_face_counts": np.array([len(a[3]) for a in accepted], dtype=np.int64),
+            "candidate_methods": np.array([a[0] for a in accepted], dtype="U16"),
+            "candidate_volumes": np.array([a[4]["volume_m3"] for a in accepted], dtype=np.float64),
+            "attrs": attrs}
+
+
+# --- the episode's volume ------------------------------------------------------------------
+
+class PriorParams(StageParams):
+    min_states: int = Field(
+        3, ge=2, description="the fewest states (the one judged included) that give a state a prior; fewer: none"
+    )
+
+
+def state_key(part: str) -> tuple:
+    state = part.split("/", 1)[-1]
+    return (0, int(state), "") if state.isdigit() else (1, 0, state)
+
+
+def volume_prior(mesh: dict, params: PriorParams, excluded: dict | None = None) -> dict:
+    """Episode level: each state's prior volume, the median of the volumes of the episode's
+    other states' meshes (Play-Doh keeps its volume through a squeeze; leaving the state
+    itself out keeps one wrong state from voting for itself). Reads only `mesh`'s attrs.
+    A failed state (in `excluded`) is simply not a voter; NaN where there are too few."""
+    volumes = {p: float(a["attrs"]["volume_m3"]) for p, a in mesh.items() if "volume_m3" in a.get("attrs", {})}
+    states = sorted(volumes, key=state_key)
+    values = np.array([volumes[p] for p in states], dtype=np.float64)
+    prior = np.full(len(states), np.nan)
+    if len(states) >= params.min_states:
+        for i in range(len(states)):
+            prior[i] = np.median(np.delete(values, i))
+    spread = float(values.max() / values.min() - 1) if len(values) else 0.0
+    attrs = {"states": len(states), "median_m3": float(np.median(values)) if len(values) else None,
+             "drift": spread, "excluded": sorted(p for parts in (excluded or {}).values() for p in parts)}
+    return {"states": np.array(states, dtype="U64"), "volume_m3": values, "prior_m3": prior, "attrs": attrs}
+
+
+class ChooseParams(StageParams):
+    tolerance: float = Field(
+        0.03, gt=0, description="a candidate agrees with the episode when |V / prior - 1| is at most this"
+    )
+
+
+def candidate_meshes(mesh: dict) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(method, vertices, faces) of each candidate `mesh` kept, in its order of preference."""
+    if "candidate_vertex_counts" not in mesh:  # a mesh artifact without candidates: itself
+        return [(str(mesh.get("attrs", {}).get("method", "mesh")), np.asarray(mesh["vertices"]),
+                 np.asarray(mesh["faces"]))]
+    vertex_end = np.cumsum(mesh["candidate_vertex_counts"])
+    face_end = np.cumsum(mesh["candidate_face_counts"])
+    out = []
+    for i, method in enumerate(mesh["candidate_methods"]):
+        v0 = vertex_end[i - 1] if i else 0
+        f0 = face_end[i - 1] if i else 0
+        out.append((str(method), np.asarray(mesh["candidate_vertices"][v0:vertex_end[i]]),
+                    np.asarray(mesh["candidate_faces"][f0:face_end[i]])))
+    return out
+
+
+def choose(mesh: dict, prior: dict, params: ChooseParams, partition: dict) -> dict:
+    """State level: the state's mesh among `mesh`'s candidates, preferring one whose volume
+    agrees with the episode's other states (`volume_prior`): the first, in `mesh`'s order,
+    within `tolerance` of the prior; if none is, the nearest (`agrees` false; qa flags what
+    still disagrees). Without a prior (too few states) the first. Attrs are the chosen
+    candidate's, as `mesh` gives them, with `prior_m3` and `prior_deviation`."""
+    target = f"{partition['episode']}/{partition['state']}"
+    states = [str(s) for s in np.asarray(prior["states"])]
+    if target not in states:
+        raise StageError(f"volume_prior of episode {partition['episode']} has no state {partition['state']} "
+                         f"(has {', '.join(states) or 'none'})")
+    expected = float(np.asarray(prior["prior_m3"])[states.index(target)])
+    attrs = dict(mesh.get("attrs", {}))
+    found = candidate_meshes(mesh)
+    described = attrs.pop("candidates", None) or [{"method": m} for m, _, _ in found]
+    volumes = [abs(signed_volume(np.asarray(v, np.float64), np.asarray(f, np.int64))) for _, v, f in found]
+    pick, agrees = 0, None
+    known = bool(np.isfinite(expected) and expected > 0)
+    if known:
+        deviation = [v / expected - 1 for v in volumes]
+        agreeing = [i for i, d in enumerate(deviation) if abs(d) <= params.tolerance]
+        pick = agreeing[0] if agreeing else int(np.argmin(np.abs(deviation)))
+        agrees = bool(agreeing)
+    method, vertices, faces = found[pick]
+    if pick < len(described):  # the top-level attrs are the first candidate's: swap in the chosen one's
+        for key in described[0]:
+            attrs.pop(key, None)
+        attrs.update(described[pick])
+    attrs.update({"method": method, "volume_m3": volumes[pick], "chosen": pick, "candidates_volume_m3": volumes,
+                  "prior_m3": expected if known else None,
+                  "prior_deviation": volumes[pick] / expected - 1 if known else None, "agrees": agrees,
+                  "points_out": len(vertices), "faces": len(faces)})
+    return {"vertices": np.asarray(vertices, dtype=np.float32), "faces": np.asarray(faces, dtype=np.int32),
+            "attrs": attrs}

@@ -3,7 +3,10 @@
 
 Checks (thesis 7.1.3: a human had to look at every mesh; these point at the ones to look at):
   volume     Play-Doh is incompressible: every state's mesh volume should match the
-             episode's median within `volume_tolerance`
+             episode's other states within `volume_tolerance`: the deviation from its
+             prior where the mesh stage reports one (`prior_deviation`, from the
+             `volume_prior` the mesh choice used), else from the episode's median.
+             The attrs carry the episode's drift, max/min - 1 of its volumes
   retention  a step kept fewer than `min_points` points
   calibration  a camera's ICP RMSE or correction above a limit (the session's calibrate)
   skew       a camera frame further than `max_skew` from its key-frame time
@@ -24,7 +27,8 @@ from doughbuild.stage import StageParams
 
 
 class QaParams(StageParams):
-    volume_tolerance: float = Field(0.10, gt=0, description="Allowed |V / median(V) - 1| per state.")
+    volume_tolerance: float = Field(
+        0.03, gt=0, description="Allowed |V / prior - 1| per state (prior: the mesh's, else the episode median).")
     min_points: int = Field(500, ge=0, description="Flag a step that keeps fewer points than this.")
     max_calibration_rmse_mm: float = Field(2.0, gt=0, description="Flag a camera whose ICP RMSE is above this.")
     max_correction_mm: float = Field(20.0, gt=0, description="Flag a camera whose calibrate correction exceeds this.")
@@ -47,10 +51,14 @@ def qa(mesh: dict, retention: dict, excluded: dict, params: QaParams, partition:
     if vols:
         med = float(np.median(list(vols.values())))
         for p, v in sorted(vols.items()):
-            dev = v / med - 1 if med > 0 else 0.0
+            prior = mesh[p]["attrs"].get("prior_m3")
+            if prior:
+                dev, against = v / prior - 1, f"the median of the episode's other states, {prior * 1e6:.1f} cm³"
+            else:
+                dev, against = (v / med - 1 if med > 0 else 0.0), f"the episode median {med * 1e6:.1f} cm³"
             if abs(dev) > params.volume_tolerance:
-                flag(p, "volume", f"mesh volume {v * 1e6:.1f} cm³ is {dev * 100:+.0f} % from the episode median "
-                                  f"{med * 1e6:.1f} cm³ (tolerance ±{params.volume_tolerance * 100:.0f} %)")
+                flag(p, "volume", f"mesh volume {v * 1e6:.1f} cm³ is {dev * 100:+.1f} % from {against} "
+                                  f"(tolerance ±{params.volume_tolerance * 100:g} %)")
     for p, a in sorted(mesh.items()):
         d = a["attrs"].get("cloud_to_mesh_p95_mm")
         if d is not None and d > params.max_mesh_distance_mm:
@@ -84,4 +92,5 @@ def qa(mesh: dict, retention: dict, excluded: dict, params: QaParams, partition:
     return {"volume_m3": np.array([vols[p] for p in states], dtype=np.float64),
             "volume_states": np.array(states, dtype="U64"),
             "attrs": {"flags": flags, "n_flags": len(flags),
+                      "volume_drift": float(max(vols.values()) / min(vols.values()) - 1) if vols else None,
                       "kinds": sorted({f["kind"] for f in flags}), "checks": sorted(checks)}}

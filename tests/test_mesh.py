@@ -116,3 +116,148 @@ def test_volume_of_a_mesh_with_a_small_hole_does_not_depend_on_where_it_sits():
     far = box.vertices + [0.5, 0.3, 0.1]  # where the dough sits in the robot base frame
     assert signed_volume(far, box.faces) == pytest.approx(signed_volume(box.vertices, box.faces), rel=1e-9)
     assert signed_volume(far, box.faces) == pytest.approx(0.06 * 0.04 * 0.02, rel=0.2)
+
+
+# --- carved: Poisson told what the cameras saw through ----------------------------------------
+
+# A squeezed dough's worst case in miniature: a 60 x 40 x 10 mm cap on a 40 x 30 x 10 mm stem,
+# standing on a platform at z = 0. No camera sees under the cap's overhang from above, so the
+# floor (the shadow, 4 mm inset) reaches beyond the stem and Poisson closes a wall down from the
+# cap's edge; two low cameras see the platform under the overhang, through that wall.
+STEM = trimesh.creation.box((0.04, 0.03, 0.01), trimesh.transformations.translation_matrix([0, 0, 0.005]))
+CAP = trimesh.creation.box((0.06, 0.04, 0.01), trimesh.transformations.translation_matrix([0, 0, 0.015]))
+MUSHROOM_VOLUME = STEM.volume + CAP.volume
+RIG = np.array([[0.0, 0.0, 0.35], [0.3, 0.0, 0.08], [-0.3, 0.0, 0.08], [0.0, 0.3, 0.08], [0.0, -0.3, 0.08],
+                [0.2, 0.2, 0.25], [-0.2, -0.2, 0.25]])
+
+
+def seen_scene(seed=0):
+    """The dough surface and the platform around it as the RIG cameras see them: each point kept
+    where some camera's ray reaches it first, labelled with the camera that sees it most squarely."""
+    rng = np.random.default_rng(seed)
+    solid = trimesh.util.concatenate([STEM, CAP])
+    points, faces = trimesh.sample.sample_surface(solid, 30000, seed=seed)
+    normals = solid.face_normals[faces]
+    # Drop the faces the two boxes share or stand on: the stem's top, the cap's bottom over the stem, z = 0.
+    hidden = (np.isclose(points[:, 2], 0.01) & (np.abs(points[:, 0]) < 0.02) & (np.abs(points[:, 1]) < 0.015)) \
+        | np.isclose(points[:, 2], 0.0)
+    points, normals = points[~hidden], normals[~hidden]
+    table = rng.uniform([-0.06, -0.05], [0.06, 0.05], size=(15000, 2))
+    table = table[~((np.abs(table[:, 0]) < 0.02) & (np.abs(table[:, 1]) < 0.015))]
+    points = np.vstack([points, np.column_stack([table, np.zeros(len(table))])])
+    normals = np.vstack([normals, np.tile([0.0, 0.0, 1.0], (len(table), 1))])
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(solid.vertices.astype(np.float32)), o3d.core.Tensor(solid.faces.astype(np.uint32)))
+    best = np.full(len(points), -1)
+    best_cos = np.zeros(len(points))
+    for c, eye in enumerate(RIG):
+        view = points - eye
+        length = np.linalg.norm(view, axis=1)
+        rays = np.hstack([np.tile(eye, (len(points), 1)), view / length[:, None]]).astype(np.float32)
+        blocked = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy() < length - 1e-5
+        cos = -np.einsum("ij,ij->i", view / length[:, None], normals)
+        better = ~blocked & (cos > 0.05) & (cos > best_cos)
+        best[better], best_cos[better] = c, cos[better]
+    seen = best >= 0
+    return points[seen].astype(np.float32), best[seen].astype(np.int16), ~np.isclose(points[seen, 2], 0.0)
+
+
+def mushroom_state():
+    from stages.floor import FloorParams, floor
+
+    points, camera, dough = seen_scene()
+    keep = fpsample.bucket_fps_kdline_sampling(points[dough], 4096, h=7, start_idx=0)
+    cloud = {"points": points[dough][keep], "camera": camera[dough][keep], "viewpoints": RIG.astype(np.float32)}
+    floored = floor(cloud, FloorParams(platform={"top_z": 0.0}))
+    scene = {"points": points, "camera": camera, "viewpoints": RIG.astype(np.float32)}
+    return floored, scene
+
+
+def test_carved_cuts_the_air_seen_under_an_overhang():
+    floored, scene = mushroom_state()
+    poisson_only = mesh(floored, MeshParams(methods=["poisson"]), seed=1)
+    out = mesh(floored, MeshParams(), seed=1, scene=scene)
+    a = out["attrs"]
+    assert a["method"] == "carved" and a["carved_m3"] > 1e-6 and a["carve_points"] > 0
+    poisson_error = poisson_only["attrs"]["volume_m3"] / MUSHROOM_VOLUME - 1
+    carved_error = a["volume_m3"] / MUSHROOM_VOLUME - 1
+    assert poisson_error > 0.05  # the wall under the overhang
+    assert abs(carved_error) < 0.03 and abs(carved_error) < poisson_error / 2
+    # Under the overhang, beside the stem: inside Poisson's mesh, outside the carved one.
+    probes = [[0.026, 0.0, 0.004], [-0.026, 0.0, 0.004]]
+    assert (winding_at(poisson_only, probes) > 0.5).all() and (winding_at(out, probes) < 0.5).all()
+    # Both are kept for the volume choice, the carved first.
+    assert list(out["candidate_methods"]) == ["carved", "poisson"] and [c["method"] for c in a["candidates"]] == \
+        ["carved", "poisson"]
+    assert out["candidate_vertex_counts"].sum() == len(out["candidate_vertices"])
+    again = mesh(floored, MeshParams(), seed=1, scene=scene)
+    assert all(again[k].tobytes() == out[k].tobytes() for k in out if k != "attrs") and again["attrs"] == a
+
+
+def test_carved_is_skipped_without_a_scene_and_poisson_comes_first():
+    floored, _ = mushroom_state()
+    out = mesh(floored, MeshParams(), seed=1)
+    assert out["attrs"]["method"] == "poisson"
+    assert out["attrs"]["attempts"][0] == {"method": "carved", "setting": 6, "rejected": None,
+                                           "skipped": "no scene input with cameras"}
+
+
+def test_the_volume_prior_leaves_each_state_out():
+    from stages.mesh import PriorParams, volume_prior
+
+    volumes = {"e/0": 100e-6, "e/1": 101e-6, "e/2": 130e-6, "e/10": 99e-6}
+    out = volume_prior({p: {"attrs": {"volume_m3": v}} for p, v in volumes.items()}, PriorParams())
+    assert list(out["states"]) == ["e/0", "e/1", "e/2", "e/10"]  # in state order
+    assert out["prior_m3"] == pytest.approx([101e-6, 100e-6, 100e-6, 101e-6])
+    assert out["attrs"]["drift"] == pytest.approx(130 / 99 - 1)
+    two = volume_prior({p: {"attrs": {"volume_m3": volumes[p]}} for p in ("e/0", "e/1")}, PriorParams())
+    assert np.isnan(two["prior_m3"]).all()  # too few states to tell
+
+
+def candidates_of(*volumes):
+    """A mesh artifact with one candidate per volume: cubes of those volumes, carved first."""
+    cubes = [trimesh.creation.box([v ** (1 / 3)] * 3) for v in volumes]
+    methods = ["carved", "poisson", "alpha"][: len(volumes)]
+    return {"vertices": cubes[0].vertices.astype(np.float32), "faces": cubes[0].faces.astype(np.int32),
+            "candidate_vertices": np.concatenate([c.vertices for c in cubes]).astype(np.float32),
+            "candidate_faces": np.concatenate([c.faces for c in cubes]).astype(np.int32),
+            "candidate_vertex_counts": np.array([len(c.vertices) for c in cubes]),
+            "candidate_face_counts": np.array([len(c.faces) for c in cubes]),
+            "candidate_methods": np.array(methods),
+            "attrs": {"method": "carved", "volume_m3": volumes[0], "carved_m3": 1e-6, "points_in": 10,
+                      "candidates": [{"method": m, "volume_m3": v, "cloud_to_mesh_p95_mm": i + 1.0,
+                                      **({"carved_m3": 1e-6} if m == "carved" else {})}
+                                     for i, (m, v) in enumerate(zip(methods, volumes))]}}
+
+
+PRIOR = {"states": np.array(["e/0", "e/1"]), "prior_m3": np.array([100e-6, np.nan])}
+
+
+def test_choose_prefers_the_first_candidate_that_agrees_with_the_episode():
+    from stages.mesh import ChooseParams, choose
+
+    params, state0 = ChooseParams(), {"episode": "e", "state": "0"}
+    first = choose(candidates_of(101e-6, 100e-6), PRIOR, params, state0)
+    assert first["attrs"]["chosen"] == 0 and first["attrs"]["agrees"] is True
+    # The carved one is 8 % off the other states, Poisson agrees: Poisson, with its own metrics.
+    second = choose(candidates_of(92e-6, 99e-6), PRIOR, params, state0)
+    a = second["attrs"]
+    assert a["chosen"] == 1 and a["method"] == "poisson" and a["agrees"] is True
+    assert a["volume_m3"] == pytest.approx(99e-6, rel=1e-5) and a["prior_deviation"] == pytest.approx(-0.01, abs=1e-5)
+    assert a["cloud_to_mesh_p95_mm"] == 2.0 and "carved_m3" not in a and a["points_in"] == 10
+    assert len(second["vertices"]) == 8 and second["faces"].dtype == np.int32
+    # None agrees: the nearest, and it says so (qa flags it).
+    neither = choose(candidates_of(92e-6, 120e-6), PRIOR, params, state0)["attrs"]
+    assert neither["chosen"] == 0 and neither["agrees"] is False
+    # No prior (too few states): the first.
+    alone = choose(candidates_of(92e-6, 99e-6), PRIOR, params, {"episode": "e", "state": "1"})["attrs"]
+    assert alone["chosen"] == 0 and alone["prior_m3"] is None and alone["agrees"] is None
+
+
+def test_choose_names_a_state_the_prior_lacks():
+    from stages.mesh import ChooseParams, choose
+
+    with pytest.raises(StageError, match=r"volume_prior of episode e has no state 7 \(has e/0, e/1\)"):
+        choose(candidates_of(1e-4), PRIOR, ChooseParams(), {"episode": "e", "state": "7"})

@@ -1,5 +1,7 @@
 """qa on attrs only: the checks each input enables, and a rig without calibrate or ingest."""
 
+import pytest
+
 from doughbuild.stageapi import describe
 from stages.qa import QaParams, qa
 
@@ -53,3 +55,14 @@ def test_the_engine_may_leave_calibrate_and_ingest_unwired():
     stage = describe("stages.qa:qa")
     assert stage.optional == {"calibrate", "ingest"}
     assert set(stage.inputs) == {"mesh", "retention", "calibrate", "ingest"}
+
+
+def test_volume_check_uses_the_mesh_choice_prior_and_reports_the_drift():
+    # As mesh_choice gives them: each state's deviation from the median of the episode's other states.
+    mesh = {"e1/0": a(volume_m3=100e-6, prior_m3=101e-6), "e1/1": a(volume_m3=101e-6, prior_m3=100.5e-6),
+            "e1/2": a(volume_m3=104.5e-6, prior_m3=100.5e-6), "e1/3": a(volume_m3=98e-6, prior_m3=None)}
+    retention = {p: a(points_in=2000, points_out=1900) for p in mesh}
+    out = qa(mesh=mesh, retention=retention, excluded={}, params=QaParams(), partition=PARTITION)
+    assert kinds(out) == [("volume", "e1/2")]  # +4.0 % > 3 %; e1/3 (no prior): -1.5 % from the median
+    assert "+4.0 % from the median of the episode's other states, 100.5 cm³" in out["attrs"]["flags"][0]["detail"]
+    assert out["attrs"]["volume_drift"] == pytest.approx(104.5 / 98 - 1)
