@@ -719,7 +719,7 @@ def demo(dir: Path = typer.Argument(Path("demo"), help="Demo folder (default ./d
     shutil.copyfile(template, target)
     try:
         publish(pipeline=dir / "pipeline.yaml", name="dough", stage="publish", out=None, jobs=jobs,
-                scheduler="processes", json_out=False, quiet=False, no_wait=False, allow_partial=False)
+                scheduler="processes", json_out=False, quiet=False, no_wait=False, allow_partial=False, store=None)
     finally:
         p = dir / "pipeline.yaml"
         typer.echo(f"next: doughbuild status -p {p} | doughbuild report -p {p} --out {dir / 'report'} | "

@@ -22,6 +22,8 @@ class Project:
 
     def __init__(self, pipeline_path: Path, episodes: str | None = None, sets: list[str] | None = None,
                  store: str | None = None):
+        if store is not None and not isinstance(store, str):  # e.g. a typer default passed on by a caller
+            raise TypeError(f"store must be a path or URL string, got {type(store).__name__}")
         self.pipeline = load(pipeline_path)
         self.store = Store(store or self.pipeline.store_path)
         self.statcache = StatCache(self.statcache_path())
