@@ -62,13 +62,17 @@ def main() -> None:
         ceiling = parallel_ceiling(args.demo / "artifacts" / "store.zarr")
         eff = t1 / t2 / ceiling
         over = 100 * (td / t2 - 1)
+        # How full the runner kept its 2 slots: the units' own seconds over wall x 2. Unlike the
+        # speedup, it does not fall when other work on the machine slows every unit alike.
+        busy = r2.get("unit_seconds", 0.0) / (2 * r2["seconds"]) if r2.get("seconds") else float("nan")
         print(f"demo ({r1['built']} units): -j 1 {t1:.1f} s, -j 2 {t2:.1f} s: speedup {t1 / t2:.2f}x")
         print(f"  ceiling, no engine: the mesh stage over the demo's states in 1 process, then in 2 at once: "
               f"throughput x{ceiling:.2f}; speedup / ceiling {eff:.2f} (target >= 0.90: {'PASS' if eff >= 0.9 else 'FAIL'})")
+        print(f"  -j 2 slot occupancy: the units' own seconds / (build seconds x 2) = {busy:.2f}")
         print(f"distributed local-cluster:2 {td:.1f} s: {over:+.1f} % over -j 2 processes "
               f"(target <= +5 %: {'PASS' if over <= 5 else 'FAIL'})")
         figures.update(j1_s=round(t1, 2), j2_s=round(t2, 2), speedup=round(t1 / t2, 2), ceiling=round(ceiling, 2),
-                       efficiency=round(eff, 3), distributed_s=round(td, 2), distributed_overhead_pct=round(over, 1))
+                       efficiency=round(eff, 3), occupancy_j2=round(busy, 3), distributed_s=round(td, 2), distributed_overhead_pct=round(over, 1))
 
     if args.scale_episodes > 0:
         figures.update(scale(args.scale_episodes, args.scale_dir))

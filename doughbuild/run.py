@@ -227,6 +227,7 @@ class BuildResult:
     skipped: list[Decision] = field(default_factory=list)
     fresh: int = 0
     seconds: float = 0.0
+    unit_seconds: float = 0.0   # the units' own time, summed: over seconds × workers, how full the slots were
 
     @property
     def committed(self) -> int:
@@ -235,6 +236,7 @@ class BuildResult:
     def to_json(self) -> dict:
         return {"built": len(self.built), "restored": len(self.restored), "failed": len(self.failed),
                 "skipped": len(self.skipped), "fresh": self.fresh, "seconds": round(self.seconds, 3),
+                "unit_seconds": round(self.unit_seconds, 3),
                 "failures": [{"stage": d.stage, "partition": d.partition, "error": err} for d, err in self.failed]}
 
 
@@ -457,6 +459,7 @@ class _Build:
                                      partitions=result.get("partitions"), flags=result.get("flags"),
                                      error=result.get("error"), seconds=result.get("seconds", 0.0)))
         d.status = "fresh" if ok else "failed"
+        self.res.unit_seconds += result.get("seconds", 0.0)
         (self.res.built.append(d) if ok else self.res.failed.append((d, result.get("error", "?"))))
         self.rep.unit_done(d, result)
         self.finalize(d)
