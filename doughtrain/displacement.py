@@ -44,7 +44,9 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import nn
 
 from . import ops
@@ -80,6 +82,26 @@ class DisplacementConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+@torch.no_grad()
+def knn_active(q: torch.Tensor, mask: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B,M,3), (B,M) -> (B,M,k) indices of each point's k nearest other active points
+    (scipy cKDTree) and their validity; missing neighbours point at the point itself."""
+    B, M, _ = q.shape
+    idx = torch.arange(M, device=q.device).expand(B, M)[..., None].repeat(1, 1, k)
+    valid = torch.zeros(B, M, k, dtype=torch.bool, device=q.device)
+    qn, mn = q.detach().cpu().numpy(), mask.cpu().numpy()
+    for b in range(B):
+        act = np.flatnonzero(mn[b])
+        kk = min(k, len(act) - 1)
+        if kk <= 0:
+            continue
+        _, j = cKDTree(qn[b, act]).query(qn[b, act], k=kk + 1)
+        rows = torch.from_numpy(act).to(q.device)
+        idx[b, rows, :kk] = torch.from_numpy(act[j[:, 1:]]).to(q.device)
+        valid[b, rows, :kk] = True
+    return idx, valid
 
 
 class MLPBackbone(nn.Module):
@@ -181,16 +203,12 @@ class DisplacementModel(nn.Module):
         B = len(q)
         qa = ops.gather(q, idx)
         h = ops.gather(points[..., 2:3], idx)                                # height in the base frame
-        big = torch.finfo(q.dtype).max / 4
-        d2 = ops.square_distance(qa, qa).masked_fill(~mask[:, None, :], big)
-        k = min(self.cfg.knn + 1, qa.shape[1])
-        nd, nbr = d2.topk(k, dim=-1, largest=False, sorted=True)
-        nbr, nd = nbr[..., 1:] if k > 1 else nbr, nd[..., 1:] if k > 1 else nd
-        valid = (nd < big / 2).float()
-        denom = valid.sum(-1, keepdim=True).clamp_min(1)
-        local = ((ops.gather(qa, nbr) - qa[:, :, None]) * valid[..., None]).sum(2) / denom
-        spread = (nd.clamp_max(1.0).sqrt() * valid).sum(-1, keepdim=True) / denom
-        nbr = torch.where(valid.bool(), nbr, torch.arange(qa.shape[1], device=q.device)[None, :, None])
+        nbr, valid = knn_active(qa, mask, self.cfg.knn)
+        rel = ops.gather(qa, nbr) - qa[:, :, None]
+        w = valid.to(qa.dtype)
+        denom = w.sum(-1, keepdim=True).clamp_min(1)
+        local = (rel * w[..., None]).sum(2) / denom
+        spread = (rel.pow(2).sum(-1).clamp_min(1e-12).sqrt() * w).sum(-1, keepdim=True) / denom
         if self.cfg.action_input:
             g = self.gripper
             w_open, w_min = widths(action)

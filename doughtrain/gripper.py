@@ -78,6 +78,12 @@ class Gripper:
 # ------------------------------------------------------------------------------- frames
 
 
+def _sqrt(x: torch.Tensor) -> torch.Tensor:
+    """sqrt with a finite gradient at 0 (the distances below are exactly 0 inside)."""
+    pos = x > 0
+    return torch.where(pos, torch.sqrt(torch.where(pos, x, torch.ones_like(x))), torch.zeros_like(x))
+
+
 def tcp_frame(action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(B,11) -> R (B,3,3) with columns TCP x, y, z in the base frame, and t (B,3).
 
@@ -120,9 +126,9 @@ def swept_distance(q: torch.Tensor, w_open: torch.Tensor, w_min: torch.Tensor, g
     along z to the slab [z_top, z_tip]."""
     lo, hi = _axis_range(w_open, w_min, g)
     x, ay, z = q[..., 0], q[..., 1].abs(), q[..., 2]
-    d_xy = (torch.sqrt(x * x + (ay - ay.clamp(lo, hi)) ** 2) - g.finger_radius).clamp_min(0)
+    d_xy = (_sqrt(x * x + (ay - ay.clamp(lo, hi)) ** 2) - g.finger_radius).clamp_min(0)
     d_z = torch.maximum(z - g.z_tip, g.z_top - z).clamp_min(0)
-    return torch.sqrt(d_xy * d_xy + d_z * d_z)
+    return _sqrt(d_xy * d_xy + d_z * d_z)
 
 
 def in_swept(q, w_open, w_min, g: Gripper) -> torch.Tensor:
@@ -132,10 +138,10 @@ def in_swept(q, w_open, w_min, g: Gripper) -> torch.Tensor:
 def finger_signed_distance(q: torch.Tensor, w: torch.Tensor, g: Gripper) -> torch.Tensor:
     """(B,N) signed distance to the nearer of the two fingers at width w (negative inside)."""
     axis = (w / 2 + g.finger_radius)[:, None]
-    radial = torch.sqrt(q[..., 0] ** 2 + (q[..., 1].abs() - axis) ** 2) - g.finger_radius
+    radial = _sqrt(q[..., 0] ** 2 + (q[..., 1].abs() - axis) ** 2) - g.finger_radius
     along = torch.maximum(q[..., 2] - g.z_tip, g.z_top - q[..., 2])
     out = torch.stack([radial, along], -1)
-    outside = out.clamp_min(0).norm(dim=-1)
+    outside = _sqrt(out.clamp_min(0).pow(2).sum(-1))
     return torch.where((out <= 0).all(-1), out.max(-1).values, outside)
 
 
@@ -147,7 +153,7 @@ def push_prior_tcp(q: torch.Tensor, w_open: torch.Tensor, w_min: torch.Tensor, g
     lo, _ = _axis_range(w_open, w_min, g)
     inside = in_swept(q, w_open, w_min, g)
     x = q[..., 0].clamp(-r, r)
-    surface = lo - torch.sqrt((r * r - x * x).clamp_min(0))          # |y| of the closed finger's inner face
+    surface = lo - _sqrt(r * r - x * x)                             # |y| of the closed finger's inner face
     y = torch.where(inside, torch.sign(q[..., 1]) * surface, q[..., 1])
     return torch.stack([q[..., 0], y, q[..., 2]], -1)
 

@@ -142,12 +142,13 @@ def emd_assignment(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(B,N,3), (B,N,3) -> (B,N): the index into b matched to each point of a by the exact
     optimal assignment for squared distances (scipy's linear_sum_assignment, CPU)."""
     from scipy.optimize import linear_sum_assignment
+    from scipy.spatial.distance import cdist
     if a.shape != b.shape:
         raise ValueError(f"EMD needs clouds of one size, got {tuple(a.shape)} and {tuple(b.shape)}")
-    d = square_distance(a.detach().double(), b.detach().double()).cpu().numpy()
+    a_np, b_np = a.detach().cpu().double().numpy(), b.detach().cpu().double().numpy()
     out = np.empty(a.shape[:2], dtype=np.int64)
-    for i in range(len(d)):
-        rows, cols = linear_sum_assignment(d[i])
+    for i in range(len(a_np)):
+        rows, cols = linear_sum_assignment(cdist(a_np[i], b_np[i], "sqeuclidean"))
         out[i, rows] = cols
     return torch.from_numpy(out).to(a.device)
 

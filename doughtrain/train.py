@@ -75,6 +75,8 @@ class TrainConfig:
     input_noise_m: float = _opt(0.0, "displacement: Gaussian noise (std, metres) on the first input state")
     emd_weight: float = _opt(0.0, "displacement: weight of the EMD term beside the Chamfer")
     emd_points: int = _opt(512, "displacement: points per cloud in the EMD term's matching")
+    clip_grad: float = _opt(0.0, "clip the gradient's norm to this (0: off); steps with a non-finite loss or "
+                                 "gradient are skipped either way (counted in history.json)")
     threads: int = _opt(0, "torch CPU threads while training (0: torch's default, one per core); small "
                            "models run faster on one thread, most of all on a busy machine")
 
@@ -85,7 +87,7 @@ MODEL_DEFAULTS: dict[str, dict] = {
     # the CPU quick setting: ~2-3 min on 2 cores for a few hundred transitions
     "displacement": {"steps": 600, "batch_size": 8, "lr": 2e-3, "lr_schedule": "cosine", "eval_every": 50,
                      "horizon": 2, "input_noise_m": 0.0005, "emd_weight": 0.5, "emd_points": 512,
-                     "threads": 1},
+                     "clip_grad": 1.0, "threads": 1},
 }
 
 
@@ -319,8 +321,15 @@ def _loop(run_dir, model, objective, cfg, meta, opt, history, start, best, last,
             group["lr"] = _lr_at(cfg, step)
         loss = objective.train_loss(step_generator(cfg.seed, step))
         opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        if torch.isfinite(loss):
+            loss.backward()
+        grads = [p.grad for p in model.parameters() if p.grad is not None]
+        if grads and all(torch.isfinite(g).all() for g in grads):
+            if cfg.clip_grad > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip_grad)
+            opt.step()
+        else:
+            history["skipped"] = history.get("skipped", []) + [step + 1]
         history["train"].append([step + 1, loss.item()])
         bar.set_postfix(loss=f"{loss.item():.4g}")
         if (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.steps:
