@@ -116,17 +116,33 @@ stages:
     inputs: {cloud: fps_mesh#arrays}
     params: {platform: *platform}
   mesh:
+    # Poisson with the air the cameras saw through cut out (method `carved`): the scene is crop's
+    # cloud, platform and table included, each point with its camera. Every accepted candidate
+    # (carved, then Poisson) is kept for mesh_choice.
     function: stages.mesh:mesh
     view: {kind: mesh}
     partition: state
     states_from: keyframes
-    inputs: {cloud: floor#arrays}
+    inputs: {cloud: floor#arrays, scene: crop#arrays}
+  volume_prior:
+    # Play-Doh keeps its volume through a squeeze: per state, the median of the episode's other
+    # states' mesh volumes (reads mesh's metrics only).
+    function: stages.mesh:volume_prior
+    partition: episode
+    inputs: {mesh: mesh#attrs}
+  mesh_choice:
+    # The state's mesh: the first candidate within 3 % of its prior, else the nearest (qa flags it).
+    function: stages.mesh:choose
+    view: {kind: mesh}
+    partition: state
+    states_from: keyframes
+    inputs: {mesh: mesh, prior: volume_prior#arrays}
   inside_sample:
     function: stages.inside_sample:inside_sample
     view: {kind: cloud}
     partition: state
     states_from: keyframes
-    inputs: {mesh: mesh#arrays}
+    inputs: {mesh: mesh_choice#arrays}
   refine:
     function: stages.refine:refine
     view: {kind: cloud}
@@ -143,7 +159,7 @@ stages:
     # Quality flags per episode; reads only the metrics of its inputs (#attrs).
     function: stages.qa:qa
     partition: episode
-    inputs: {mesh: mesh#attrs, ingest: ingest#attrs, retention: outliers#attrs, calibrate: calibrate#attrs}
+    inputs: {mesh: mesh_choice#attrs, ingest: ingest#attrs, retention: outliers#attrs, calibrate: calibrate#attrs}
   publish:
     function: stages.publish:publish
     partition: dataset

@@ -160,7 +160,8 @@ def test_a_code_edit_rebuilds_only_that_stage_and_publishes_nothing_new(demo_dir
 
 
 def test_review_set_reject_and_injected_defect(demo_dir):
-    """A per-state review --set rebuilds only that state's downstream; an injected volume
+    """A per-state review --set rebuilds only that state's downstream (and, through the
+    episode's volume prior, at most the other states' mesh choice and below); an injected volume
     defect (a crop that cuts the dough in half) is flagged by qa; a rejection drops the state."""
     reviews = demo_dir / "reviews.yaml"
     assert not reviews.exists()
@@ -176,8 +177,12 @@ def test_review_set_reject_and_injected_defect(demo_dir):
         downstream = ["crop", "hsv_mask", "outliers", "fps_shell", "floor", "mesh", "inside_sample", "refine",
                       "fps_volume"]
         assert {(s, "s00_e001/2") for s in downstream} <= stale
-        assert {p for _, p in stale} <= {"s00_e001/2", "s00_e001", "all"}
-        assert {s for s, p in stale if p == "s00_e001"} <= {"qa"}
+        # The episode's volume prior reads every state's mesh: the other states' choice of mesh
+        # (and what reads it) may change, nothing of theirs before it; no other episode.
+        others = {(s, p) for s, p in stale if p.startswith("s00_e001/") and p != "s00_e001/2"}
+        assert {s for s, _ in others} <= {"mesh_choice", "inside_sample", "refine", "fps_volume"}
+        assert {p for _, p in stale} - {p for _, p in others} <= {"s00_e001/2", "s00_e001", "all"}
+        assert {s for s, p in stale if p == "s00_e001"} <= {"qa", "volume_prior"}
         cli(demo_dir, "build", "-q", "-j", "2")
         st = json.loads(cli(demo_dir, "status", "--json").stdout)
         hits = [f for f in st["flags"] if f["target"] == "s00_e001/2"]

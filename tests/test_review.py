@@ -112,7 +112,10 @@ def test_readme_review_set_example_on_the_demo(demo_dir):
         key = args[1].split("=")[0]
         stage = key.split(".")[0]
         assert stale.get((stage, "s00_e000/1")) == "override"
-        assert {part for _, part in stale} <= {"s00_e000/1", "s00_e000", "all"}
+        # other states only through the episode's volume prior: their mesh choice and below
+        others = {(s, part) for s, part in stale if part.startswith("s00_e000/") and part != "s00_e000/1"}
+        assert {s for s, _ in others} <= {"mesh_choice", "inside_sample", "refine", "fps_volume"}
+        assert {part for _, part in stale} - {part for _, part in others} <= {"s00_e000/1", "s00_e000", "all"}
         listed = cli("review", "--list", *p).stdout
         assert "s00_e000/1" in listed and key in listed
         out = cli("review", "s00_e000/1", "--unset", key, *p)
