@@ -124,6 +124,9 @@ RACER = """
         print(json.dumps({"round": 1, "won": False}), flush=True)
     else:
         print(json.dumps({"round": 1, "won": True}), flush=True)
+        # Alive (heartbeating) while the others try, even late on a loaded machine: a dead holder
+        # on this host is taken over at once, which is not what round 1 tests.
+        time.sleep(max(0.0, t1 + 2.0 - time.time()))
         os._exit(0)   # a build killed while it held the lease: never released, no more heartbeats
     time.sleep(max(0.0, t2 - time.time()))
     # another machine each (so no pid check): only the expiry, by the server's clock, frees it
@@ -135,7 +138,7 @@ RACER = """
 def test_two_builds_racing_for_the_lease_from_processes_only_one_wins(url):
     Store(url)
     t1 = time.time() + 2.5  # after every racer has imported doughbuild
-    t2 = t1 + 3.5           # after the winner's 1 s lease has expired (Last-Modified + ttl + 1 s, whole seconds)
+    t2 = t1 + 2.0 + 3.5     # after the winner died and its 1 s lease expired (Last-Modified + ttl + 1 s, whole seconds)
     procs = [python(RACER, url, t1, t2, i) for i in range(4)]
     results = []
     for p in procs:
