@@ -180,6 +180,8 @@ def evaluate(
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="result JSON (default: RUN/metrics.json of the first run)"),
     emd: bool = typer.Option(True, "--emd/--no-emd", help="exact EMD per transition (~30 ms each)"),
     floor_states: int = typer.Option(256, help="at most this many P_t+1 states for the resampling floor"),
+    split: str = typer.Option("test", help="test; or val / train (the first run's validation or training "
+                              "episodes: for model development without looking at test)"),
     json_out: bool = typer.Option(False, "--json", help="print the result as JSON"),
     device: str = typer.Option("auto"),
 ):
@@ -188,7 +190,7 @@ def evaluate(
     from .evaluate import evaluate as run_evaluate
     from .evaluate import format_table
     result = run_evaluate(runs, dataset, Which(checkpoint).value, device, ground_truth, floor_states, emd,
-                          save_predictions, out, progress=not json_out)
+                          save_predictions, out, progress=not json_out, split=split)
     if json_out:
         typer.echo(json.dumps({k: v for k, v in result.items() if k != "per_transition"}))
     else:

@@ -28,8 +28,9 @@ moves no material farther than 25 mm from the swept volume, and on real dough th
 field is resampling noise that no prediction can remove.
 
 Backbones (one config each, in BACKBONES):
-  mlp    a shared per-point MLP, global max pooling over the active points, a head on
-         [point, pooled] (PointNet segmentation style)
+  mlp    a shared per-point MLP, max pooling over the active points (all of them, and
+         those on each finger's side), a head on [point, pooled] (PointNet segmentation
+         style)
   graph  the same, with message passing before the pooling: EdgeConv rounds over a kNN
          graph of the active dough points (relative positions as edge features) and
          dough <- finger edges from each point to its nearest finger particles on the
@@ -64,13 +65,14 @@ class DisplacementConfig:
     hidden: int = 64                    # width of every layer
     depth: int = 2                      # Linear layers of the point encoder and of the head
     action_input: bool = True           # False: the no-action control
-    active_radius_m: float = 0.025      # points farther from the swept volume keep Δ = 0
-    max_active: int = 640               # at most this many points move (nearest to the swept volume first)
-    knn: int = 12                       # neighbours of the local-geometry features and the graph
-    finger_knn: int = 8                 # graph: finger particles per point
+    active_radius_m: float = 0.015      # points farther from the swept volume keep Δ = 0
+    max_active: int = 512               # at most this many points move (nearest to the swept volume first)
+    knn: int = 8                        # neighbours of the local-geometry features and the graph
+    finger_knn: int = 6                 # graph: finger particles per point
     rounds: int = 2                     # graph: message-passing rounds
     finger_fractions: tuple[float, ...] = (0.0, 0.5, 1.0)   # graph: finger particles open .. closed
     symmetrise: bool = True             # average over the four x/y sign flips (exact equivariance)
+    side_pool: bool = True              # also pool each finger's side (TCP y > 0, y < 0) separately
     # Filled by fit_dynamics from the dataset (the model works in the normaliser's units):
     gripper_m: dict = field(default_factory=lambda: {"finger_radius": 0.009, "z_top": -0.045, "z_tip": 0.010})
     scale: float = 1.0                  # metres per normalised unit
@@ -126,11 +128,11 @@ class EdgeRound(nn.Module):
         self.rel = nn.Linear(extra, h, bias=False)
         self.update = mlp(2 * h, h, h)
 
-    def forward(self, e, rel, e_other, idx, valid):
-        """e (B,M,h); rel (B,M,k,3); e_other (B,K,h) the senders, idx (B,M,k) into them."""
+    def forward(self, e, rel, e_other, idx):
+        """e (B,M,h); rel (B,M,k,3); e_other (B,K,h) the senders, idx (B,M,k) into them.
+        A missing neighbour is the point itself (a self-loop, harmless under the max)."""
         m = self.own(e)[:, :, None] + ops.gather(self.other(e_other), idx) + self.rel(rel)
-        m = torch.relu(m).masked_fill(~valid[..., None], 0.0).max(2).values
-        return e + self.update(torch.cat([e, m], -1))
+        return e + self.update(torch.cat([e, torch.relu(m).max(2).values], -1))
 
 
 class GraphBackbone(nn.Module):
@@ -144,18 +146,22 @@ class GraphBackbone(nn.Module):
         self.finger = nn.ModuleList([EdgeRound(h, 3) for _ in range(cfg.rounds)]) if cfg.action_input else None
 
     def forward(self, e, q, mask, nbr, fingers):
-        valid = ops.gather(mask[..., None], nbr)[..., 0]
         rel = ops.gather(q, nbr) - q[:, :, None]
         for i, layer in enumerate(self.dough):
-            e = layer(e, rel, e, nbr, valid)
+            e = layer(e, rel, e, nbr)
             if fingers is not None:
                 f_pos, f_frac, f_idx = fingers                  # (B,F,3), (B,F,1), (B,M,kf)
                 f_rel = ops.gather(f_pos, f_idx) - q[:, :, None]
-                e = self.finger[i](e, f_rel, self.finger_embed(f_frac), f_idx, torch.ones_like(f_idx, dtype=torch.bool))
+                e = self.finger[i](e, f_rel, self.finger_embed(f_frac), f_idx)
         return e
 
 
 BACKBONES = {"mlp": MLPBackbone, "graph": GraphBackbone}
+
+
+def _masked_max(e: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B,M,h) max over the points where mask (B,M) holds; 0 where none does."""
+    return e.masked_fill(~mask[..., None], float("-inf")).max(1).values.nan_to_num(0.0, neginf=0.0)
 
 
 class DisplacementModel(nn.Module):
@@ -166,7 +172,7 @@ class DisplacementModel(nn.Module):
         n_in = 3 * N_VEC + N_SCALAR + 3 * N_GVEC + N_GSCALAR
         self.encoder = mlp(n_in, *([h] * cfg.depth), last_relu=True)
         self.backbone = BACKBONES[cfg.backbone](cfg)
-        self.head = mlp(2 * h, *([h] * (cfg.depth - 1)), 3)
+        self.head = mlp((4 if cfg.side_pool else 2) * h, *([h] * (cfg.depth - 1)), 3)
         last = self.head[-1]
         nn.init.zeros_(last.weight)
         nn.init.zeros_(last.bias)
@@ -260,8 +266,12 @@ class DisplacementModel(nn.Module):
             f = (rep(f_pos) * s_b[:, None, :], rep(f_frac), rep(f_idx))
         e = self.encoder(x)
         e = self.backbone(e, v[:, :, 0], m, rep(nbr), f)
-        pooled = e.masked_fill(~m[..., None], float("-inf")).max(1).values.nan_to_num(0.0, neginf=0.0)
-        out = self.head(torch.cat([e, pooled[:, None].expand(-1, M, -1)], -1)) * s_b[:, None, :]
+        pools = [m]
+        if self.cfg.side_pool:                            # the finger at +y and the one at -y (in this flip)
+            y = v[:, :, 0, 1]
+            pools += [m & (y > 0), m & (y < 0)]
+        pooled = [_masked_max(e, p) for p in pools]
+        out = self.head(torch.cat([e] + [p[:, None].expand(-1, M, -1) for p in pooled], -1)) * s_b[:, None, :]
         return out.view(B, G, M, 3).mean(1)
 
     def forward(self, points, action):

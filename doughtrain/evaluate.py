@@ -42,7 +42,7 @@ from tqdm.auto import tqdm
 from . import metrics as M
 from . import ops, plots
 from .checkpoint import TrainedModel, load_model, read_json, write_json
-from .data import PublishedDataset, TrainingData, fit_normaliser, load_dataset
+from .data import PublishedDataset, TrainingData, fit_normaliser, load_dataset, row_splits
 from .errors import RunError
 from .gripper import push_prior, swept_distance, tcp_frame, to_tcp, widths
 from .train import chain_lengths, resolve_device
@@ -51,8 +51,7 @@ CONVENTION = ("Chamfer = mean_a min_b |a-b|^2 + mean_b min_a |a-b|^2 (sum of bot
               "squared distances); cd in normalised units, cd_mm2 after de-normalisation, "
               "cd_rms_mm = sqrt(cd_mm2 / 2)")
 LOCAL_RADIUS_M = 0.010
-ALPHA_SPACINGS = 2.5           # alpha-shape radius, in median nearest-neighbour spacings of the training clouds
-IOU_SAMPLES = 5000            # Monte-Carlo samples per IoU (standard error ~1 % per transition)
+VOXEL_M = 0.0015               # grid of the volume and IoU figures
 
 
 def summarise(cd_norm: np.ndarray, normaliser) -> dict:
@@ -133,22 +132,28 @@ def _push_m(points: np.ndarray, actions: np.ndarray, gripper) -> np.ndarray:
 
 
 class ShapeScorer:
-    """Volume and IoU against the simulator's ground truth, for one dataset and cloud."""
+    """Volume and IoU against the simulator's ground truth, for one dataset and cloud
+    (metrics.BallShape on a VOXEL_M grid per transition)."""
 
-    def __init__(self, ds: PublishedDataset, cloud: str, folder, max_calibration: int = 48, seed: int = 0):
+    def __init__(self, ds: PublishedDataset, cloud: str, folder, max_calibration: int = 48):
         self.ds, self.gt = ds, M.GroundTruth(folder)
-        clouds = ds.clouds(cloud)
+        clouds = ds.clouds(cloud).astype(np.float64)
         train = ds.states("train")
         pick = train[np.linspace(0, len(train) - 1, min(max_calibration, len(train))).round().astype(int)]
-        self.alpha = ALPHA_SPACINGS * M.median_spacing(clouds[pick[:16]])
-        ratios = [self.true_volume(i) / M.AlphaShape(clouds[i], self.alpha).volume for i in pick]
+        self.spacing = M.median_spacing(clouds[pick[:16]])
+        self.radius = 0.5 * self.spacing
+        ratios = []
+        for i in pick:
+            grid = self._grid([clouds[i]])
+            ratios.append(self.true_volume(i) / (M.ball_shape(clouds[i], self.spacing, grid).sum() * VOXEL_M ** 3))
         self.factor = float(np.median(ratios))
-        self.calibration = {"alpha_m": self.alpha, "volume_factor": self.factor, "states": len(pick),
-                            "factor_iqr": [float(np.quantile(ratios, 0.25)), float(np.quantile(ratios, 0.75))],
-                            "rule": f"alpha = {ALPHA_SPACINGS} x the median nearest-neighbour spacing of training "
-                                    "clouds; volume = factor x alpha-shape volume, factor = median over training "
-                                    "states of true volume / alpha-shape volume of the measured cloud"}
-        self.rng = np.random.default_rng(seed)
+        self.calibration = {"ball_radius_m": self.radius, "spacing_m": self.spacing, "voxel_m": VOXEL_M, "volume_factor": self.factor,
+                            "states": len(pick), "factor_iqr": [float(np.quantile(ratios, 0.25)),
+                                                                float(np.quantile(ratios, 0.75))],
+                            "rule": "balls of radius 0.5 x the median nearest-neighbour spacing of training "
+                                    f"clouds, closed and hole-filled on a {VOXEL_M * 1000:g} mm grid; volume = "
+                                    "factor x voxel volume, factor = median over training states of the true volume "
+                                    "over that of the measured cloud"}
 
     def _key(self, i: int) -> tuple[str, int]:
         return str(self.ds.episode_name[self.ds.episode_of_state[i]]), int(self.ds.state_index[i])
@@ -156,17 +161,20 @@ class ShapeScorer:
     def true_volume(self, i: int) -> float:
         return self.gt.volume(*self._key(i))
 
-    def queries(self, i: int, clouds: list[np.ndarray]):
-        """Uniform query points over the true mesh's and the clouds' box, and the truth's inside flags."""
-        v, f = self.gt.mesh(*self._key(i))
-        allp = np.concatenate([v] + clouds)
-        lo, hi = allp.min(0) - 0.003, allp.max(0) + 0.003
-        q = self.rng.uniform(lo, hi, (IOU_SAMPLES, 3))
-        return q, M.mesh_contains(v, f, q)
+    def _grid(self, clouds: list[np.ndarray], extra=None) -> M.Grid:
+        allp = np.concatenate(clouds + ([extra] if extra is not None else []))
+        pad = self.radius + 3 * VOXEL_M
+        return M.Grid(allp.min(0) - pad, allp.max(0) + pad, VOXEL_M)
 
-    def score(self, cloud: np.ndarray, true_volume: float, q, inside) -> tuple[float, float]:
-        shape = M.AlphaShape(cloud, self.alpha)
-        return self.factor * shape.volume / true_volume - 1.0, M.iou(shape, inside, q)
+    def truth(self, i: int, clouds: list[np.ndarray]):
+        """The grid over the true mesh and the clouds, and the true mesh's occupancy on it."""
+        v, f = self.gt.mesh(*self._key(i))
+        grid = self._grid(clouds, v)
+        return grid, M.mesh_contains(v, f, grid.centres()).reshape(grid.shape)
+
+    def score(self, cloud: np.ndarray, true_volume: float, grid, inside) -> tuple[float, float]:
+        occ = M.ball_shape(cloud, self.spacing, grid)
+        return self.factor * occ.sum() * VOXEL_M ** 3 / true_volume - 1.0, M.voxel_iou(occ, inside)
 
 
 def _open_runs(runs, which: str, device: str):
@@ -200,10 +208,23 @@ def _selection_warning(tm: TrainedModel, run_dir: Path, which: str) -> str | Non
             f"the {sel} split's loss")
 
 
+def _split_rows(ds: PublishedDataset, split: str, tm: TrainedModel) -> np.ndarray:
+    """Transition rows of 'test', or of 'val' / 'train' as the (first) run drew its
+    validation episodes (for model development without looking at the test split)."""
+    if split == "test":
+        return ds.transitions("test")
+    if split not in ("val", "train"):
+        raise RunError(f"unknown split {split!r}; choose test, val or train")
+    tc = tm.config.get("train_config", {})
+    rows = row_splits(ds, tc.get("val_fraction", 0.0), tc.get("val_seed", 0))
+    return np.flatnonzero(ds.has_action & (rows == split))
+
+
 def evaluate(runs, dataset=None, which: str = "best", device: str = "auto", ground_truth=None,
              floor_states: int = 256, with_emd: bool = True, save_predictions=None, out=None,
-             n_plot: int = 4, progress: bool = True) -> dict:
-    """The evaluation table of one or more runs on the test transitions of one dataset.
+             n_plot: int = 4, progress: bool = True, split: str = "test") -> dict:
+    """The evaluation table of one or more runs on the test transitions of one dataset
+    (split="val" or "train": the first run's validation or training transitions instead).
 
     Writes the result to `out` (default: the first run's metrics.json), example plots to
     the first run's plots/, and with save_predictions (one run only) an .npz with `rows`
@@ -222,11 +243,12 @@ def evaluate(runs, dataset=None, which: str = "best", device: str = "auto", grou
         raise RunError(f"the runs use different clouds ({', '.join(sorted(clouds))}); evaluate them separately")
     cloud = clouds.pop()
     warnings = []
-    split = "test"
-    rows = ds.transitions("test")
-    if len(rows) == 0:
-        split, rows = "train", ds.transitions("train")
+    rows = _split_rows(ds, split, opened[0][1])
+    if len(rows) == 0 and split == "test":
+        split, rows = "train", _split_rows(ds, "train", opened[0][1])
         warnings.append(f"{ds.path} has no test transitions; these numbers are on TRAINING data")
+    if len(rows) == 0:
+        raise RunError(f"{ds.path}: no {split} transitions to evaluate")
     if ds.split_mode == "sample":
         warnings.append(f"{ds.path} has a PER-SAMPLE split (meta/split 'mixed'): test transitions share episodes "
                         "with training ones, so these scores leak and flatter every model; publish with "
@@ -267,21 +289,21 @@ def evaluate(runs, dataset=None, which: str = "best", device: str = "auto", grou
         per["measured P_t+1"] = {"volume_error": np.full(T, np.nan), "iou": np.full(T, np.nan)}
     for j in tqdm(range(T), desc="transitions", disable=not progress, leave=False):
         truth = p1[j]
-        q = inside = v_true = None
+        grid = inside = v_true = None
         if shapes is not None:
             v_true = shapes.true_volume(int(rows[j]) + 1)
-            q, inside = shapes.queries(int(rows[j]) + 1, [truth])
-            per["measured P_t+1"]["volume_error"][j], per["measured P_t+1"]["iou"][j] = shapes.score(truth, v_true, q, inside)
+            grid, inside = shapes.truth(int(rows[j]) + 1, [truth] + [m["pred"][j] for m in methods])
+            per["measured P_t+1"]["volume_error"][j], per["measured P_t+1"]["iou"][j] = shapes.score(truth, v_true, grid, inside)
         for m in methods:
             pred = m["pred"][j]
             r = per[m["label"]]
             r["cd"][j] = M.chamfer(pred, truth)
             near_pred = _swept_m(pred, act[j], gripper) <= LOCAL_RADIUS_M
             r["local"][j] = M.local_chamfer(pred, truth, near_pred, near1[j])
-            if with_emd and pred.shape == truth.shape:
+            if with_emd and m["kind"] != "oracle":
                 r["emd"][j] = M.emd(pred, truth)
             if shapes is not None and len(pred) >= 8:
-                r["volume_error"][j], r["iou"][j] = shapes.score(pred, v_true, q, inside)
+                r["volume_error"][j], r["iou"][j] = shapes.score(pred, v_true, grid, inside)
 
     floor_rows = rows if T <= floor_states else rows[np.linspace(0, T - 1, floor_states).round().astype(int)]
     floor = resampling_floor(ds, floor_rows + 1, cloud, progress=progress)
@@ -385,8 +407,9 @@ def format_table(result: dict) -> str:
     if has_shape:
         g = result["ground_truth"]
         m = g["measured_P_t+1"]
-        lines.append(f"  measured P_t+1 against the truth: volume error {m['volume_error']:+.1%}, IoU {m['iou']:.3f} "
-                     f"(alpha {g['alpha_m'] * 1000:.1f} mm, volume factor {g['volume_factor']:.3f})")
+        lines.append(f"  measured P_t+1 against the truth: volume error {m['volume_error']:+.1%} (mean |error| "
+                     f"{m['volume_abs_error']:.1%}), IoU {m['iou']:.3f} (balls {g['ball_radius_m'] * 1000:.1f} mm, "
+                     f"volume factor {g['volume_factor']:.3f})")
     for w in result["warnings"]:
         lines.append(f"  WARNING: {w}")
     return "\n".join(lines)

@@ -8,8 +8,14 @@ and in metres; evaluate.py converts to the table's units.
                    whole other cloud
     emd            mean squared distance under the exact optimal one-to-one matching
                    (clouds of one size; scipy's linear_sum_assignment)
-    AlphaShape     the union of the Delaunay tetrahedra whose circumradius is below alpha:
-                   a volume and an inside test for a cloud of interior samples
+    BallShape      the solid a cloud of interior samples stands for, on a voxel grid: balls of
+                   radius 0.5 x the sampling's nearest-neighbour spacing around the points,
+                   closed by 0.6 x the spacing and hole-filled; a volume and an occupancy
+                   to compare with the true mesh (on the simulated rig's measured clouds its
+                   volume, scaled by one factor fitted on training states, is within ~1 %
+                   of the truth, std over states)
+    AlphaShape     the union of the Delaunay tetrahedra whose circumradius is below alpha
+                   (kept for comparison: large alphas fill the letters' concavities)
     paired_bootstrap  percentile CI of a mean paired difference, resampling whole
                    episodes (transitions of one episode are not independent)
 """
@@ -93,6 +99,39 @@ class AlphaShape:
         b = (self._inverse[near] @ (q[:, None, :] - self._origin[near])[..., None])[..., 0]
         bary = np.concatenate([b, 1 - b.sum(-1, keepdims=True)], -1)
         return (bary >= -1e-12).all(-1).any(-1)
+
+
+class Grid:
+    """A voxel grid: centres origin + (i, j, k) * voxel."""
+
+    def __init__(self, lo: np.ndarray, hi: np.ndarray, voxel: float):
+        self.voxel = float(voxel)
+        self.origin = np.asarray(lo, np.float64)
+        self.shape = tuple(int(n) for n in np.ceil((np.asarray(hi) - self.origin) / voxel) + 1)
+
+    def centres(self) -> np.ndarray:
+        axes = [self.origin[a] + self.voxel * np.arange(n) for a, n in enumerate(self.shape)]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+def ball_shape(points: np.ndarray, spacing: float, grid: Grid, closing: float = 0.6) -> np.ndarray:
+    """(grid.shape) occupancy of the BallShape of a cloud whose nearest-neighbour spacing
+    is `spacing`: balls of radius spacing / 2, a Euclidean closing by `closing` x spacing
+    that bridges the gaps between neighbouring balls, then the enclosed holes filled."""
+    from scipy import ndimage
+    radius, c = 0.5 * spacing, closing * spacing
+    pad = int(np.ceil(c / grid.voxel)) + 1
+    d, _ = cKDTree(points).query(grid.centres(), k=1, distance_upper_bound=radius)
+    occ = np.pad((d <= radius).reshape(grid.shape), pad)
+    grown = ndimage.distance_transform_edt(~occ, sampling=grid.voxel) <= c
+    closed = ndimage.distance_transform_edt(grown, sampling=grid.voxel) > c
+    closed = closed[tuple(slice(pad, -pad) for _ in range(3))]
+    return ndimage.binary_fill_holes(closed | (d <= radius).reshape(grid.shape))
+
+
+def voxel_iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = (a | b).sum()
+    return float((a & b).sum() / union) if union else float("nan")
 
 
 def mesh_contains(vertices: np.ndarray, faces: np.ndarray, q: np.ndarray) -> np.ndarray:

@@ -62,7 +62,7 @@ def test_bad_dataset_is_one_line_without_traceback(tmp_path, capsys):
 def test_fit_evaluate_rollout(dataset, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     common = ["--dataset", str(dataset), "--steps", "2", "--eval-every", "1", "--batch-size", "4", "--device", "cpu",
-              "--val-fraction", "0.3"]
+              "--threads", "1", "--val-fraction", "0.3"]
     code, out, _ = _run(["fit-ae", *common, "--latent-size", "32"], capsys)
     assert code in (0, None) and "resampling floor" in out
     ae = tmp_path / "runs" / "ae-pointnet-mlp-volumetric"
@@ -103,3 +103,12 @@ def test_fit_evaluate_rollout(dataset, tmp_path, capsys, monkeypatch):
 
 def m_scale(run):
     return json.loads((run / "config.json").read_text())["normaliser"]["scale"]
+
+
+def test_displacement_on_a_dataset_without_the_gripper_is_one_clear_line(tmp_path, capsys):
+    old = write_synthetic(tmp_path, episodes=3, states_per_episode=3, n_points=32, n_dense=100, test_episodes=1,
+                          gripper=False)
+    code, _, err = _run(["fit-dynamics", "--dataset", str(old), "--model", "displacement", "--out",
+                         str(tmp_path / "run"), "--steps", "1"], capsys)
+    assert code == 2 and "'gripper' is missing" in err and str(old / "v1.zarr") in err and "Traceback" not in err
+    assert not (tmp_path / "run" / "checkpoints").exists()

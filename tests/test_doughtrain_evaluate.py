@@ -117,8 +117,9 @@ def test_evaluation_table_rows_columns_and_saved_predictions(published, run, tmp
                 "volume_error", "iou"):
         assert model[key] is not None, key
     assert rows["resampling floor"]["cd"] > 0
-    assert res["ground_truth"]["measured_P_t+1"]["iou"] > 0.5
-    assert abs(nc["volume_error"]) < 0.3
+    measured = res["ground_truth"]["measured_P_t+1"]
+    assert 0 < nc["iou"] < measured["iou"] <= 1          # the measured P_t+1 is closer to the truth than P_t
+    assert abs(measured["volume_error"]) < 0.3
     per = res["per_transition"]
     assert nc["cd_mm2"] == pytest.approx(np.mean(per["no change"]["cd"]) * 1e6)
     # the saved predictions
@@ -168,3 +169,19 @@ def test_zero_step_model_scores_exactly_no_change(published, tmp_path):
     nc = res["table"][0]
     assert model["cd_mm2"] == nc["cd_mm2"] and model["improved"] == 0.0
     assert res["per_transition"][model["label"]]["cd"] == res["per_transition"]["no change"]["cd"]
+
+
+def test_ball_shape_of_a_sampled_cube():
+    """An evenly spread sample (as FPS gives) of the unit cube stands for the cube."""
+    rng = np.random.default_rng(3)
+    lattice = (np.stack(np.meshgrid(*[np.arange(16)] * 3, indexing="ij"), -1).reshape(-1, 3) + 0.5) / 16
+    pts = lattice + rng.uniform(-0.1, 0.1, lattice.shape) / 16
+    spacing = M.median_spacing(pts[None])
+    grid = M.Grid(np.full(3, -0.2), np.full(3, 1.2), 0.015)
+    occ = M.ball_shape(pts, spacing, grid)
+    v, f = _cube_mesh()
+    cube = M.mesh_contains(v, f, grid.centres()).reshape(grid.shape)
+    assert M.voxel_iou(occ, cube) > 0.85
+    assert 0.8 < occ.sum() * 0.015 ** 3 < 1.2
+    half = M.ball_shape(pts * 0.5, 0.5 * spacing, grid)
+    assert M.voxel_iou(half, cube) < 0.2

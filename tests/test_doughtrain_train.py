@@ -20,7 +20,7 @@ def _ae_cfg(latent=32):
 
 
 def _cfg(**kw):
-    base = dict(steps=6, batch_size=8, lr=1e-3, eval_every=3, device="cpu")
+    base = dict(steps=6, batch_size=8, lr=1e-3, eval_every=3, device="cpu", threads=1)
     return TrainConfig(**{**base, **kw})
 
 
