@@ -11,8 +11,8 @@ Phases (each one's wall time is printed):
             `doughbuild publish -p DIR/pipeline.yaml -j J -q --json --allow-partial`: states
             that fail a stage are left out (counted)
   displacement  `fit_displacement` with the CPU quick setting (doughtrain's defaults for
-            --model displacement): the per-point MLP, the graph backbone, and the
-            no-action control (the MLP without the action)
+            --model displacement): the per-point MLP, the graph backbone (--graph-steps),
+            and the no-action control (the MLP without the action)
   thesis    (--thesis) the latent models with the fixes: autoencoders pre-trained on
             every state (ae_states=all) and on input states only (the thesis); strategy
             B on each, B with a residual Global-MLP, C and A; checkpoints selected on the
@@ -151,9 +151,9 @@ def _seconds(run: Path) -> float:
     return float(h["val"][-1][2]) if h["val"] else float("nan")
 
 
-def train_displacement(ds_path, runs: Path, name: str, seed: int, **model) -> dict:
+def train_displacement(ds_path, runs: Path, name: str, seed: int, steps: int | None = None, **model) -> dict:
     run = runs / name
-    cfg = train_config("displacement", seed=seed, device="cpu")
+    cfg = train_config("displacement", seed=seed, device="cpu", steps=steps)
     t = time.perf_counter()
     fit_displacement(ds_path, run, DisplacementConfig(**model), cfg, resume=_resume(run), progress=False)
     wall = time.perf_counter() - t
@@ -236,6 +236,8 @@ def main() -> None:
     ap.add_argument("--train-seed", type=int, default=0)
     ap.add_argument("--thesis", action=argparse.BooleanOptionalAction, default=True,
                     help="also train and evaluate the thesis latent models (the slow part)")
+    ap.add_argument("--graph-steps", type=int, default=600,
+                    help="steps of the graph backbone (a step costs ~4x the MLP's); the MLP runs doughtrain's defaults")
     ap.add_argument("--ae-steps", type=int, default=600)
     ap.add_argument("--dyn-steps", type=int, default=400)
     ap.add_argument("--batch-size", type=int, default=16, help="thesis models' batch")
@@ -258,7 +260,7 @@ def main() -> None:
     runs: list[Path] = []
     with phase("displacement"):
         report["training"] = {}
-        for name, model in (("disp-mlp", {}), ("disp-graph", {"backbone": "graph"}),
+        for name, model in (("disp-mlp", {}), ("disp-graph", {"backbone": "graph", "steps": args.graph_steps}),
                             ("disp-mlp-noaction", {"action_input": False})):
             report["training"][name] = train_displacement(ds.path, runs_dir, name, args.train_seed, **model)
             runs.append(runs_dir / name)
@@ -275,7 +277,8 @@ def main() -> None:
                        out=args.workdir / f"rollout-{ds.path.stem}.json")
     report["evaluation"] = {k: v for k, v in table.items() if k != "per_transition"}
     report["rollout"] = roll
-    report["targets"] = targets(table, roll, report["training"]["disp-mlp"]["train_s"])
+    mlp = report["training"]["disp-mlp"]
+    report["targets"] = targets(table, roll, max(mlp["call_s"], mlp["train_s"]))
     report["phases_s"] = {k: round(v, 1) for k, v in PHASES.items()}
 
     print("\n=== evaluation (test transitions) ===")

@@ -84,9 +84,9 @@ class TrainConfig:
 # Per-model defaults, applied before the user's settings ("latent" is the thesis setting).
 MODEL_DEFAULTS: dict[str, dict] = {
     "latent": {},
-    # the CPU quick setting: ~2-3 min on 2 cores for a few hundred transitions
-    "displacement": {"steps": 600, "batch_size": 8, "lr": 2e-3, "lr_schedule": "cosine", "eval_every": 50,
-                     "horizon": 2, "input_noise_m": 0.0005, "emd_weight": 0.5, "emd_points": 512,
+    # the CPU quick setting: 1000 steps of 8 two-grasp windows, 2-4 min on 2 cores (one thread)
+    "displacement": {"steps": 1000, "batch_size": 8, "lr": 2e-3, "lr_schedule": "cosine", "eval_every": 50,
+                     "horizon": 2, "input_noise_m": 0.0005, "emd_weight": 0.1, "emd_points": 256,
                      "clip_grad": 1.0, "threads": 1},
 }
 
