@@ -2,7 +2,7 @@
 train the dynamics models on it and print one evaluation table, all in one run.
 
     python benchmarks/learn.py [--workdir /work/learn100] [--episodes 120] [--seed 0]
-                               [--test-fraction 0.25] [--thesis | --no-thesis] [--budget-min 120]
+                               [--test-fraction 0.25] [--thesis | --no-thesis] [--dataset vN.zarr]
 
 Phases (each one's wall time is printed):
   simulate  `doughrig.simulate(DIR, episodes=N, seed=S)` at the rig's defaults; skipped
@@ -233,6 +233,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0, help="simulation seed")
     ap.add_argument("--test-fraction", type=float, default=0.25, help="publish.test_fraction (share of test episodes)")
     ap.add_argument("--jobs", "-j", type=int, default=2)
+    ap.add_argument("--dataset", type=Path, help="an already published vN.zarr (skips simulate and publish; the "
+                    "ground truth is read from WORKDIR/ground_truth)")
     ap.add_argument("--train-seed", type=int, default=0)
     ap.add_argument("--thesis", action=argparse.BooleanOptionalAction, default=True,
                     help="also train and evaluate the thesis latent models (the slow part)")
@@ -247,10 +249,13 @@ def main() -> None:
     args.workdir.mkdir(parents=True, exist_ok=True)
     report: dict = {"workdir": str(args.workdir), "torch": torch.__version__, "threads": torch.get_num_threads(),
                     "convention": CONVENTION, "seeds": {"simulation": args.seed, "training": args.train_seed}}
-    with phase("simulate"):
-        report["simulate"] = simulate(args.workdir, args.episodes, args.seed)
-    with phase("publish"):
-        report["publish"] = publish(args.workdir, args.jobs, args.test_fraction)
+    if args.dataset is None:
+        with phase("simulate"):
+            report["simulate"] = simulate(args.workdir, args.episodes, args.seed)
+        with phase("publish"):
+            report["publish"] = publish(args.workdir, args.jobs, args.test_fraction)
+    else:
+        report["publish"] = {"path": str(args.dataset), "given": True}
     ds = load_dataset(report["publish"]["path"])
     report["dataset"] = d = describe(ds)
     say(f"dataset {ds.path}: {d['episodes']} episodes ({d['test_episodes']} test, {d['test_episode_share']:.0%}), "
