@@ -277,6 +277,8 @@ def evaluate(runs, dataset=None, which: str = "best", device: str = "auto", grou
     for run_dir, tm in tqdm(opened, desc="models", disable=not progress, leave=False):
         pred = predict(tm, p0, act, p1).astype(np.float64)
         label = _label(tm, run_dir)
+        while label in model_preds:                          # two runs of one folder name
+            label += "'"
         model_preds[label] = pred
         methods.append({"label": label, "kind": "cap" if tm.kind == "autoencoder" else "model", "pred": pred,
                         "run": str(run_dir), "checkpoint": tm.config["path"], "step": tm.step,
