@@ -4,8 +4,9 @@ A run folder:
     config.json            what was trained, on which dataset, with which settings
     checkpoints/last.pt    the latest state (model, optimiser, step, history)
     checkpoints/best.pt    the state with the lowest validation loss so far (never the test split)
-    history.json           training/test loss curves
+    history.json           training/validation loss curves
     metrics.json           evaluate's results;  rollout.json  rollout's results
+                           (metrics-last.json, metrics-val.json: another checkpoint or split)
     plots/*.png
 A checkpoint holds the model config and the normaliser, so predictions come back in
 metres without the dataset.

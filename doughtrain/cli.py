@@ -177,7 +177,7 @@ def evaluate(
                                                 "ground_truth/ folder; adds volume and IoU against the true meshes"),
     save_predictions: Optional[Path] = typer.Option(None, "--save-predictions", help="FILE.npz: rows, next_rows, "
                                                     "predicted (T,N,3) float32 metres (one RUN)"),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="result JSON (default: RUN/metrics.json of the first run)"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="result JSON (default: RUN/metrics.json of the first run; metrics-last.json with --checkpoint last)"),
     emd: bool = typer.Option(True, "--emd/--no-emd", help="exact EMD per transition (~30 ms each)"),
     floor_states: int = typer.Option(256, help="at most this many P_t+1 states for the resampling floor"),
     split: str = typer.Option("test", help="test; or val / train (the first run's validation or training "
@@ -205,7 +205,7 @@ def rollout(
     checkpoint: Which = typer.Option("best"),
     horizon: int = typer.Option(5, help="longest window, in grasps"),
     split: str = typer.Option("test"),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="result JSON (default: RUN/rollout.json)"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="result JSON (default: RUN/rollout.json; rollout-last.json with --checkpoint last)"),
     json_out: bool = typer.Option(False, "--json", help="print the result as JSON"),
     device: str = typer.Option("auto"),
 ):

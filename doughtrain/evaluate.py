@@ -226,7 +226,7 @@ def evaluate(runs, dataset=None, which: str = "best", device: str = "auto", grou
     """The evaluation table of one or more runs on the test transitions of one dataset
     (split="val" or "train": the first run's validation or training transitions instead).
 
-    Writes the result to `out` (default: the first run's metrics.json), example plots to
+    Writes the result to `out` (default: the first run's result_name("metrics", which, split)), example plots to
     the first run's plots/, and with save_predictions (one run only) an .npz with `rows`
     (each test P_t's index in the published data/ arrays), `next_rows` (its P_t+1) and
     `predicted` (T, N, 3) float32, metres, published frame."""
@@ -243,6 +243,7 @@ def evaluate(runs, dataset=None, which: str = "best", device: str = "auto", grou
         raise RunError(f"the runs use different clouds ({', '.join(sorted(clouds))}); evaluate them separately")
     cloud = clouds.pop()
     warnings = []
+    default_out = opened[0][0] / result_name("metrics", which, split)   # the asked split, before any fallback
     rows = _split_rows(ds, split, opened[0][1])
     if len(rows) == 0 and split == "test":
         split, rows = "train", _split_rows(ds, "train", opened[0][1])
@@ -351,7 +352,7 @@ def evaluate(runs, dataset=None, which: str = "best", device: str = "auto", grou
     if shapes is not None:
         result["ground_truth"] = {"folder": str(ground_truth), **shapes.calibration,
                                   "measured_P_t+1": _shape_summary(per["measured P_t+1"])}
-    target = Path(out) if out is not None else opened[0][0] / "metrics.json"
+    target = Path(out) if out is not None else default_out
     write_json(target, result)
     result["written"] = str(target)
     if save_predictions is not None:
@@ -378,8 +379,11 @@ def _plots(run_dir, ds, rows, p0, p1, act, preds, gripper, n_plot):
         return
     label, pred = next(iter(preds.items()))
     pick = np.linspace(0, len(rows) - 1, min(n_plot, len(rows))).round().astype(int)
-    samples = [{"initial P_t": p0[j], "truth P_t+1": p1[j], "prediction": pred[j], "_action": act[j]} for j in pick]
-    plots.plot_examples(run_dir / "plots" / "examples.png", samples, gripper)
+    samples = [{"initial P_t": p0[j], "truth P_t+1": p1[j], "prediction": pred[j], "_action": act[j],
+                "_name": f"{ds.episode_name[ds.episode_of_state[rows[j]]]} state {int(ds.state_index[rows[j]])}"}
+               for j in pick]
+    plots.plot_examples(run_dir / "plots" / "examples.png", samples, gripper,
+                        title=f"{label}: P_t, true P_t+1 and the prediction for grasp t (mm)")
     history = run_dir / "history.json"
     if history.exists():
         plots.plot_history(run_dir / "plots" / "training.png", read_json(history))
@@ -447,11 +451,19 @@ def evaluate_autoencoder(run, dataset=None, which: str = "best", device: str = "
                                    if len(ok) else {"available": False, "reason": floor_reason(ds, tm.cloud)})}
     if split != "test":
         result["warning"] = "the dataset has no test split; these numbers are on training data"
-    write_json(run_dir / "metrics.json", result)
+    write_json(run_dir / result_name("metrics", which), result)
     return result
 
 
 # ------------------------------------------------------------------------------ rollouts
+
+
+def result_name(kind: str, which: str, split: str = "test") -> str:
+    """metrics.json / rollout.json: the best checkpoint on the test split (what fit writes);
+    otherwise metrics-last.json, metrics-val.json, metrics-last-val.json, so evaluating
+    another checkpoint or split never overwrites fit's result."""
+    tags = [t for t, default in ((which, "best"), (split, "test")) if t != default]
+    return "-".join([kind, *tags]) + ".json"
 
 
 def rollout(runs, dataset=None, which: str = "best", device: str = "auto", horizon: int = 5,
@@ -471,6 +483,7 @@ def rollout(runs, dataset=None, which: str = "best", device: str = "auto", horiz
     gripper = ds.gripper
     cloud = opened[0][1].cloud
     warnings = []
+    default_out = opened[0][0] / result_name("rollout", which, split)   # the asked split, before any fallback
     rows_split = ds.state_split()
     if split == "test" and not len(ds.transitions("test")):
         split = "train"
@@ -516,11 +529,14 @@ def rollout(runs, dataset=None, which: str = "best", device: str = "auto", horiz
                     per_step[n][k]["below_push_prior"] = bool(np.mean(cd[n][k]) < np.mean(cd["push_prior"][k]))
     run_dir = opened[0][0]
     result = {"runs": [str(d) for d, _ in opened], "dataset": str(ds.path), "split": split, "horizon": H,
-              "convention": CONVENTION, "windows": {"starts": int(len(starts)), "per_step": [len(v) for v in cd["no_change"]]},
+              "convention": CONVENTION, "checkpoint": which,
+              "windows": {"starts": int(len(starts)), "per_step": [len(v) for v in cd["no_change"]],
+                          "list": [{"episode": ds.episode_name[ds.episode_of_state[s]], "state": int(ds.state_index[s]),
+                                    "grasps": int(L)} for s, L in zip(starts, length)]},
               "per_step": per_step, "warnings": warnings,
               "note": "step k: CD of the k-th fed-back prediction against the true state k grasps after the "
                       "window's start; no_change is CD(P_s, P_s+k); windows start at every test state"}
-    target = Path(out) if out is not None else run_dir / "rollout.json"
+    target = Path(out) if out is not None else default_out
     write_json(target, result)
     result["written"] = str(target)
     if H:

@@ -10,6 +10,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.lines  # noqa: E402
 import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -41,9 +42,10 @@ def _draw(ax, cloud, colour, view, centre, half, title=None):
         ax.set_title(title, fontsize=7)
 
 
-def plot_examples(path: Path, samples: list[dict], gripper: Gripper | None = None) -> None:
+def plot_examples(path: Path, samples: list[dict], gripper: Gripper | None = None, title: str = "") -> None:
     """One row per sample; for each labelled cloud a top-down (x-y) and a side (x-z) view.
-    A sample's "_action" (metres) draws the closed fingers on every panel (with a gripper)."""
+    A sample's "_action" (metres) draws the closed fingers on every panel (with a gripper);
+    its "_name" labels the row. A legend names the colours."""
     labels = [k for k in samples[0] if not k.startswith("_")]
     fig, axes = plt.subplots(len(samples), 2 * len(labels), figsize=(2.0 * 2 * len(labels), 2.1 * len(samples)),
                              squeeze=False)
@@ -56,7 +58,16 @@ def plot_examples(path: Path, samples: list[dict], gripper: Gripper | None = Non
                       f"{label} ({view[0]}, mm)" if r == 0 else None)
                 if "_action" in s and gripper is not None:
                     _fingers(ax, s["_action"], view, gripper)
-    fig.tight_layout()
+        if "_name" in s:
+            axes[r, 0].set_ylabel(s["_name"], fontsize=7)
+    handles = [matplotlib.lines.Line2D([], [], ls="", marker="o", ms=4, color=COLOURS.get(k, "tab:green"), label=k)
+               for k in labels]
+    if gripper is not None and any("_action" in s for s in samples):
+        handles.append(matplotlib.lines.Line2D([], [], color="k", marker="o", ms=2, lw=1.5, label="closed fingers"))
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=7, frameon=False)
+    if title:
+        fig.suptitle(title, fontsize=8)
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
     _save(fig, path)
 
 

@@ -4,9 +4,11 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from doughtrain.cli import main
+from doughtrain.data import load_dataset
 from doughtrain.synthetic import write_synthetic
 
 
@@ -82,9 +84,13 @@ def test_fit_evaluate_rollout(dataset, tmp_path, capsys, monkeypatch):
     code, out, _ = _run(["fit-dynamics", *common, "--strategy", "B", "--ae", str(ae), "--out", "dyn", "--steps", "3",
                          "--resume"], capsys)
     assert json.loads((tmp_path / "dyn" / "history.json").read_text())["val"][-1][0] == 3
+    best = (tmp_path / "dyn" / "metrics.json").read_text()
     code, out, _ = _run(["evaluate", "dyn", "--checkpoint", "last", "--json"], capsys)
     got = json.loads(out)
     assert next(r for r in got["table"] if r["kind"] == "model")["step"] == 3
+    # the last checkpoint's numbers go beside fit's, never over them
+    assert (tmp_path / "dyn" / "metrics.json").read_text() == best
+    assert json.loads((tmp_path / "dyn" / "metrics-last.json").read_text())["checkpoint"] == "last"
     code, out, _ = _run(["fit-dynamics", *common, "--model", "displacement", "--out", "disp"], capsys)
     assert "displacement mlp" in out
     code, out, _ = _run(["evaluate", "disp", "dyn", str(ae), "--save-predictions", "p.npz"], capsys)
@@ -96,6 +102,11 @@ def test_fit_evaluate_rollout(dataset, tmp_path, capsys, monkeypatch):
     r = json.loads((tmp_path / "dyn" / "rollout.json").read_text())
     assert r["split"] == "test" and r["horizon"] == 2 and len(r["per_step"]["no_change"]) == 2
     assert {"push_prior", "no_change"} <= set(r["per_step"]) and len(r["per_step"]) == 4
+    ds = load_dataset(dataset)                              # windows named by episode and state, not row
+    test_eps = {ds.episode_name[ds.episode_of_state[i]] for i in np.flatnonzero(ds.state_split() == "test")}
+    assert len(r["windows"]["list"]) == r["windows"]["starts"] > 0
+    assert {e["episode"] for e in r["windows"]["list"]} <= test_eps
+    assert all(isinstance(e["state"], int) and 1 <= e["grasps"] <= 2 for e in r["windows"]["list"])
     assert (tmp_path / "dyn" / "plots" / "rollout_cd.png").is_file()
     code, _, err = _run(["fit-dynamics", *common, "--strategy", "A", "--loss", "latent", "--out", "x"], capsys)
     assert code == 2 and "needs --strategy B" in err
