@@ -684,10 +684,14 @@ def _simulate(outdir, episodes, sessions, seed, resolution, fps, quiet=False) ->
         kw["resolution"] = (w, h)
     if fps:
         kw["fps"] = fps
-    say = (lambda m: None) if quiet else (lambda m: err(m))
+    from .cli_review import progress_bar
+
     t = time.time()
-    summary = rig.simulate(Path(outdir), episodes=episodes, sessions=sessions, seed=seed, progress=say, **kw)
-    say(f"simulated {episodes} episodes in {time.time() - t:.1f} s into {outdir}")
+    # one tick per recording: each session's calibration-block take and each episode
+    with progress_bar(not quiet, sessions * (episodes + 1), "simulate") as tick:
+        summary = rig.simulate(Path(outdir), episodes=episodes, sessions=sessions, seed=seed, progress=tick, **kw)
+    if not quiet:
+        err(f"simulated {episodes * sessions} episodes in {time.time() - t:.1f} s into {outdir}")
     return summary
 
 

@@ -134,6 +134,8 @@ def test_demo_and_simulate_never_overwrite_unasked(demo_dir, tmp_path):
     first = sorted(p.name for p in (small / "recordings").rglob("*.bag"))
     out = doughbuild("simulate", str(small), "--episodes", "1", "--resolution", "64x48", "--fps", "2", "--force")
     assert out.returncode == 0 and sorted(p.name for p in (small / "recordings").rglob("*.bag")) == first
+    assert "simulate" in out.stderr and "2/2" in out.stderr   # the progress bar: block take + one episode
+    assert "simulated 1 episodes in" in out.stderr
 
 
 def test_a_code_edit_rebuilds_only_that_stage_and_publishes_nothing_new(demo_dir):
