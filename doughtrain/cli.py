@@ -229,6 +229,10 @@ def info(dataset: Path = DATASET):
 
 
 def main(argv: list[str] | None = None) -> None:
+    import os
+
+    if "COLUMNS" not in os.environ and not sys.stdout.isatty():  # a pipe or CI: help at a readable width
+        os.environ["COLUMNS"] = "100"
     try:
         app(args=argv, prog_name="doughtrain")
     except DoughtrainError as e:

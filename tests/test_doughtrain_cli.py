@@ -123,3 +123,12 @@ def test_displacement_on_a_dataset_without_the_gripper_is_one_clear_line(tmp_pat
                          str(tmp_path / "run"), "--steps", "1"], capsys)
     assert code == 2 and "'gripper' is missing" in err and str(old / "v1.zarr") in err and "Traceback" not in err
     assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_help_renders_at_a_readable_width_in_a_pipe():
+    import os
+    env = {k: v for k, v in os.environ.items() if k != "COLUMNS"}
+    for module in ("doughtrain.cli", "doughbuild.cli"):
+        r = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True, text=True, env=env, timeout=120)
+        assert r.returncode == 0
+        assert 60 <= max(len(line) for line in r.stdout.splitlines()) <= 100, module
