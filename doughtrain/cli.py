@@ -185,8 +185,10 @@ def evaluate(
     json_out: bool = typer.Option(False, "--json", help="print the result as JSON"),
     device: str = typer.Option("auto"),
 ):
-    """The evaluation table on the test transitions: every run beside no change, the push prior,
-    the splice oracle and the resampling floor; CD, G, share improved, bootstrap CIs, EMD, local CD."""
+    """The evaluation table on the test transitions, every run beside the baselines.
+
+    Beside no change, the push prior, the splice oracle and the resampling floor: CD, G (the
+    share of the gap to the floor closed), share improved, bootstrap CIs, EMD, local CD."""
     from .evaluate import evaluate as run_evaluate
     from .evaluate import format_table
     result = run_evaluate(runs, dataset, Which(checkpoint).value, device, ground_truth, floor_states, emd,
@@ -209,8 +211,9 @@ def rollout(
     json_out: bool = typer.Option(False, "--json", help="print the result as JSON"),
     device: str = typer.Option("auto"),
 ):
-    """Rollouts over 1..horizon grasps feeding predictions back, against no change CD(P_0, P_k)
-    and the push prior applied k times; a plot per horizon in RUN/plots."""
+    """Rollouts over 1..horizon grasps, feeding predictions back.
+
+    Against no change CD(P_0, P_k) and the push prior applied k times; a plot per horizon in RUN/plots."""
     from .evaluate import format_rollout
     from .evaluate import rollout as run_rollout
     result = run_rollout(runs, dataset, Which(checkpoint).value, device, horizon, split, progress=not json_out, out=out)
