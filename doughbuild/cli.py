@@ -376,8 +376,9 @@ def gc(pipeline: Path = PIPELINE_OPT, dry_run: bool = typer.Option(False, "--dry
                                                   "artifacts made more than DAYS ago."),
        json_out: bool = typer.Option(False, "--json"),
        store: Optional[str] = STORE_OPT):
-    """Delete artifacts no ref points at (the run cache), and staging leftovers. By default
-    all of the run cache; --keep-last and --older-than keep part of it. On an object store,
+    """Delete artifacts no ref points at (the run cache), and staging leftovers.
+
+    By default all of the run cache; --keep-last and --older-than keep part of it. On an object store,
     artifacts younger than the grace period (1 h) are kept: a concurrent build may still name them."""
     proj = Project(pipeline, store=store)
     lease = proj.lease("gc")

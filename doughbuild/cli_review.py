@@ -138,8 +138,9 @@ def inspect(episode: str = typer.Argument(..., help="EPISODE or EPISODE/STATE.")
             pipeline: Path = PIPELINE_OPT,
             json_out: bool = typer.Option(False, "--json", help="What was written, as JSON on stdout (no progress bar)."),
             quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar.")):
-    """Render PNGs of an episode's artifacts: the thesis figure 4.1 strip per state, top and side
-    views with points in and out; the finger-width trace with key frames; camera skew. With
+    """Render PNGs of an episode's artifacts, or a Rerun recording.
+
+    The thesis figure 4.1 strip per state, top and side views with points in and out; the finger-width trace with key frames; camera skew. With
     --rerun FILE.rrd, the same as a Rerun recording."""
     from .inspect import episode_states
     from .stageapi import describe
@@ -234,8 +235,9 @@ def report(out: Path = typer.Option(Path("report"), "--out", help="Folder for in
            thumbnails: bool = typer.Option(True, "--thumbnails/--no-thumbnails", help="Render PNG thumbnails."),
            json_out: bool = typer.Option(False, "--json", help="What was written, as JSON on stdout (no progress bar)."),
            quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar.")):
-    """Write a static HTML report (works offline): episodes x stages grid with errors, QA flags,
-    timings, calibration residuals, review decisions, thumbnails and a 3-D point-cloud viewer."""
+    """Write a static HTML report (works offline) of every episode and stage.
+
+    Episodes x stages grid with errors, QA flags, timings, calibration residuals, review decisions, thumbnails and a 3-D point-cloud viewer."""
     from . import review as rv
     from .report import count_states, write_report
 
