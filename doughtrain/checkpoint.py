@@ -29,7 +29,12 @@ from .models import (AutoEncoder, AutoEncoderConfig, DisplacementConfig, Displac
 
 FORMAT = "doughtrain-checkpoint"
 VERSION = 1
-KINDS = ("autoencoder", "dynamics", "displacement")
+# the model kinds a checkpoint may hold, and how each is rebuilt from its stored config
+KINDS = {
+    "autoencoder": lambda cfg: AutoEncoder(AutoEncoderConfig(**cfg)),
+    "dynamics": lambda cfg: DynamicsModel(DynamicsModelConfig.from_dict(cfg)),
+    "displacement": lambda cfg: DisplacementModel(DisplacementConfig(**cfg)),
+}
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
@@ -69,13 +74,9 @@ def load_checkpoint(path: str | Path, which: str = "best") -> dict:
 
 
 def build_model(kind: str, model_config: dict):
-    if kind == "autoencoder":
-        return AutoEncoder(AutoEncoderConfig(**model_config))
-    if kind == "dynamics":
-        return DynamicsModel(DynamicsModelConfig.from_dict(model_config))
-    if kind == "displacement":
-        return DisplacementModel(DisplacementConfig(**model_config))
-    raise RunError(f"unknown model kind {kind!r}")
+    if kind not in KINDS:
+        raise RunError(f"unknown model kind {kind!r}; a checkpoint holds one of {', '.join(KINDS)}")
+    return KINDS[kind](model_config)
 
 
 @dataclass

@@ -74,6 +74,19 @@ def test_resume_equals_uninterrupted_run(dataset, tmp_path):
     assert all(torch.equal(s1[k], load_checkpoint(again, "last")["model"][k]) for k in s1)  # seeded
 
 
+def test_a_checkpoint_of_an_unknown_kind_is_one_clear_error(ae_run, tmp_path):
+    import shutil
+
+    from doughtrain.checkpoint import save_checkpoint
+    from doughtrain.errors import RunError
+    ckpt = torch.load(ae_run / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)
+    run = tmp_path / "odd"
+    shutil.copytree(ae_run, run)
+    save_checkpoint(run / "checkpoints" / "last.pt", {**ckpt, "kind": "wavelet"})
+    with pytest.raises(RunError, match="unknown model kind 'wavelet'; a checkpoint holds one of autoencoder"):
+        load_model(run, "last")
+
+
 def test_existing_run_needs_resume_and_same_settings(dataset, ae_run):
     with pytest.raises(RunError, match="--resume"):
         fit_autoencoder(dataset, ae_run, _ae_cfg(), _cfg(), progress=False)
