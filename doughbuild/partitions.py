@@ -4,6 +4,10 @@ Episodes come from the sources' glob patterns with named fields. All files that 
 the same field values form one partition, so an episode may span several bags (two
 recording PCs). States defined by a stage's output are dynamic; plan.py reads them from
 the ref of the `states_from` stage.
+
+A pattern may be an s3://BUCKET/PREFIX/... URL (sources_s3.py): its objects are listed and
+matched with the same regex, a partition's files are then URLs, and `objects` holds what the
+listing said of each (ETag, size, Last-Modified: their source digest).
 """
 
 from __future__ import annotations
@@ -31,6 +35,7 @@ class Partitions:
     episodes: dict[str, Episode]
     sessions: dict[str, dict[str, list[str]]]   # session -> input name -> files
     filtered: bool = False                       # --episodes narrowed the set (dataset stages skip)
+    objects: dict = field(default_factory=dict)  # URL -> sources_s3.ObjectInfo, for s3:// patterns
 
     def session_of(self, episode: str) -> str:
         return self.episodes[episode].session
@@ -50,6 +55,10 @@ def _glob_to_re(s: str) -> str:
     r, i = [], 0
     while i < len(s):
         c = s[i]
+        if s.startswith("**/", i):  # zero or more folders, as glob's recursive **
+            r.append("(?:.*/)?")
+            i += 3
+            continue
         if s.startswith("**", i):
             r.append(".*")
             i += 2
@@ -59,19 +68,49 @@ def _glob_to_re(s: str) -> str:
     return "".join(r)
 
 
+def _local_matches(root: str, pattern: str, rx: re.Pattern) -> list[tuple[str, re.Match]]:
+    out = []
+    for path in sorted(glob.glob(os.path.join(root, FIELD_RE.sub("*", pattern)), recursive=True)):
+        m = rx.match(os.path.relpath(path, root).replace(os.sep, "/"))
+        if m and os.path.isfile(path):
+            out.append((path, m))
+    return out
+
+
+def _object_matches(pipeline: Pipeline, loc: tuple, pattern: str, rx: re.Pattern,
+                    objects: dict) -> list[tuple[str, re.Match]]:
+    from .sources_s3 import list_matching
+    from .store import StoreError
+
+    try:
+        found = list_matching(pattern, rx)
+    except StoreError as e:
+        raise pipeline.error(loc, str(e)) from None
+    for info, _ in found:
+        objects[info.url] = info
+    return [(info.url, m) for info, m in found]
+
+
+def _where(pattern: str, root: str) -> str:
+    if pattern.startswith("s3://"):
+        from .sources_s3 import literal_prefix
+
+        bucket, prefix = literal_prefix(pattern)
+        return f"s3://{bucket}/{prefix}" if prefix else f"s3://{bucket}"
+    return root
+
+
 @gc_paused
 def discover(pipeline: Pipeline, episodes_glob: str | None = None) -> Partitions:
     root = str(pipeline.root)
     episodes: dict[str, Episode] = {}
+    objects: dict = {}
     for sname, src in pipeline.spec.sources.items():
         rx = pattern_regex(src.glob)
-        g = FIELD_RE.sub("*", src.glob)
-        matched = 0
-        for path in sorted(glob.glob(os.path.join(root, g), recursive=True)):
-            rel = os.path.relpath(path, root).replace(os.sep, "/")
-            m = rx.match(rel)
-            if not m or not os.path.isfile(path):
-                continue
+        loc = ("sources", sname, "glob")
+        matches = (_object_matches(pipeline, loc, src.glob, rx, objects) if src.glob.startswith("s3://")
+                   else _local_matches(root, src.glob, rx))
+        for path, m in matches:
             f = m.groupdict()
             ep_name = f["episode"]
             session = f.get("session") or "default"
@@ -82,11 +121,10 @@ def discover(pipeline: Pipeline, episodes_glob: str | None = None) -> Partitions
                 raise SpecError(f"{pipeline.path}: sources.{sname}.glob: episode '{ep_name}' appears in sessions "
                                 f"'{ep.session}' and '{session}'; episode names must be unique")
             ep.files.setdefault(sname, []).append(path)
-            matched += 1
             if "state" in f:
                 ep.state_files.setdefault(sname, {}).setdefault(f["state"], []).append(path)
-        if not matched:  # a mistyped glob must not read as "nothing to do"
-            raise pipeline.error(("sources", sname, "glob"), f"'{src.glob}' matches no file under {root}")
+        if not matches:  # a mistyped glob must not read as "nothing to do"
+            raise pipeline.error(loc, f"'{src.glob}' matches no file under {_where(src.glob, root)}")
     if episodes_glob:
         every = episodes
         episodes = {k: v for k, v in episodes.items() if fnmatchcase(k, episodes_glob)}
@@ -99,13 +137,17 @@ def discover(pipeline: Pipeline, episodes_glob: str | None = None) -> Partitions
             continue
         sessions[ep.session] = {}
         for iname, pat in pipeline.spec.sessions.inputs.items():
-            g = os.path.join(root, pat.replace("{session}", ep.session))
-            files = sorted(p for p in glob.glob(g, recursive=True) if os.path.isfile(p))
+            p = pat.replace("{session}", ep.session)
+            loc = ("sessions", "inputs", iname)
+            if p.startswith("s3://"):
+                files = [u for u, _ in _object_matches(pipeline, loc, p, pattern_regex(p), objects)]
+            else:
+                files = sorted(f for f in glob.glob(os.path.join(root, p), recursive=True) if os.path.isfile(f))
             if not files:
-                raise pipeline.error(("sessions", "inputs", iname),
-                                     f"'{pat}' matches no file for session '{ep.session}' under {root}")
+                raise pipeline.error(loc, f"'{pat}' matches no file for session '{ep.session}' under "
+                                     f"{_where(p, root)}")
             sessions[ep.session][iname] = files
-    return Partitions(dict(sorted(episodes.items())), dict(sorted(sessions.items())), bool(episodes_glob))
+    return Partitions(dict(sorted(episodes.items())), dict(sorted(sessions.items())), bool(episodes_glob), objects)
 
 
 def state_sort_key(s: str) -> list:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from .config import UsageError, load
 from .keys import StatCache
-from .lock import Lease
+from .lock import Lease, LockBusy
 from .partitions import discover
 from .plan import Planner, render_plan
 from .executors import make_executor
@@ -26,8 +26,14 @@ class Project:
             raise TypeError(f"store must be a path or URL string, got {type(store).__name__}")
         self.pipeline = load(pipeline_path)
         self.store = Store(store or self.pipeline.store_path)
-        self.statcache = StatCache(self.statcache_path())
         self.parts = discover(self.pipeline, episodes)
+        if self.parts.objects:  # sources on object storage: their digests are their listing's (sources_s3)
+            from .sources_s3 import ObjectStatCache
+
+            self.statcache: StatCache = ObjectStatCache(self.statcache_path(), self.parts.objects)
+        else:
+            self.statcache = StatCache(self.statcache_path())
+        self._lease = None
         self.sets = sets or []
         self.extra = review_overrides(self.pipeline)
 
@@ -47,7 +53,26 @@ class Project:
         return closure(planner, decisions, wanted) if wanted else decisions
 
     def planner(self) -> Planner:
-        return Planner(self.pipeline, self.store, self.parts, self.sets, self.extra, self.statcache)
+        cls = Planner
+        if self.parts.objects:
+            from .sources_s3 import object_planner
+
+            cls = object_planner(Planner)
+        return cls(self.pipeline, self.store, self.parts, self.sets, self.extra, self.statcache)
+
+    def executor(self, scheduler: str, jobs: int):
+        """The executor units run on: objects among the sources are fetched into each worker's
+        cache first (sources_s3), and under an S3 lease a lost lease stops the build at once."""
+        ex = make_executor(scheduler, jobs)
+        if self.parts.objects:
+            from .sources_s3 import ObjectSourcesExecutor
+
+            ex = ObjectSourcesExecutor(ex, self.parts.objects)
+        if self._lease is not None and hasattr(self._lease, "lost"):
+            from .store_s3 import LeaseWatch
+
+            ex = LeaseWatch(ex, self._lease)
+        return ex
 
     @property
     def remote(self) -> bool:
@@ -71,9 +96,11 @@ class Project:
     def lease(self, command: str):
         root = self.store.root
         if isinstance(root, str) and root.startswith("s3://"):
-            from .store_s3 import S3Lease  # a conditional put with an expiry: one holder across machines
+            from .store_s3 import S3Lease, fence_commits  # a conditional put with an expiry: one holder across machines
 
-            return S3Lease(root, command)
+            self._lease = S3Lease(root, command)
+            fence_commits(self.store, self._lease)  # no ref is committed once the lease is lost
+            return self._lease
         if isinstance(root, str):
             raise UsageError(f"store {root} lives in one Python process: open it with doughbuild.project, not the CLI")
         return Lease(root, command)
@@ -107,11 +134,11 @@ def build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, prog
                           skipped=[d for d in initial if d.status == "blocked"], seconds=time.time() - started)
     else:
         reporter = make_reporter(dict(totals)) if progress and make_reporter else Reporter()
-        executor = make_executor(scheduler, jobs)
+        executor = proj.executor(scheduler, jobs)
         interrupted = False
         try:
             res = run_build(proj.planner(), executor, reporter, targets, force, force_downstream)
-        except Interrupted:
+        except (Interrupted, LockBusy):  # Ctrl-C, or the S3 lease was lost (store_s3.LeaseLost)
             interrupted = True
             raise
         finally:

@@ -52,8 +52,10 @@ Commit protocol:
             just written it and be about to name it. gc holds the lease, so no live build
             restores from the run cache while it runs; it re-reads the refs before deleting.
             A build whose lease was taken over learns it at its next heartbeat (S3Lease.lost)
-            and must stop committing: the grace bounds how late such a build may name an
-            artifact it wrote.
+            and commits nothing after that (fence_commits: every ref append checks the lease,
+            and one not renewed for a whole ttl is renewed first or counts as lost); the build
+            stops at once with LeaseLost (LeaseWatch). The grace covers what is left: a
+            process paused between its check and its PUT, and writers outside the lease.
 
 Limits: two writers of one key at once (only outside the lease: an orphaned worker and a new
 build) upload to the same object names; each object is replaced whole, and one key means the
@@ -79,6 +81,7 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 from . import __version__
+from .lock import LockBusy
 from .store import (STORE_FORMAT, MissingArtifact, Ref, StoreError, parse_refs, parse_tables, read_group, table_line,
                     write_group)
 
@@ -199,6 +202,9 @@ class S3Client:
         from obstore.exceptions import PermissionDeniedError, UnauthenticatedError
 
         msg = str(e).splitlines()[0][:300]
+        if "169.254.169.254" in msg or "169.254.170.2" in msg:  # no keys anywhere: the instance metadata was asked
+            return S3Refused(f"{self.url}: {what} {path}: no AWS credentials found (set AWS_ACCESS_KEY_ID and "
+                             "AWS_SECRET_ACCESS_KEY, or AWS_PROFILE with ~/.aws/credentials)")
         if isinstance(e, (PermissionDeniedError, UnauthenticatedError, PermissionError)):
             return S3Refused(f"{self.url}: {what} {path} refused (does bucket '{self.bucket}' exist, and may these "
                              f"AWS credentials {'write' if what in ('PUT', 'DELETE') else 'read'} it?): {msg}")
@@ -505,6 +511,7 @@ class S3RefLog:
         self._read_upto: int | None = None   # the segment the refs this handle last loaded reflect
         self._tables_loaded: dict | None = None
         self._lock = threading.Lock()
+        self.fence: S3Lease | None = None    # fence_commits: appends stop once this lease is lost
 
     # --- what is there -------------------------------------------------------------------
     def _newest_snapshot(self) -> int:
@@ -568,6 +575,8 @@ class S3RefLog:
     # --- appending ---------------------------------------------------------------------------
     def _append(self, line: str, apply: Callable[[_State], None]) -> None:
         data = line.encode() + b"\n"
+        if self.fence is not None:
+            self.fence.check()
         with self._lock:
             if time.time() - self._known_at > REFRESH_AFTER_S:
                 self._refresh()
@@ -614,6 +623,8 @@ class S3RefLog:
     def compact(self, refs: Iterable[Ref], tables: dict[str, Any]) -> None:
         """A snapshot of just these, at the last segment this handle read (what the caller's refs
         reflect: appends by others after it are not in them, and still apply after it)."""
+        if self.fence is not None:
+            self.fence.check()
         upto = self._read_upto if self._read_upto is not None else self._load().upto
         if upto == 0:
             return  # nothing was ever appended: nothing to replace
@@ -657,8 +668,9 @@ def _split(base: bytes, segments: list[bytes]) -> tuple[bytes, bytes]:
 
 # --- the lease: lock.json with conditional puts ----------------------------------------------
 
-class LeaseLost(StoreError):
-    """The lease was taken over (it had expired) or removed: stop committing."""
+class LeaseLost(LockBusy):
+    """The lease was taken over (it had expired) or removed: stop committing. A LockBusy (exit 3:
+    another holder has the store now), not a StoreError: nothing is wrong with the store."""
 
 
 @dataclass(frozen=True)
@@ -760,22 +772,49 @@ def release_lease(store, held: LeaseInfo) -> bool:
         return False
 
 
+LEASE_TTL_ENV = "DOUGHBUILD_S3_LEASE_TTL"
+DEFAULT_LEASE_TTL_S = 60.0
+
+
+def lease_ttl(env=None) -> float:
+    """DOUGHBUILD_S3_LEASE_TTL (seconds, at least 3; default 60): how long a build's lease lasts
+    unrenewed. Shorter: a killed build's lease frees sooner; longer: rides out longer outages."""
+    env = os.environ if env is None else env
+    raw = env.get(LEASE_TTL_ENV, "").strip()
+    if not raw:
+        return DEFAULT_LEASE_TTL_S
+    try:
+        ttl = float(raw)
+    except ValueError:
+        ttl = 0.0
+    if not 3.0 <= ttl < 1e7:
+        raise StoreError(f"{LEASE_TTL_ENV}={raw!r}: expected seconds, at least 3 (default {DEFAULT_LEASE_TTL_S:.0f})")
+    return ttl
+
+
 class S3Lease:
     """lock.Lease's interface on S3 (acquire(wait, say, timeout), release(), holder(),
     is_stale()), with a heartbeat that renews every ttl/3; `lost` is set if a renewal finds
-    the lease taken over, and the build must then stop committing."""
+    the lease taken over, and the build must then stop committing: check() raises LeaseLost
+    from then on (fence_commits makes every ref append call it), and also when no renewal has
+    succeeded for a whole ttl (a paused process, a long outage: another build may hold it now)
+    and one more renewal, tried then, fails."""
 
     POLL_S = 1.0
 
-    def __init__(self, store_root, command: str = "build", ttl: float = 60.0):
+    def __init__(self, store_root, command: str = "build", ttl: float | None = None):
         self.c = client_of(store_root)
         self.path = f"{self.c.url}/{LEASE_PATH}"
         self.command = command
-        self.ttl = ttl
+        self.ttl = lease_ttl() if ttl is None else ttl
         self.host = socket.gethostname()
         self.pid = os.getpid()
         self.held: LeaseInfo | None = None
         self.lost = threading.Event()
+        self.lost_why = ""
+        self.lost_at: float | None = None
+        self._valid_until = 0.0      # monotonic: the held version cannot have expired before this
+        self._renew_lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -797,11 +836,12 @@ class S3Lease:
 
     def acquire(self, wait: bool = True, say: Callable[[str], None] = lambda m: None,
                 timeout: float | None = None) -> None:
-        from .lock import LockBusy, StoreNotWritable
+        from .lock import StoreNotWritable
 
         t0 = time.time()
         told = False
         while True:
+            sent = time.monotonic()
             try:
                 self.held = acquire_lease(self.c, self._body(), self.ttl)
                 if self.held is None:
@@ -811,6 +851,7 @@ class S3Lease:
                         if why:
                             say(f"store lock: taking over a stale lease from {cur.body.get('host')}:"
                                 f"{cur.body.get('pid')} ({why})")
+                            sent = time.monotonic()
                             self.held = acquire_lease(self.c, self._body(), self.ttl, take_over=cur)
             except S3Refused as e:
                 raise StoreNotWritable(f"store {self.c.url} is not writable: {e}") from None
@@ -827,28 +868,107 @@ class S3Lease:
                 say(msg + "; waiting for it (use --no-wait to fail at once)")
                 told = True
             time.sleep(self.POLL_S)
+        self._valid_until = sent + self.ttl
         self.lost.clear()
+        self.lost_why, self.lost_at = "", None
         self._stop.clear()
         self._thread = threading.Thread(target=self._heartbeat, daemon=True, name="doughbuild-s3-lease")
         self._thread.start()
 
+    def _renew(self) -> None:
+        """One renewal; LeaseLost (and `lost` set) if the lease is no longer ours."""
+        with self._renew_lock:
+            if self.lost.is_set() or self.held is None:
+                return
+            sent = time.monotonic()
+            try:
+                self.held = renew_lease(self.c, self.held, self.ttl)
+            except LeaseLost as e:
+                self._lose(str(e))
+                raise
+            self._valid_until = sent + self.ttl
+
+    def _lose(self, why: str) -> None:
+        self.lost_why, self.lost_at = why, time.time()
+        self.lost.set()
+
     def _heartbeat(self) -> None:
         while not self._stop.wait(self.ttl / 3):
             try:
-                self.held = renew_lease(self.c, self.held, self.ttl)
+                self._renew()
             except LeaseLost:
-                self.lost.set()
                 return
             except StoreError:
                 continue  # a network blip: try again at the next beat (the ttl allows two misses)
+
+    def check(self) -> None:
+        """LeaseLost unless this lease is held and cannot have been taken over; a no-op when it
+        is not held (before acquire, after release)."""
+        if not self.lost.is_set():
+            if self.held is None or time.monotonic() < self._valid_until:
+                return
+            try:  # no renewal for a whole ttl: it may have expired; renew now or stop
+                self._renew()
+                return
+            except LeaseLost:
+                pass
+            except StoreError as e:
+                self._lose(f"{self.path}: the store lease was not renewed for {self.ttl:.0f} s and cannot be now ({e})")
+        raise LeaseLost(f"{self.lost_why} while this {self.command} held it; it stopped committing (what it "
+                        f"committed stands); run it again once the other holder is done")
 
     def release(self) -> None:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5)
-        if self.held is not None and not self.lost.is_set():
-            release_lease(self.c, self.held)
-        self.held = None
+        with self._renew_lock:
+            if self.held is not None and not self.lost.is_set():
+                release_lease(self.c, self.held)
+            self.held = None
+
+
+def fence_commits(store, lease: S3Lease) -> None:
+    """Make every ref (and table) append of this store call lease.check() first: once the lease
+    is lost nothing more is committed (gc's grace bounds what an unfenced writer could name)."""
+    log = getattr(store, "log", None)
+    if isinstance(log, S3RefLog):
+        log.fence = lease
+
+
+class LeaseWatch:
+    """An executor that stops the build as soon as the lease is lost: wait() raises LeaseLost
+    (checked every POLL_S while units run), and so does a commit (fence_commits)."""
+
+    POLL_S = 0.5
+
+    def __init__(self, inner, lease: S3Lease):
+        self.inner = inner
+        self.lease = lease
+        self.slots = inner.slots
+
+    def submit(self, fn, task, priority):
+        self.lease.check()
+        return self.inner.submit(fn, task, priority)
+
+    def wait(self, pending):
+        import concurrent.futures as cf
+
+        if not all(isinstance(f, cf.Future) for f in pending):  # dask futures: the commit fence stops it
+            done = self.inner.wait(pending)
+            self.lease.check()
+            return done
+        while True:
+            self.lease.check()
+            done = cf.wait(pending, timeout=self.POLL_S, return_when=cf.FIRST_COMPLETED).done
+            if done:
+                self.lease.check()
+                return done
+
+    def result(self, fut) -> dict:
+        return self.inner.result(fut)
+
+    def close(self, now: bool = False) -> None:
+        self.inner.close(now)
 
 
 # --- gc on S3 ----------------------------------------------------------------------------------

@@ -445,3 +445,83 @@ def test_the_engine_builds_verifies_and_collects_on_an_s3_store(s3_server, tmp_p
     g = _cli("gc", "--dry-run", "--json", "--store", url, "-p", str(p))
     assert g.returncode == 0, g.stderr
     assert json.loads(g.stdout)["would_remove"] == 0 and json.loads(g.stdout)["kept_young"] >= 9  # the grace period
+
+
+# --- a lost lease stops the build ----------------------------------------------------------------
+
+PAUSED_HOLDER = """
+    import sys, time
+    from doughbuild.store import Ref, Store
+    from doughbuild.store_s3 import LeaseLost, S3Lease, fence_commits
+    s = Store(sys.argv[1])
+    lease = S3Lease(sys.argv[1], "build", ttl=3.0)
+    fence_commits(s, lease)
+    lease.acquire(wait=False)
+    for i in range(400):
+        try:
+            s.commit_ref(Ref(stage="a", partition=f"e{i}", key=f"k{i}", status="ok"))
+        except LeaseLost as e:
+            print("lost", i, e, flush=True)
+            sys.exit(3)
+        print("committed", i, time.time(), flush=True)
+        time.sleep(0.2)
+"""
+
+
+def test_a_build_paused_past_its_lease_commits_nothing_once_another_took_it(url):
+    Store(url)
+    p = python(PAUSED_HOLDER, url)
+    while True:  # a few commits under the lease
+        line = p.stdout.readline()
+        assert line, p.stderr.read()
+        if line.startswith("committed 2 "):
+            break
+    p.send_signal(signal.SIGSTOP)  # a laptop lid closed, a VM paused: no heartbeat either
+    try:
+        time.sleep(5.0)  # past ttl 3 s (+1 s of Last-Modified rounding) by the server's clock
+        other = acquire_lease(url, {"host": "machine-x", "pid": 1}, ttl=600)
+        assert other is not None  # expired: another machine takes it without asking
+        taken = time.time()
+    finally:
+        p.send_signal(signal.SIGCONT)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 3, err
+    lost = [ln for ln in out.splitlines() if ln.startswith("lost")]
+    assert len(lost) == 1 and "taken over by machine-x:1" in lost[0] and "stopped committing" in lost[0]
+    late = [float(ln.split()[2]) for ln in out.splitlines() if ln.startswith("committed") and float(ln.split()[2]) > taken]
+    assert late == []
+    n = int(lost[0].split()[1])
+    assert sorted(k[1] for k in Store(url).refs) == sorted(f"e{i}" for i in range(n))  # every commit before, none after
+
+
+def test_a_build_whose_lease_is_taken_over_stops_at_once_with_exit_3(s3_server, tmp_path):  # noqa: F811
+    from tests.conftest import write_engine_project
+
+    p = write_engine_project(tmp_path / "proj")
+    url = s3_server.url()
+    build = subprocess.Popen([sys.executable, "-m", "doughbuild.cli", "build", "-q", "-j", "2", "--scheduler",
+                              "processes", "--set", "per_state.delay=20", "--store", url, "-p", str(p)], cwd=REPO,
+                             env={**os.environ, "DOUGHBUILD_S3_LEASE_TTL": "3"}, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    try:
+        t0 = time.time()
+        while not (Store(url).refs if read_lease(url) else {}):  # the build holds the lease and committed a unit
+            assert build.poll() is None and time.time() - t0 < 120, build.stderr.read() if build.poll() else "slow"
+            time.sleep(0.2)
+        held = read_lease(url)
+        assert held.body["command"] == "build" and not held.free
+        # another host judges it dead (say, a pid namespace it cannot see) and takes it over
+        assert acquire_lease(url, {"host": "machine-x", "pid": 7}, ttl=600, take_over=held) is not None
+        taken = time.time()
+        out, err = build.communicate(timeout=60)
+        stopped = time.time() - taken
+    finally:
+        if build.poll() is None:
+            build.kill()
+    assert build.returncode == 3, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "taken over by machine-x:7" in lines[0], err
+    assert "stopped committing" in lines[0] and "Traceback" not in err
+    assert stopped < 12, stopped  # the running units (20 s each) were not waited for
+    refs = Store(url).refs
+    assert not any(s == "per_state" for s, _ in refs) and read_lease(url).body["host"] == "machine-x"
