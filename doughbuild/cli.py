@@ -554,7 +554,10 @@ def _describe(model, dotted: str) -> str:
 @_guard
 def publish(pipeline: Path = PIPELINE_OPT, name: str = typer.Option("dough", "--name", help="Dataset name."),
             stage: str = typer.Option("publish", "--stage", help="The dataset-level stage to publish."),
-            out: Optional[Path] = typer.Option(None, "--out", help="Default: artifacts/published next to the store."),
+            out: Optional[Path] = typer.Option(None, "--out", help="Default: artifacts/published next to the store "
+                                               "(beside the pipeline when the store is on S3)."),
+            to: Optional[str] = typer.Option(None, "--to", help="The dataset's own location instead of OUT/NAME: "
+                                             "s3://BUCKET/PREFIX/NAME (or a folder)."),
             jobs: int = typer.Option(1, "--jobs", "-j"), scheduler: str = typer.Option("processes", "--scheduler"),
             json_out: bool = typer.Option(False, "--json"), quiet: bool = typer.Option(False, "--quiet", "-q"),
             no_wait: bool = typer.Option(False, "--no-wait"),
@@ -563,14 +566,20 @@ def publish(pipeline: Path = PIPELINE_OPT, name: str = typer.Option("dough", "--
             store: Optional[str] = STORE_OPT):
     """Bring the dataset stage up to date, then write artifacts/published/NAME/vN.zarr and move `latest`.
 
-    While a unit the dataset depends on has failed, nothing is published and `latest` stays
-    (exit 1), unless --allow-partial, or the failed episode or state is rejected in
-    reviews.yaml. An unchanged dataset creates no version; one equal to an older version
-    points `latest` back at it. Older versions stay until removed."""
+    With --to s3://BUCKET/PREFIX/NAME the versions and `latest` go there (vN.zarr complete
+    before `latest` names it). While a unit the dataset depends on has failed, nothing is
+    published and `latest` stays (exit 1), unless --allow-partial, or the failed episode or
+    state is rejected in reviews.yaml. An unchanged dataset creates no version; one equal to
+    an older version points `latest` back at it. Older versions stay until removed."""
     from .project import publish_blockers
-    from .publish import export, lineage
+    from .publish import check_destination, export, lineage
 
     parse_scheduler(scheduler, jobs)
+    to = to if isinstance(to, str) else None  # a direct call (demo's) leaves typer's OptionInfo default
+    if to is not None and out is not None:
+        raise UsageError("--to names the dataset's location and --out the folder of datasets: give one")
+    if to is not None and to.startswith("s3://"):
+        check_destination(to.rstrip("/"))  # a missing bucket fails now, not after the build
     if stage not in load(pipeline).spec.stages:
         raise UsageError(f"no stage '{stage}' in {pipeline}")
     proj = Project(pipeline, store=store)
@@ -583,9 +592,12 @@ def publish(pipeline: Path = PIPELINE_OPT, name: str = typer.Option("dough", "--
         ref = proj.store.refs.get((stage, "all"))
         blockers = publish_blockers(proj, stage)
         if ref is not None and ref.status == "ok" and (allow_partial or not blockers):
-            dest = out or proj.published_root()
-            path, outcome = export(proj.store, stage, ref.key, dest / name,
-                                   lineage(proj.store, proj.pipeline, stage), ref.digest)
+            if to is not None:
+                dest = to.rstrip("/") if to.startswith("s3://") else Path(to)
+            else:
+                dest = (out or proj.published_root()) / name
+            path, outcome = export(proj.store, stage, ref.key, dest, lineage(proj.store, proj.pipeline, stage),
+                                   ref.digest)
     finally:
         lease.release()
     left_out = sorted({b["of"] for b in blockers})

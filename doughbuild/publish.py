@@ -3,6 +3,14 @@
     artifacts/published/NAME/vN.zarr   one complete version; never modified after the rename
     artifacts/published/NAME/latest    text file "vN", replaced atomically after vN is complete
 
+or the same under s3://BUCKET/PREFIX/NAME (`publish --to`). An object store renames nothing,
+so there a version is written in place, in an order that makes it appear whole or not at all:
+the writer claims vN.zarr by creating vN.zarr/.zgroup with If-None-Match: * (of two writers
+one gets N, the other N+1), uploads every array's objects, then the root .zattrs, then
+.zmetadata (consolidated metadata) last: a version is complete iff its .zmetadata exists, and
+only a complete version is ever named by `latest`, which is put after it. A killed writer
+leaves a claimed, incomplete vN that nothing names; its number is never reused.
+
 zarr_format=2 so zarr-python 2.18 readers (diffusion_policy pins zarr 2) open it too.
 Chunks split the first axis only, at about 1.5 MB, Blosc-lz4 compressed (loads fast: training reads it all); every array carries
 `_ARRAY_DIMENSIONS` so `xarray.open_zarr` works. Re-publishing an unchanged artifact
@@ -28,13 +36,21 @@ from .store import Store
 CHUNK_BYTES = 3 << 19  # 1.5 MB
 
 
-def versions(dest: Path) -> list[int]:
+def versions(dest: Path | str) -> list[int]:
+    """The complete versions' numbers, oldest first."""
+    if _is_url(dest):
+        return sorted(_S3Dataset(str(dest)).complete())
     if not dest.exists():
         return []
     return sorted(int(p.name[1:-5]) for p in dest.glob("v*.zarr") if p.name[1:-5].isdigit())
 
 
-def latest(dest: Path) -> Path | None:
+def latest(dest: Path | str) -> Path | str | None:
+    """The version `latest` names (a path, or a URL on S3); None when there is none."""
+    if _is_url(dest):
+        d = _S3Dataset(str(dest))
+        name = d.latest_name()
+        return None if name is None else f"{d.url}/{name}.zarr"
     f = dest / "latest"
     if not f.exists():
         return None
@@ -54,14 +70,13 @@ def _point_latest(dest: Path, version: int) -> None:
     os.replace(pointer, dest / "latest")
 
 
-def export(store: Store, stage: str, key: str, dest: Path, lineage: dict, digest: str) -> tuple[Path, str]:
-    """Publish the artifact (stage, key) whose content digest is `digest` under dest.
-    Returns (path, what): "created" a new version; "unchanged" (latest holds this dataset);
-    "reverted" (an older version holds it: latest points back at it, no duplicate)."""
-    import numcodecs
-    import zarr
-    from zarr.storage import LocalStore
-
+def export(store: Store, stage: str, key: str, dest: Path | str, lineage: dict, digest: str) -> tuple[Path | str, str]:
+    """Publish the artifact (stage, key) whose content digest is `digest` under dest (a folder,
+    or an s3:// URL). Returns (path or URL, what): "created" a new version; "unchanged" (latest
+    holds this dataset); "reverted" (an older version holds it: latest points back at it, no
+    duplicate)."""
+    if _is_url(dest):
+        return _export_s3(store, stage, key, str(dest), lineage, digest)
     dest.mkdir(parents=True, exist_ok=True)
     cur = latest(dest)
     if cur is not None and cur.exists() and _digest_of(cur) == digest:
@@ -70,12 +85,25 @@ def export(store: Store, stage: str, key: str, dest: Path, lineage: dict, digest
         if _digest_of(dest / f"v{n}.zarr") == digest:
             _point_latest(dest, n)
             return dest / f"v{n}.zarr", "reverted"
+    n = (versions(dest) or [0])[-1] + 1
+    tmp = dest / f".v{n}.zarr.tmp-{uuid.uuid4().hex[:8]}"
+    _write_version(store, stage, key, tmp, lineage, digest, n)
+    final = dest / f"v{n}.zarr"
+    os.rename(tmp, final)
+    _point_latest(dest, n)
+    return final, "created"
+
+
+def _write_version(store: Store, stage: str, key: str, folder: Path, lineage: dict, digest: str, n: int) -> None:
+    """Version n of the dataset, as a zarr v2 group in a local folder."""
+    import numcodecs
+    import zarr
+    from zarr.storage import LocalStore
+
     art = store.read_artifact(stage, key)
     attrs = dict(art.pop("attrs"))
     dims = attrs.pop("dims", {})
-    n = (versions(dest) or [0])[-1] + 1
-    tmp = dest / f".v{n}.zarr.tmp-{uuid.uuid4().hex[:8]}"
-    root = zarr.open_group(store=LocalStore(str(tmp)), mode="w", zarr_format=2)
+    root = zarr.open_group(store=LocalStore(str(folder)), mode="w", zarr_format=2)
     blosc = numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.SHUFFLE)  # lz4: fast to load
     for name in sorted(art):
         a = np.ascontiguousarray(art[name])
@@ -90,11 +118,115 @@ def export(store: Store, stage: str, key: str, dest: Path, lineage: dict, digest
     root.attrs.update({**attrs, "source_stage": stage, "source_key": key, "dataset_digest": digest, "version": n,
                        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                        "doughbuild_version": __version__, "lineage": lineage})
-    zarr.consolidate_metadata(LocalStore(str(tmp)), zarr_format=2)
-    final = dest / f"v{n}.zarr"
-    os.rename(tmp, final)
-    _point_latest(dest, n)
-    return final, "created"
+    zarr.consolidate_metadata(LocalStore(str(folder)), zarr_format=2)
+
+
+# --- on S3 ---------------------------------------------------------------------------------------
+
+def _is_url(dest) -> bool:
+    return isinstance(dest, str) and dest.startswith("s3://")
+
+
+ROOT_LAST = (".zattrs", ".zmetadata")  # uploaded after everything else, in this order
+
+
+class _S3Dataset:
+    """s3://BUCKET/PREFIX/NAME: vN.zarr/ versions and the `latest` object."""
+
+    def __init__(self, url: str):
+        from .store_s3 import S3Client
+
+        self.c = S3Client(url)
+        self.url = self.c.url
+
+    def claimed(self) -> list[int]:
+        """Every version number a writer claimed (complete or not)."""
+        import obstore
+
+        try:
+            listing = obstore.list_with_delimiter(self.c.store)
+        except Exception as e:
+            raise self.c._err(e, "LIST", "") from None
+        names = [p.rstrip("/").rsplit("/", 1)[-1] for p in listing["common_prefixes"]]
+        return sorted(int(n[1:-5]) for n in names if n.startswith("v") and n.endswith(".zarr") and n[1:-5].isdigit())
+
+    def complete(self) -> dict[int, str | None]:
+        """Complete versions (those with .zmetadata) -> their dataset_digest."""
+        nums = self.claimed()
+        metas = self.c.get_many([f"v{n}.zarr/.zmetadata" for n in nums])
+        out = {}
+        for n, raw in zip(nums, metas):
+            if raw is None:
+                continue  # claimed by a writer that did not finish: never named
+            try:
+                out[n] = json.loads(raw)["metadata"][".zattrs"].get("dataset_digest")
+            except (ValueError, KeyError, TypeError, AttributeError):
+                out[n] = None
+        return out
+
+    def latest_name(self) -> str | None:
+        raw = self.c.get("latest")
+        return None if raw is None else raw.decode(errors="replace").strip()
+
+    def point_latest(self, n: int) -> None:
+        self.c.put("latest", f"v{n}\n".encode())
+
+    def claim(self, n: int) -> int:
+        """The first free number from n on, claimed (vN.zarr/.zgroup created with If-None-Match: *)."""
+        from .store_s3 import Exists
+
+        while True:
+            try:
+                group = json.dumps({"zarr_format": 2}, indent=2).encode()  # as zarr writes it
+                self.c.put(f"v{n}.zarr/.zgroup", group, mode="create")
+                return n
+            except Exists:
+                n += 1
+
+    def upload(self, n: int, folder: Path) -> None:
+        files = {p.relative_to(folder).as_posix(): p for p in sorted(folder.rglob("*")) if p.is_file()}
+        first = [r for r in files if r not in ROOT_LAST and r != ".zgroup"]
+        for i in range(0, len(first), 64):  # in parallel, a bounded batch in memory at a time
+            self.c.put_many({f"v{n}.zarr/{r}": files[r].read_bytes() for r in first[i:i + 64]})
+        for r in ROOT_LAST:  # the attributes, then the consolidated metadata: now it is complete
+            self.c.put(f"v{n}.zarr/{r}", files[r].read_bytes())
+
+
+def check_destination(url: str) -> None:
+    """Fail before any work when the destination URL is malformed or its bucket cannot be listed."""
+    from .store import StoreError
+
+    d = _S3Dataset(url)
+    try:
+        d.claimed()
+    except StoreError as e:
+        if "404" in str(e) or "NoSuchBucket" in str(e):
+            raise StoreError(f"{d.url}: no such bucket '{d.c.bucket}' (check the name and AWS_ENDPOINT_URL)") from None
+        raise
+
+
+def _export_s3(store: Store, stage: str, key: str, url: str, lineage: dict, digest: str) -> tuple[str, str]:
+    import shutil
+    import tempfile
+
+    d = _S3Dataset(url)
+    done = d.complete()
+    cur = d.latest_name()
+    if cur and cur.startswith("v") and cur[1:].isdigit() and done.get(int(cur[1:]), "") == digest:
+        return f"{d.url}/{cur}.zarr", "unchanged"
+    for n in sorted(done, reverse=True):
+        if done[n] == digest:
+            d.point_latest(n)
+            return f"{d.url}/v{n}.zarr", "reverted"
+    n = d.claim((d.claimed() or [0])[-1] + 1)
+    tmp = Path(tempfile.mkdtemp(prefix=f"doughbuild-publish-v{n}-"))
+    try:
+        _write_version(store, stage, key, tmp / "v.zarr", lineage, digest, n)
+        d.upload(n, tmp / "v.zarr")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    d.point_latest(n)
+    return f"{d.url}/v{n}.zarr", "created"
 
 
 def lineage(store: Store, pipeline, stage: str) -> dict:

@@ -37,9 +37,13 @@ SPLITS = ("train", "val", "test")
 # ----------------------------------------------------------------------------- loading
 
 
-def resolve_store(path: str | Path) -> Path:
+def resolve_store(path: str | Path) -> Path | str:
     """Accept a vN.zarr directory, a dataset NAME folder holding `latest`, or the
-    `latest` file itself; return the vN.zarr directory."""
+    `latest` file itself; return the vN.zarr directory. The same on S3:
+    s3://BUCKET/PREFIX/NAME, .../NAME/latest or .../NAME/vN.zarr gives the vN.zarr URL."""
+    url = s3_url(path)
+    if url is not None:
+        return _resolve_s3(url)
     p = Path(path).expanduser()
     if not p.exists():
         raise DatasetError(f"dataset path {p} does not exist; pass a published vN.zarr, "
@@ -54,8 +58,7 @@ def resolve_store(path: str | Path) -> Path:
         version = latest.read_text().strip()
     except (OSError, UnicodeDecodeError) as e:
         raise DatasetError(f"{latest} should be a small text file naming the version (e.g. 'v3'): {e}") from None
-    if not version or "/" in version or "\n" in version:
-        raise DatasetError(f"{latest} should contain one version name such as 'v3', not {version[:40]!r}")
+    _check_version_name(version, latest)
     store = latest.parent / (version if version.endswith(".zarr") else f"{version}.zarr")
     if not (store / ".zgroup").exists():
         raise DatasetError(f"{latest} names version {version!r}, but {store} is not a zarr "
@@ -63,11 +66,108 @@ def resolve_store(path: str | Path) -> Path:
     return store
 
 
+def _check_version_name(version: str, where) -> None:
+    if not version or "/" in version or "\n" in version:
+        raise DatasetError(f"{where} should contain one version name such as 'v3', not {version[:40]!r}")
+
+
+# --- published datasets on S3 (doughbuild publish --to s3://...) ---------------------------------
+# Credentials, region and endpoint come from the standard AWS variables (AWS_ENDPOINT_URL,
+# AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_SESSION_TOKEN, AWS_REGION), which obstore reads.
+
+
+def s3_url(path) -> str | None:
+    """The s3:// URL `path` names, or None for a local path. A Path made from an s3:// text
+    (pathlib folds its '//') is taken back as the URL."""
+    text = str(path)
+    if text.startswith("s3://"):
+        return text.rstrip("/")
+    if isinstance(path, Path) and text.startswith("s3:/") and len(text) > 4:
+        return "s3://" + text[4:].rstrip("/")
+    return None
+
+
+def _s3_store(url: str, read_only: bool = True):
+    """An obstore S3Store for s3://BUCKET/PREFIX, configured from the environment."""
+    import os
+    from datetime import timedelta
+
+    from obstore.store import S3Store
+
+    bucket, _, prefix = url[len("s3://"):].partition("/")
+    if not bucket:
+        raise DatasetError(f"{url}: no bucket (use s3://BUCKET/PREFIX/NAME)")
+    endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL") or ""
+    client = {"connect_timeout": timedelta(seconds=10), "timeout": timedelta(seconds=120)}
+    if endpoint.startswith("http://"):
+        client["allow_http"] = True
+    retry = {"max_retries": 4, "retry_timeout": timedelta(seconds=30)}
+    try:
+        return S3Store(bucket, prefix=prefix.strip("/") or None, client_options=client, retry_config=retry)
+    except Exception as e:
+        raise DatasetError(f"{url}: cannot configure the S3 client: {e}") from None
+
+
+def _s3_get(url: str, key: str) -> bytes | None:
+    import obstore
+    from obstore.exceptions import NotFoundError
+
+    try:
+        return bytes(obstore.get(_s3_store(url), key).bytes())
+    except (NotFoundError, FileNotFoundError) as e:
+        if "NoSuchBucket" in str(e):
+            raise DatasetError(f"cannot read {url}/{key}: bucket '{url[5:].split('/')[0]}' does not exist "
+                               "(check the name and AWS_ENDPOINT_URL)") from None
+        return None
+    except DatasetError:
+        raise
+    except Exception as e:
+        msg = str(e).splitlines()[0][:300]
+        hint = " (no AWS credentials found: set AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY)" \
+            if "169.254.169.254" in msg else ""
+        raise DatasetError(f"cannot read {url}/{key}{hint}: {msg}") from None
+
+
+def _resolve_s3(url: str) -> str:
+    head, _, last = url.rpartition("/")
+    if last.endswith(".zarr"):
+        if _s3_get(url, ".zgroup") is None:
+            raise DatasetError(f"{url} is not a published dataset: it has no .zgroup (zarr format 2)")
+        if _s3_get(url, ".zmetadata") is None:
+            raise DatasetError(f"{url} is incomplete (no .zmetadata: its publish did not finish); use NAME or "
+                               "NAME/latest, which only ever name a complete version")
+        return url
+    base = head if last == "latest" else url
+    raw = _s3_get(base, "latest")
+    if raw is None:
+        raise DatasetError(f"{base} is not a published dataset: there is no {base}/latest (pass "
+                           "s3://BUCKET/PREFIX/NAME, NAME/latest or NAME/vN.zarr)")
+    version = raw.decode(errors="replace").strip()
+    _check_version_name(version, f"{base}/latest")
+    store = f"{base}/{version if version.endswith('.zarr') else version + '.zarr'}"
+    if _s3_get(store, ".zmetadata") is None:
+        raise DatasetError(f"{base}/latest names version {version!r}, but {store} is not a complete zarr "
+                           "format 2 group; republish the dataset or fix 'latest'")
+    return store
+
+
+def open_group(location: Path | str):
+    """The published zarr group at a local vN.zarr folder or an s3:// vN.zarr URL, read-only."""
+    import zarr
+
+    url = s3_url(location)
+    if url is None:
+        return zarr.open_group(str(location), mode="r")
+    from zarr.storage import ObjectStore
+
+    return zarr.open_group(store=ObjectStore(_s3_store(url), read_only=True), mode="r", zarr_format=2)
+
+
 @dataclass
 class PublishedDataset:
     """The published arrays, held in RAM (dense clouds are read on demand)."""
 
-    path: Path
+    path: Path | str           # a vN.zarr folder, or its s3:// URL
     shell: np.ndarray          # (S, N, 3) float32, metres
     volumetric: np.ndarray     # (S, N, 3) float32, metres
     action: np.ndarray         # (S, 11) float32, NaN where has_action is false
@@ -134,8 +234,7 @@ class PublishedDataset:
         """The dense volumetric cloud of state i (read from the store on demand)."""
         if self.dense_offsets is None:
             raise DatasetError(f"{self.path} has no dense/points; the resampling floor needs it")
-        import zarr
-        g = zarr.open_group(str(self.path), mode="r")
+        g = open_group(self.path)
         a, b = int(self.dense_offsets[i]), int(self.dense_offsets[i + 1])
         return np.asarray(g["dense/points"][a:b], dtype=np.float32)
 
@@ -175,9 +274,8 @@ def load_dataset(path: str | Path) -> PublishedDataset:
     that need the finger geometry read `ds.gripper`, which names the dataset and the
     attribute when it is absent (datasets published before it was added)."""
     store = resolve_store(path)
-    import zarr
     try:
-        g = zarr.open_group(str(store), mode="r")
+        g = open_group(store)
     except Exception as e:  # zarr raises several types for a broken store
         raise DatasetError(f"cannot open {store} as a zarr group: {e}") from None
     attrs = dict(g.attrs)
