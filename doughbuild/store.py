@@ -34,7 +34,10 @@ cache hit). A torn last line of a log is ignored on load, as Ninja does with .ni
 
 from __future__ import annotations
 
+import functools
+import itertools
 import json
+import os
 import socket
 import time
 import uuid
@@ -339,6 +342,22 @@ def output_digests(arrays: dict[str, np.ndarray], metrics: dict) -> tuple[str, d
 
 def write_group(zstore, arrays: dict[str, np.ndarray], attrs: dict) -> None:
     """One artifact into an empty zarr store (a staging directory, a MemoryStore)."""
+    objects = encode_group(arrays, attrs)
+    if objects is not None:
+        root = getattr(zstore, "root", None)
+        if root is not None and type(zstore).__name__ == "LocalStore":
+            write_objects(str(root), objects)
+            return
+        if isinstance(getattr(zstore, "_store_dict", None), dict):  # a MemoryStore: zarr's buffers
+            from zarr.core.buffer import default_buffer_prototype
+
+            buf = default_buffer_prototype().buffer
+            zstore._store_dict.update((k, buf.from_bytes(v)) for k, v in objects.items())
+            return
+    _write_group_zarr(zstore, arrays, attrs)
+
+
+def _write_group_zarr(zstore, arrays: dict[str, np.ndarray], attrs: dict) -> None:
     import zarr
 
     # The attrs go in with the group's creation: a later attrs update is one more metadata
@@ -350,6 +369,16 @@ def write_group(zstore, arrays: dict[str, np.ndarray], attrs: dict) -> None:
 
 
 def read_group(zstore) -> dict:
+    if type(zstore).__name__ == "LocalStore":
+        out = decode_group(read_objects(str(zstore.root)))
+    elif isinstance(getattr(zstore, "_store_dict", None), dict):
+        out = decode_group({k: v.to_bytes() for k, v in zstore._store_dict.items()})
+    else:
+        out = None
+    return out if out is not None else _read_group_zarr(zstore)
+
+
+def _read_group_zarr(zstore) -> dict:
     import zarr
 
     g = zarr.open_group(store=zstore, mode="r")
@@ -375,6 +404,215 @@ def _walk(g, prefix: str, out: dict) -> None:
             out[prefix + name] = m[...]
         else:
             _walk(m, prefix + name + "/", out)
+
+
+# --- zarr v3 groups of numeric arrays, without zarr-python ---------------------------------
+# zarr-python spends ~4 ms of event-loop round trips and codec threads on writing a small
+# artifact, and ~2 ms on reading it: most of a cheap unit. Numeric and bool arrays have a
+# specified v3 encoding (bytes + zstd), so we write and read those objects ourselves, byte
+# for byte as zarr-python 3.1 writes them (tests/test_store.py compares the two on every
+# dtype and shape): any zarr reader reads them, and the store format is unchanged. Anything
+# else (strings, whose v3 data type has no specification yet; other codecs on read) goes
+# through zarr-python.
+
+_V3_TYPES = {"|b1": "bool", "|i1": "int8", "<i2": "int16", "<i4": "int32", "<i8": "int64", "|u1": "uint8",
+             "<u2": "uint16", "<u4": "uint32", "<u8": "uint64", "<f2": "float16", "<f4": "float32",
+             "<f8": "float64"}
+_NUMPY_TYPES = {v: k for k, v in _V3_TYPES.items()}
+_CHUNK_KEYS = {"name": "default", "configuration": {"separator": "/"}}
+_NAME_RE = None
+_ZSTD = None
+
+
+def _zstd():
+    global _ZSTD
+    if _ZSTD is None:
+        from numcodecs.zstd import Zstd
+
+        _ZSTD = Zstd(level=0, checksum=False)  # zarr-python's default compressor for v3
+    return _ZSTD
+
+
+def _meta_json(d: dict) -> bytes:
+    return json.dumps(d, indent=2, allow_nan=True).encode()  # as zarr-python (json_indent 2)
+
+
+_EMPTY_GROUP = _meta_json({"attributes": {}, "zarr_format": 3, "node_type": "group"})  # a nested name's parents
+
+
+@functools.lru_cache(maxsize=1024)  # indented JSON takes json's pure-Python encoder: once per shape
+def _array_meta(shape: tuple, chunks: tuple, v3: str, kind: str, itemsize: int) -> bytes:
+    codecs = [{"name": "bytes"} if itemsize == 1 else {"name": "bytes", "configuration": {"endian": "little"}},
+              {"name": "zstd", "configuration": {"level": 0, "checksum": False}}]
+    return _meta_json({
+        "shape": list(shape), "data_type": v3,
+        "chunk_grid": {"name": "regular", "configuration": {"chunk_shape": list(chunks)}},
+        "chunk_key_encoding": {"name": "default", "configuration": {"separator": "/"}},
+        "fill_value": False if kind == "b" else 0.0 if kind == "f" else 0, "codecs": codecs,
+        "attributes": {}, "zarr_format": 3, "node_type": "array", "storage_transformers": []})
+
+
+def _plain_name(name: str) -> bool:
+    global _NAME_RE
+    if _NAME_RE is None:
+        import re
+
+        _NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]*(/[A-Za-z0-9_][A-Za-z0-9_.\-]*)*")
+    return _NAME_RE.fullmatch(name) is not None
+
+
+def encode_group(arrays: dict[str, np.ndarray], attrs: dict) -> dict[str, bytes] | None:
+    """The objects of one artifact's zarr v3 group, {relative path: bytes}; None when an array
+    is not plainly numeric (or a name is not plain), so zarr-python has to write it."""
+    groups = {"/".join(n.split("/")[:i]) for n in arrays for i in range(1, n.count("/") + 1)}
+    if groups & arrays.keys() or not all(_plain_name(n) and _v3_type(a.dtype) for n, a in arrays.items()):
+        return None
+    # The group's own zarr.json (the provenance) is compact: indented, it would cost json's
+    # pure-Python encoder ~0.2 ms per artifact. The same JSON to every reader.
+    objects = {"zarr.json": json.dumps({"attributes": attrs, "zarr_format": 3, "node_type": "group"},
+                                       allow_nan=True, separators=(",", ":")).encode()}
+    for g in sorted(groups):
+        objects[f"{g}/zarr.json"] = _EMPTY_GROUP
+    for name in sorted(arrays):
+        a = arrays[name]
+        dt, v3 = _v3_type(a.dtype)
+        chunks = _chunks(a)
+        objects[f"{name}/zarr.json"] = _array_meta(tuple(a.shape), tuple(chunks), v3, dt.kind, dt.itemsize)
+        if a.size == 0:
+            continue
+        a = np.asarray(a, dtype=dt, order="C")  # (ascontiguousarray would make a 0-d array 1-d)
+        for key, raw in _chunk_bytes(a, chunks):
+            # zarr-python leaves out a chunk that is all fill value (bit for bit: -0.0 is kept)
+            if np.frombuffer(raw, np.uint8).any():
+                objects[f"{name}/{key}"] = _zstd().encode(raw)
+    return objects
+
+
+def _v3_type(dt: np.dtype) -> tuple[np.dtype, str] | None:
+    """(the little-endian dtype, its v3 data type name), or None for a dtype left to zarr-python."""
+    if dt.byteorder == ">" and dt.kind in "iuf":
+        dt = dt.newbyteorder("<")
+    v3 = _V3_TYPES.get(dt.str)
+    return (dt, v3) if v3 is not None else None
+
+
+def _chunk_bytes(a: np.ndarray, chunks: tuple) -> Iterator[tuple[str, bytes]]:
+    """(chunk key, bytes) of each chunk of a C-contiguous array chunked along its first axis."""
+    if a.ndim == 0:
+        yield "c", a.tobytes()
+        return
+    step, rest = chunks[0], "/0" * (a.ndim - 1)
+    for i, start in enumerate(range(0, a.shape[0], step)):
+        part = a[start:start + step]
+        if part.shape[0] < step:  # the last chunk is stored whole, padded with the fill value
+            padded = np.zeros(chunks, dtype=a.dtype)
+            padded[: part.shape[0]] = part
+            part = padded
+        yield f"c/{i}{rest}", part.tobytes()
+
+
+def decode_group(objects: dict[str, bytes]) -> dict | None:
+    """read_group's result from a group's objects; None when something in them is not what
+    encode_group writes (another codec, data type or fill value): zarr-python reads those."""
+    try:
+        root = json.loads(objects["zarr.json"])
+    except KeyError:
+        return None
+    if root.get("zarr_format") != 3 or root.get("node_type") != "group":
+        return None
+    out: dict[str, Any] = {}
+    for path in sorted(objects):
+        if not path.endswith("/zarr.json"):
+            continue
+        meta = json.loads(objects[path])
+        name = path[: -len("/zarr.json")]
+        if meta.get("node_type") == "group" and meta.get("zarr_format") == 3:
+            continue
+        a = _decode_array(meta, name, objects)
+        if a is None:
+            return None
+        out[name] = a
+    out["attrs"] = dict(root.get("attributes", {}).get("metrics", {}))
+    return out
+
+
+def _decode_array(meta: dict, name: str, objects: dict[str, bytes]):
+    if meta.get("node_type") != "array" or meta.get("zarr_format") != 3 or meta.get("storage_transformers"):
+        return None
+    dts = _NUMPY_TYPES.get(meta.get("data_type")) if isinstance(meta.get("data_type"), str) else None
+    grid, cke, fill = meta.get("chunk_grid", {}), meta.get("chunk_key_encoding", {}), meta.get("fill_value")
+    codecs = meta.get("codecs", [])
+    if dts is None or grid.get("name") != "regular" or cke != _CHUNK_KEYS or isinstance(fill, str) or fill != 0 \
+            or not codecs or codecs[0].get("name") != "bytes" \
+            or codecs[0].get("configuration", {}).get("endian", "little") != "little" \
+            or [c.get("name") for c in codecs[1:]] not in ([], ["zstd"]):
+        return None
+    dt = np.dtype(dts)
+    shape, chunks = tuple(meta["shape"]), tuple(grid["configuration"]["chunk_shape"])
+    if len(shape) != len(chunks):
+        return None
+    size = 1
+    for c in chunks:
+        size *= c
+    compressed = len(codecs) > 1
+
+    def chunk(idx: tuple):
+        data = objects.get(name + "/c" + "".join(f"/{i}" for i in idx))
+        if data is None:
+            return None  # a chunk left out is all fill value
+        raw = _zstd().decode(data) if compressed else data
+        if len(raw) != size * dt.itemsize:
+            raise StoreError(f"array {name}: chunk {idx} holds {len(raw)} bytes, expected {size * dt.itemsize}")
+        return np.frombuffer(raw, dtype=dt).reshape(chunks)
+
+    if shape == chunks:  # one chunk: most artifacts
+        c = chunk((0,) * len(shape)) if size else None
+        out = np.zeros(shape, dtype=dt) if c is None else c.copy()  # writeable, as zarr-python returns it
+    else:
+        out = np.zeros(shape, dtype=dt)
+        if out.size:
+            counts = [-(-n // c) for n, c in zip(shape, chunks)]
+            for idx in itertools.product(*(range(n) for n in counts)):
+                c = chunk(idx)
+                if c is not None:
+                    sel = tuple(slice(i * k, min((i + 1) * k, n)) for i, k, n in zip(idx, chunks, shape))
+                    out[sel] = c[tuple(slice(0, s.stop - s.start) for s in sel)]
+    return out[()] if out.ndim == 0 else out
+
+
+def write_objects(root: str, objects: dict[str, bytes]) -> None:
+    """A group's objects as files under root (which need not exist yet; its parent must)."""
+    dirs = {""}
+    for rel in objects:
+        while rel:
+            rel = os.path.dirname(rel)
+            if rel in dirs:
+                break
+            dirs.add(rel)
+    for d in sorted(dirs):  # a parent sorts before its children
+        try:
+            os.mkdir(os.path.join(root, d) if d else root)
+        except FileExistsError:
+            pass
+    for rel, data in objects.items():
+        with open(os.path.join(root, rel), "wb") as f:
+            f.write(data)
+
+
+def read_objects(root: str) -> dict[str, bytes]:
+    """Every file under root, by path relative to it. FileNotFoundError if root is not there."""
+    out: dict[str, bytes] = {}
+    todo = [""]
+    while todo:
+        rel = todo.pop()
+        with os.scandir(os.path.join(root, rel)) as it:
+            for e in it:
+                if e.is_dir(follow_symlinks=False):
+                    todo.append(rel + e.name + "/")
+                else:
+                    with open(e.path, "rb") as f:
+                        out[rel + e.name] = f.read()
+    return out
 
 
 def _jsonable(o):

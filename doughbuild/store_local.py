@@ -18,8 +18,8 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 from . import __version__
-from .store import (REF_FIELDS, STORE_FORMAT, MissingArtifact, Ref, StoreError, parse_refs, parse_tables,
-                    read_group, table_line, write_group)
+from .store import (REF_FIELDS, STORE_FORMAT, MissingArtifact, Ref, StoreError, decode_group, encode_group,
+                    parse_refs, parse_tables, read_group, read_objects, table_line, write_group, write_objects)
 
 SNAPSHOT_FORMAT = 1
 # Parsing 120,000 JSON ref lines takes ~0.7 s, loading them from a snapshot ~0.2 s. A reader
@@ -102,10 +102,14 @@ class LocalArtifacts:
             lock.close()
 
     def _write_staged(self, stage, key, arrays, attrs, tmp: Path, final: Path) -> None:
-        from zarr.storage import LocalStore
-
         try:
-            write_group(LocalStore(str(tmp)), arrays, attrs)
+            objects = encode_group(arrays, attrs)  # numeric arrays: written without zarr-python (store.py)
+            if objects is not None:
+                write_objects(str(tmp), objects)
+            else:
+                from zarr.storage import LocalStore
+
+                write_group(LocalStore(str(tmp)), arrays, attrs)
         except OSError as e:  # disk full, quota, permissions: nothing half-written may stay
             shutil.rmtree(tmp, ignore_errors=True)
             raise StoreError(f"cannot write artifact {stage}/{key[:12]} to {self.staging}: "
@@ -123,12 +127,19 @@ class LocalArtifacts:
                 raise
 
     def read(self, stage: str, key: str) -> dict:
-        from zarr.storage import LocalStore
-
         path = self.path(stage, key)
-        if not (path / "zarr.json").exists():
+        try:
+            objects = read_objects(str(path))
+        except FileNotFoundError:
+            objects = {}
+        if "zarr.json" not in objects:
             raise self._missing(stage, key)
-        return read_group(LocalStore(str(path), read_only=True))
+        out = decode_group(objects)
+        if out is None:  # something encode_group does not write: zarr-python reads it
+            from zarr.storage import LocalStore
+
+            out = read_group(LocalStore(str(path), read_only=True))
+        return out
 
     def provenance(self, stage: str, key: str) -> dict:
         try:  # the group's zarr.json alone: much cheaper than opening the group

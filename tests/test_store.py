@@ -90,27 +90,28 @@ def test_gc_removes_unreferenced_only(engine_project):
 
 
 def test_disk_full_while_writing_is_a_clear_failure_and_the_store_stays_consistent(engine_project, monkeypatch):
+    import builtins
     import errno
 
-    from zarr.core.group import Group
+    from doughbuild import store as store_module
 
-    real = Group.create_array
     calls = {"n": 0}
 
-    def full(self, *a, **k):
-        calls["n"] += 1
-        if calls["n"] == 5:  # one artifact's write fails mid-way
-            raise OSError(errno.ENOSPC, "No space left on device")
-        return real(self, *a, **k)
+    def full(path, mode="r", *a, **k):  # the files of an artifact, which store.py writes itself
+        if "w" in mode:
+            calls["n"] += 1
+            if calls["n"] == 5:  # one artifact's write fails mid-way
+                raise OSError(errno.ENOSPC, "No space left on device")
+        return builtins.open(path, mode, *a, **k)
 
-    monkeypatch.setattr(Group, "create_array", full)
+    monkeypatch.setattr(store_module, "open", full, raising=False)
     res, _ = run(engine_project)
     assert len(res.failed) == 1
     d, msg = res.failed[0]
     assert "No space left on device" in msg and "errno 28" in msg and d.stage in msg
     store = engine_project.parent / "artifacts" / "store.zarr"
     assert not any((store / "staging").iterdir())
-    monkeypatch.setattr(Group, "create_array", real)
+    monkeypatch.undo()
     res, _ = run(engine_project)  # space is back: the failed unit and what it blocked build
     assert not res.failed and (d.stage, d.partition) in built(res)
     assert doughbuild("verify", "-p", str(engine_project)).returncode == 0
@@ -245,3 +246,67 @@ def test_a_read_only_store_is_one_clear_line_and_exit_2(tmp_path_factory):
         for d in [root, *(x for x in root.rglob("*") if x.is_dir())]:
             d.chmod(0o755)
         shutil.rmtree(root, ignore_errors=True)
+
+
+def _cases():
+    rng = np.random.default_rng(0)
+    return {
+        "i64_0d": np.array(5), "zero_0d": np.array(0), "negzero_0d": np.array(-0.0, np.float32), "bool_0d": np.array(True),
+        "b": np.array([True, False]), "bool_zeros": np.zeros(4, bool), "i8": np.arange(-3, 3, dtype=np.int8),
+        "u8": np.arange(7, dtype=np.uint8), "i16": np.arange(5, dtype=np.int16), "u16": np.arange(5, dtype=np.uint16),
+        "i32": np.arange(5, dtype=np.int32), "u32": np.arange(5, dtype=np.uint32),
+        "u64": np.arange(5, dtype=np.uint64) * (1 << 62), "f16": np.linspace(0, 1, 5, dtype=np.float16),
+        "f32": rng.normal(size=(100, 3)).astype(np.float32), "f64": rng.normal(size=(7, 2, 3)), "zeros": np.zeros(10),
+        "negzero": np.array([-0.0, 0.0]), "nan": np.array([np.nan, np.inf, -np.inf]), "empty": np.zeros((0, 3), np.float32),
+        "empty_cols": np.zeros((3, 0)), "big": np.arange(1_100_000, dtype=np.float32),  # over 4 MB: two chunks
+        "big_zero_tail": np.concatenate([np.ones(10, np.float32), np.zeros(2_100_000, np.float32)]),  # a chunk left out
+        "big_endian": np.arange(5, dtype=">i4"), "strided": np.arange(20.).reshape(4, 5)[:, ::2],
+        "fortran": np.asfortranarray(np.arange(12.).reshape(3, 4)), "nested/a/b": np.arange(3), "nested/c": np.array(1),
+    }
+
+
+def test_numeric_artifacts_are_written_and_read_as_zarr_python_does_without_it():
+    """store.py encodes numeric arrays itself: the same objects as zarr-python's, byte for byte
+    (the group's own zarr.json is the same JSON, compact), and reads back what zarr reads."""
+    from zarr.core.buffer import default_buffer_prototype
+    from zarr.storage import MemoryStore
+
+    from doughbuild.store import _read_group_zarr, _write_group_zarr, decode_group, encode_group
+
+    attrs = {"metrics": {"a": 1.5, "nan": float("nan"), "s": "héllo ✓", "l": [1, None, True]}, "doughbuild": {"k": "x"}}
+    cases = _cases()
+    for arrays in [{n: a} for n, a in cases.items()] + [cases]:
+        ours = encode_group(arrays, attrs)
+        theirs: dict = {}
+        _write_group_zarr(MemoryStore(theirs), arrays, attrs)
+        theirs = {k: v.to_bytes() for k, v in theirs.items()}
+        assert set(ours) == set(theirs), sorted(set(ours) ^ set(theirs))
+        assert [k for k in ours if k != "zarr.json" and ours[k] != theirs[k]] == []
+        assert json.dumps(json.loads(ours["zarr.json"])) == json.dumps(json.loads(theirs["zarr.json"]))
+        buf = default_buffer_prototype().buffer
+        want = _read_group_zarr(MemoryStore({k: buf.from_bytes(v) for k, v in ours.items()}))  # zarr reads ours
+        got = decode_group(ours)
+        assert set(got) == set(want)
+        for name, w in want.items():
+            if name == "attrs":
+                assert json.dumps(got[name]) == json.dumps(w)
+                continue
+            g = got[name]
+            assert type(g) is type(w) and np.asarray(g).dtype.str == np.asarray(w).dtype.str, name
+            assert np.asarray(g).shape == np.asarray(w).shape and np.asarray(g).tobytes() == np.asarray(w).tobytes(), name
+            if isinstance(w, np.ndarray):
+                assert g.flags.writeable and g.flags.c_contiguous, name
+    # what it leaves to zarr-python: strings (no v3 specification yet), a name that is also a group
+    assert encode_group({"s": np.array(["a"])}, {}) is None
+    assert encode_group({"a": np.arange(2), "a/b": np.arange(2)}, {}) is None
+    assert encode_group({"z": np.arange(3) + 0j}, {}) is None
+
+
+def test_a_local_artifact_written_without_zarr_python_opens_in_zarr(tmp_path):
+    import zarr
+
+    s = Store(tmp_path / "s.zarr")
+    s.write_artifact("a", "k1", {"x": np.arange(6.0).reshape(2, 3), "n": np.array(4), "attrs": {"m": 1}}, {"p": 2})
+    g = zarr.open_group(str(s.artifact_path("a", "k1")), mode="r")
+    assert g["x"][:].tolist() == [[0, 1, 2], [3, 4, 5]] and int(g["n"][...]) == 4
+    assert g.attrs["metrics"] == {"m": 1} and g.attrs["doughbuild"]["p"] == 2
