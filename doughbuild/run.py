@@ -38,16 +38,21 @@ from .store import Ref, Store
 
 # --- the task, as a worker sees it --------------------------------------------------------
 
-def make_task(planner: Planner, d: Decision) -> dict:
+def make_task(planner: Planner, d: Decision, pythonpath: list[str] | None = None) -> dict:
     info = planner.stages[d.stage]
     return {"stage": d.stage, "partition": d.partition, "key": d.key, "function": info.fn_ref,
             "params": d.params, "loads": d.loads, "scope": d.scope.as_dict(), "store": str(planner.store.root),
             "seed": seed_from(d.partition, d.inputs),
-            "pythonpath": [p for p in sys.path if p and os.path.isdir(p)][:16],
+            "pythonpath": worker_pythonpath() if pythonpath is None else pythonpath,
             "provenance": {"stage": d.stage, "partition": d.partition, "key": d.key, "params": d.params,
                            "code_digest": d.code, "input_digests": d.inputs,
                            "input_keys": {a: v.keys() for a, v in d.loads.items()},
                            "overrides": d.overrides}}
+
+
+def worker_pythonpath() -> list[str]:
+    """The folders a worker puts on its sys.path to import the stages as the client does."""
+    return [p for p in sys.path if p and os.path.isdir(p)][:16]
 
 
 def execute(task: dict) -> dict:
@@ -219,6 +224,9 @@ def format_error(e: BaseException) -> str:
 
 # --- the build loop -----------------------------------------------------------------------
 
+DEPTH = 4             # at most this many times an executor's slots in flight ...
+SHORT_WORK_S = 0.05   # ... while their expected seconds stay under this per slot
+
 @dataclass
 class BuildResult:
     built: list[Decision] = field(default_factory=list)
@@ -291,7 +299,10 @@ class _Build:
         self.decide_next: deque = deque()
         self.runq: list = []                                    # (-priority, seq, decision)
         self.seq = 0
-        self.priority = _priorities(planner)
+        self.priority, self.mean_s = _priorities(planner)
+        self.ran: dict[str, list[float]] = defaultdict(lambda: [0.0, 0])   # stage -> [seconds, units] this build
+        self.inflight_s = 0.0                                    # the expected seconds of what is in flight
+        self.pythonpath = worker_pythonpath()
 
     # --- the unit DAG, as it becomes known ---------------------------------------------
     def seed(self) -> None:
@@ -464,6 +475,22 @@ class _Build:
         self.rep.unit_done(d, result)
         self.finalize(d)
 
+    def expected_s(self, stage: str) -> float:
+        """A unit's expected seconds: this build's mean for its stage, else the refs' (1 s if unknown)."""
+        total, n = self.ran[stage]
+        return total / n if n else self.mean_s.get(stage, 1.0)
+
+    def room(self, inflight: dict) -> bool:
+        """Whether to submit the next ready unit now. Always while fewer than the executor's slots
+        are in flight; beyond that (up to DEPTH times as many) while what is in flight is short
+        work: with units of a millisecond, a worker otherwise waits on the round trip, not on work."""
+        n = len(inflight)
+        if n < self.ex.slots:
+            return True
+        if self.ex.slots < 2 or n >= DEPTH * self.ex.slots:
+            return False
+        return self.inflight_s + self.expected_s(self.runq[0][2].stage) <= SHORT_WORK_S * self.ex.slots
+
     def run(self) -> BuildResult:
         t0 = time.time()
         inflight: dict = {}
@@ -472,9 +499,10 @@ class _Build:
             while True:
                 while self.decide_next:
                     self.decide(self.decide_next.popleft())
-                while self.runq and len(inflight) < self.ex.slots:
+                while self.runq and self.room(inflight):
                     prio, _, d = heapq.heappop(self.runq)
-                    inflight[self.ex.submit(execute, make_task(self.p, d), int(-prio * 1000))] = d
+                    self.inflight_s += self.expected_s(d.stage)
+                    inflight[self.ex.submit(execute, make_task(self.p, d, self.pythonpath), int(-prio * 1000))] = d
                 if not inflight:
                     break
                 for fut in self.ex.wait(set(inflight)):
@@ -483,6 +511,10 @@ class _Build:
                         result = self.ex.result(fut)
                     except Exception as e:  # the worker itself died (a distributed retry ran out)
                         result = {"status": "failed", "error": f"worker lost: {format_error(e)}"}
+                    self.inflight_s = max(0.0, self.inflight_s - self.expected_s(d.stage)) if inflight else 0.0
+                    ran = self.ran[d.stage]
+                    ran[0] += result.get("seconds", 0.0)
+                    ran[1] += 1
                     self.commit(d, result)
         except KeyboardInterrupt:
             self.res.seconds = time.time() - t0
@@ -494,10 +526,10 @@ class _Build:
         return self.res
 
 
-def _priorities(planner: Planner) -> dict[str, float]:
+def _priorities(planner: Planner) -> tuple[dict[str, float], dict[str, float]]:
     """Each stage's longest path to the end of the pipeline, in seconds: its own measured mean
     unit time (from the refs; 1 s where none is known yet) plus the longest path of the stages
-    that read it."""
+    that read it. And the measured means themselves, of the stages that have one."""
     total: dict[str, float] = defaultdict(float)
     count: dict[str, int] = defaultdict(int)
     for (stage, _), ref in planner.store.refs.items():
@@ -514,7 +546,7 @@ def _priorities(planner: Planner) -> dict[str, float]:
     for stage in reversed(planner.p.order):  # readers come later in the order
         own = total[stage] / count[stage] if count[stage] else default
         out[stage] = own + max((out[r] for r in readers[stage]), default=0.0)
-    return out
+    return out, {s: total[s] / n for s, n in count.items() if n}
 
 
 def _restore(store: Store, d: Decision) -> bool:
