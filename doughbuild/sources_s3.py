@@ -3,9 +3,9 @@ s3://BUCKET/PREFIX/... patterns.
 
 Discovery lists the bucket under the pattern's literal prefix (one LIST per 1,000 objects) and
 matches each object's URL with the same named-field regex as a local glob (partitions.py):
-`*` stays within one path segment, `**` crosses them, a segment that starts with "." is
-matched only by a pattern segment that does, and folder markers (keys ending in "/") are
-not files. The listing gives each object's ETag, size and Last-Modified, and those are its
+`*` stays within one path segment, `**` crosses them, a key with a dot-named folder or file
+is skipped (as glob skips them) unless the pattern itself has a "/." in it, and folder
+markers (keys ending in "/") are not files. The listing gives each object's ETag, size and Last-Modified, and those are its
 source digest for the planner (ObjectInfo.digest): nothing is read, so an unchanged 40 GB
 bag is never hashed nor downloaded to decide that a unit is fresh. The ETag changes with the
 content; a re-upload of the same bytes changes Last-Modified and rebuilds the first stage,
@@ -27,8 +27,9 @@ ETag the planner saw, written to a temporary file and renamed into place once it
 for single-part uploads, whose ETag is the MD5, its MD5) is right: a changed object fails its
 unit with a message, and a torn download is never used.
 
-The engine calls nothing here unless a pattern is an s3:// URL: Project wraps the executor
-(ObjectSourcesExecutor) and the stat cache (ObjectStatCache) when discovery found objects.
+The engine calls nothing here unless a pattern is an s3:// URL: when discovery found objects,
+Project wraps the executor (ObjectSourcesExecutor), the stat cache (ObjectStatCache), and
+has the planner name objects by URL (object_planner).
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 from .keys import StatCache, digest_text
 from .store import StoreError
@@ -442,9 +443,3 @@ class ObjectSourcesExecutor:
 
     def close(self, now: bool = False) -> None:
         self.inner.close(now)
-
-
-def describe_objects(objects: dict[str, ObjectInfo]) -> dict[str, Any]:
-    """How many objects and bytes discovery found (for status lines and benchmarks)."""
-    return {"objects": len(objects), "bytes": sum(o.size for o in objects.values()),
-            "listed_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
