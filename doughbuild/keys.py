@@ -14,10 +14,12 @@ import json
 import math
 import os
 from pathlib import Path
-from typing import Any, Iterable
+from typing import TYPE_CHECKING, Any, Iterable
 
-import numpy as np
 import xxhash
+
+if TYPE_CHECKING:
+    import numpy as np
 
 KEY_FORMAT = 1  # bump when the key recipe changes: every key changes, so everything rebuilds once
 
@@ -28,6 +30,8 @@ def canonical(obj: Any) -> str:
 
 
 def _default(o):
+    import numpy as np  # only values json cannot encode get here: a no-op plan never imports numpy
+
     if isinstance(o, (np.integer,)):
         return int(o)
     if isinstance(o, (np.floating,)):
@@ -48,9 +52,13 @@ def digest_text(text: str) -> str:
 def stage_key(stage: str, partition: str, code: str, params_digest: str, inputs: dict[str, str]) -> str:
     # The partition is part of the key: a stage may read its partition name (e.g. the state
     # index), so two partitions with equal inputs are still different units.
-    text = f"doughbuild-key/{KEY_FORMAT}\0{stage}\0{partition}\0{code}\0{params_digest}\0" + \
-        "".join(f"{name}={inputs[name]}\0" for name in sorted(inputs))
-    return xxhash.xxh3_128_hexdigest(text.encode())
+    if len(inputs) == 1:  # most units: the same text, without the sort and join
+        (name, digest), = inputs.items()
+        tail = f"{name}={digest}\0"
+    else:
+        tail = "".join(f"{name}={inputs[name]}\0" for name in sorted(inputs))
+    return xxhash.xxh3_128_hexdigest(
+        f"doughbuild-key/{KEY_FORMAT}\0{stage}\0{partition}\0{code}\0{params_digest}\0{tail}".encode())
 
 
 def seed_from(partition: str, inputs: dict[str, str]) -> int:
@@ -76,6 +84,8 @@ class OutputHasher:
         self._parts: dict[str, str] = {}
 
     def add_array(self, name: str, arr: np.ndarray) -> None:
+        import numpy as np
+
         a = np.ascontiguousarray(arr)
         h = xxhash.xxh3_128()
         h.update(f"{name}\0{a.dtype.str}\0{a.shape}\0".encode())
@@ -108,12 +118,20 @@ def _clean_nan(o):
 
 # --- source files ------------------------------------------------------------------------
 
+MEMO_ENTRIES = 256
+
+
 class StatCache:
-    """path -> (size, mtime_ns, inode, digest). Persisted as JSON in the store."""
+    """path -> (size, mtime_ns, inode, digest). Persisted as JSON in the store.
+
+    Beside the file digests, `memo` keeps facts derived from source code, under a digest of
+    what they derive from (plan.py: each stage function's description), at most MEMO_ENTRIES
+    of them, newest last. A reader that does not know the memo ignores it."""
 
     def __init__(self, path: Path | None):
         self.path = path
         self.entries: dict[str, list] = {}
+        self.memo: dict[str, Any] = {}
         self.dirty = False
         self.bytes_read = 0
         if path is not None and path.exists():
@@ -121,8 +139,18 @@ class StatCache:
                 data = json.loads(path.read_text())
                 if data.get("format") == 1:
                     self.entries = data["entries"]
-            except (ValueError, KeyError):
-                self.entries = {}  # a damaged cache only costs a re-hash
+                    memo = data.get("memo", {})
+                    self.memo = memo if isinstance(memo, dict) else {}
+            except (ValueError, KeyError, AttributeError):
+                self.entries, self.memo = {}, {}  # a damaged cache only costs a re-hash
+
+    def remember(self, key: str, value: Any) -> None:
+        """Keep a derived fact (saved with the cache)."""
+        self.memo.pop(key, None)
+        self.memo[key] = value
+        while len(self.memo) > MEMO_ENTRIES:
+            del self.memo[next(iter(self.memo))]
+        self.dirty = True
 
     def digest(self, path: str) -> str:
         st = os.stat(path)
@@ -140,7 +168,7 @@ class StatCache:
         if self.path is None or not self.dirty:
             return
         tmp = self.path.with_suffix(f".tmp{os.getpid()}")
-        tmp.write_text(json.dumps({"format": 1, "entries": self.entries}))
+        tmp.write_text(json.dumps({"format": 1, "entries": self.entries, "memo": self.memo}))
         os.replace(tmp, self.path)
         self.dirty = False
 

@@ -57,7 +57,7 @@ class Reason:
         return f"{self.kind}: {self.detail}"
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # one per input per unit (not frozen: a frozen dataclass is twice as slow to make)
 class Load:
     """How a worker gets one input: source files, one upstream artifact, or a fan-in of
     upstream artifacts (with the partitions left out and why). `view` "attrs" passes only
@@ -113,6 +113,7 @@ class _StageInfo:
 
     def __post_init__(self):
         self.sorted_inputs = sorted(self.inputs.items())
+        self.single: dict[str, str] = {}   # argument -> upstream level, for inputs of one upstream unit
 
 
 class Planner:
@@ -140,24 +141,21 @@ class Planner:
     # --- set-up -------------------------------------------------------------------------
     def _prepare(self, name: str, overrides) -> _StageInfo:
         st = self.p.spec.stages[name]
-        try:
-            desc = describe(st.function)
-        except StageLoadError as e:
-            raise self.p.error(("stages", name, "function"), str(e)) from None
+        code, files = explicit_version_digest(st.version) if st.version else code_digest(st.function)
+        facts = self._stage_facts(name, st, None if st.version else code)
         wired = stage_inputs(st)
         for arg in wired:
-            if arg not in desc.inputs:
-                raise self.p.error(("stages", name, "inputs", arg),
-                                   f"'{st.function}' has no input argument '{arg}'; its inputs are {list(desc.inputs)}")
-        for arg in desc.inputs:
-            if arg not in wired and arg not in desc.optional:
+            if arg not in facts["inputs"]:
+                raise self.p.error(("stages", name, "inputs", arg), f"'{st.function}' has no input argument '{arg}'; "
+                                   f"its inputs are {list(facts['inputs'])}")
+        for arg in facts["inputs"]:
+            if arg not in wired and arg not in facts["optional"]:
                 raise self.p.error(("stages", name, "inputs"), f"input '{arg}' of '{st.function}' is not wired")
         for arg, (kind, ref) in wired.items():
             if kind == "stage" and st.partition != "dataset" and self.p.spec.stages[ref].partition == "dataset":
                 raise self.p.error(("stages", name, "inputs", arg), "only dataset-level stages may read a dataset-level stage")
-        if desc.params_model is None and st.params:
+        if not facts["model"] and st.params:
             raise self.p.error(("stages", name, "params"), f"'{st.function}' takes no params")
-        code, files = explicit_version_digest(st.version) if st.version else code_digest(st.function)
         patches = []
         for match, patch, label in overrides:
             for dotted, value in patch.items():
@@ -168,27 +166,68 @@ class Planner:
                     raise SpecError(f"{label}: '{dotted}': expected STAGE.PARAM")
                 if stage == name:
                     patches.append((match, sub.split("."), value, label))
-        model = desc.params_model
 
         def validate(raw: dict, loc=("stages", name, "params"), label=None) -> dict:
-            if model is None:
+            if not facts["model"]:
                 return {}
             try:
-                return model.model_validate(raw).model_dump(mode="json")
+                text = canonical(raw)
+            except TypeError:  # e.g. a YAML date: not a memo key, but the model may take it
+                text = None
+            hit = facts["valid"].get(text) if text is not None else None
+            if hit is not None:
+                return _deepcopy(hit)
+            model = self._describe(name, st).params_model
+            try:
+                out = model.model_validate(raw).model_dump(mode="json")
             except ValidationError as e:
                 msg = format_validation_error(e, self.p.path, self.p._lines, loc)
                 if label:
                     msg = f"{label}: {msg}"
                 raise SpecError(msg) from None
+            if text is not None:
+                facts["valid"][text] = _deepcopy(out)
+                self.statcache.dirty = True
+            return out
 
         info = _StageInfo(name, st.partition, st.function, wired, input_views(st), st.params, code, files,
                           patches, validate)
+        for arg, (kind, ref) in wired.items():
+            if kind == "stage":
+                up = self.p.spec.stages[ref].partition
+                if not (RANK[up] > RANK[st.partition] or (st.partition == "dataset" and up != "dataset")):
+                    info.single[arg] = up
         validate(st.params)  # fail at load time, with the line, not at run time
         for _, path, value, label in patches:  # each override alone must fit the model too
             raw = _deepcopy(st.params)
             _set_path(raw, path, value)
             validate(raw, label=label)
         return info
+
+    def _describe(self, name: str, st):
+        try:
+            return describe(st.function)
+        except StageLoadError as e:
+            raise self.p.error(("stages", name, "function"), str(e)) from None
+
+    def _stage_facts(self, name: str, st, code: str | None) -> dict:
+        """What planning needs of a stage function: its input names, which are optional, whether
+        it takes params, and the validated form of each raw params dict met so far. Getting them
+        imports the stage's module (numpy, Open3D, ...: most of a no-op's time), so they are
+        kept in the stat cache under the function's code digest (which covers its module and
+        the modules of its package that it imports) and the stage API's own sources: while
+        those are unchanged, a plan never imports a stage. A stage with an explicit `version:`
+        is always described afresh."""
+        key = combine([("function", st.function), ("code", code), ("api", _api_digest())]) if code else None
+        facts = self.statcache.memo.get(key) if key else None
+        if facts is not None and {"inputs", "optional", "model", "valid"} <= facts.keys():
+            return facts
+        desc = self._describe(name, st)
+        facts = {"inputs": list(desc.inputs), "optional": sorted(desc.optional),
+                 "model": desc.params_model is not None, "valid": {}}
+        if key:
+            self.statcache.remember(key, facts)
+        return facts
 
     # --- partitions ---------------------------------------------------------------------
     def scopes(self, stage: str) -> tuple[list[Scope], list[Decision]]:
@@ -312,8 +351,19 @@ class Planner:
         params, pdigest, sources = self._params_for(info, scope)
         d = Decision(stage, scope, "stale", params=params, params_digest=pdigest, code=info.code, overrides=sources)
         pending = blocked = None
+        refs, decided = self.store.refs, self.decided
         for arg, (kind, ref) in info.sorted_inputs:
             if kind == "stage":
+                level = info.single.get(arg)
+                if level is not None:  # the common case, inline: one upstream unit, final and good
+                    part = _ancestor(scope, level)
+                    up = decided.get((ref, part))
+                    got = refs.get((ref, part)) if up is None or up.status == "fresh" else None
+                    if got is not None and got.status == "ok":
+                        view = info.views.get(arg, "full")
+                        d.inputs[arg] = got.digest if view == "full" else _view_digest(got, view)
+                        d.loads[arg] = Load("artifact", artifacts={part: (ref, got.key)}, view=view)
+                        continue
                 dig, load, why = self._stage_input(ref, scope, info.views.get(arg, "full"))
                 if why is not None:
                     if why.kind == "upstream":
@@ -327,7 +377,7 @@ class Planner:
                 load = Load("files", files=tuple(files))
             d.inputs[arg] = dig
             d.loads[arg] = load
-        old = self.store.refs.get((stage, scope.name))
+        old = refs.get((stage, scope.name))
         if blocked is not None:
             d.status, d.reason = "blocked", blocked
             return d
@@ -502,6 +552,22 @@ def status_word(d: Decision) -> str:
 
 # --- helpers ------------------------------------------------------------------------------
 
+_API: list[str] = []
+
+
+def _api_digest() -> str:
+    """What a stage's description depends on besides its own code: the stage API (the
+    StageParams base, the rules of describe) and pydantic."""
+    if not _API:
+        import pydantic
+
+        from . import stage, stageapi
+
+        _API.append(combine([(m.__name__, digest_text(open(m.__file__, encoding="utf-8").read()))
+                             for m in (stage, stageapi)] + [("pydantic", pydantic.VERSION)]))
+    return _API[0]
+
+
 def _view_digest(ref, view: str) -> str:
     """The digest a consumer of one view of `ref`'s artifact is keyed by. A ref written before
     views were recorded offers only its whole digest: tagged, so the view still differs."""
@@ -629,6 +695,9 @@ def render_plan(decisions, order: list[str] | None = None, restorable=None) -> l
             if restorable is not None and d.key and restorable(d):
                 restore[(r.kind, r.detail)] += 1
 
+    def _units(n: int, noun: str = "unit") -> str:
+        return f"{n} {noun}" + ("" if n == 1 else "s")
+
     def stages(c: Counter) -> str:
         return ", ".join(f"{n} {s}" for s, n in sorted(c.items(), key=lambda kv: (rank.get(kv[0], 1e9), kv[0])))
 
@@ -637,11 +706,11 @@ def render_plan(decisions, order: list[str] | None = None, restorable=None) -> l
         cached = restore.get((kind, detail), 0)
         note = "" if not cached else "; all restored from the run cache" if cached == sum(c.values()) else \
             f"; {cached} restored from the run cache"
-        lines.append(f"  {kind}: {detail}: {sum(c.values())} units ({stages(c)}){note}")
+        lines.append(f"  {kind}: {detail}: {_units(sum(c.values()))} ({stages(c)}){note}")
     if downstream:
-        lines.append(f"  then up to {sum(downstream.values())} downstream units may rebuild or be cut off "
+        lines.append(f"  then up to {_units(sum(downstream.values()), 'downstream unit')} may rebuild or be cut off "
                      f"({stages(downstream)})")
     for detail, c in sorted(blocked.items()):
-        lines.append(f"  skipped, {detail}: {sum(c.values())} units ({stages(c)})")
+        lines.append(f"  skipped, {detail}: {_units(sum(c.values()))} ({stages(c)})")
     lines.append(f"  {fresh} fresh")
     return lines

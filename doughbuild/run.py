@@ -27,8 +27,6 @@ import warnings
 from collections import OrderedDict, defaultdict, deque
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from .executors import Executor
 from .keys import combine, seed_from
 from .plan import Decision, Planner, Reason, Scope
@@ -190,6 +188,8 @@ def _read(store: Store, stage: str, key: str, view: str) -> dict:
     cache_key = (str(store.root), stage, key)
     art = _READ.get(cache_key)
     if art is None:
+        import numpy as np
+
         art = store.read_artifact(stage, key)
         for a in art.values():
             if isinstance(a, np.ndarray):

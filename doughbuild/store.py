@@ -44,13 +44,14 @@ import uuid
 import warnings
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Protocol
-
-import numpy as np
+from typing import TYPE_CHECKING, Any, Iterable, Iterator, Protocol
 
 from . import __version__
 from .bulk import gc_paused
 from .keys import OutputHasher
+
+if TYPE_CHECKING:
+    import numpy as np
 
 STORE_FORMAT = 1
 
@@ -313,6 +314,8 @@ class Store:
 # --- shared by the backends: results, digests, zarr groups, log lines ----------------------
 
 def split_result(result: dict) -> tuple[dict[str, np.ndarray], dict]:
+    import numpy as np
+
     if not isinstance(result, dict):
         raise TypeError(f"a stage must return a dict of arrays, got {type(result).__name__}")
     attrs = result.get("attrs", {}) or {}
@@ -464,6 +467,8 @@ def _plain_name(name: str) -> bool:
 def encode_group(arrays: dict[str, np.ndarray], attrs: dict) -> dict[str, bytes] | None:
     """The objects of one artifact's zarr v3 group, {relative path: bytes}; None when an array
     is not plainly numeric (or a name is not plain), so zarr-python has to write it."""
+    import numpy as np
+
     groups = {"/".join(n.split("/")[:i]) for n in arrays for i in range(1, n.count("/") + 1)}
     if groups & arrays.keys() or not all(_plain_name(n) and _v3_type(a.dtype) for n, a in arrays.items()):
         return None
@@ -498,6 +503,8 @@ def _v3_type(dt: np.dtype) -> tuple[np.dtype, str] | None:
 
 def _chunk_bytes(a: np.ndarray, chunks: tuple) -> Iterator[tuple[str, bytes]]:
     """(chunk key, bytes) of each chunk of a C-contiguous array chunked along its first axis."""
+    import numpy as np
+
     if a.ndim == 0:
         yield "c", a.tobytes()
         return
@@ -537,6 +544,8 @@ def decode_group(objects: dict[str, bytes]) -> dict | None:
 
 
 def _decode_array(meta: dict, name: str, objects: dict[str, bytes]):
+    import numpy as np
+
     if meta.get("node_type") != "array" or meta.get("zarr_format") != 3 or meta.get("storage_transformers"):
         return None
     dts = _NUMPY_TYPES.get(meta.get("data_type")) if isinstance(meta.get("data_type"), str) else None
@@ -616,15 +625,19 @@ def read_objects(root: str) -> dict[str, bytes]:
 
 
 def _jsonable(o):
-    if isinstance(o, dict):
-        return {str(k): _jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_jsonable(v) for v in o]
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return o
+    import numpy as np
+
+    def plain(o):
+        if isinstance(o, dict):
+            return {str(k): plain(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            return [plain(v) for v in o]
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        return o
+    return plain(o)
 
 
 def parse_log(data: bytes) -> Iterator[dict]:

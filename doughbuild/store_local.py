@@ -13,13 +13,14 @@ import os
 import shutil
 import uuid
 from pathlib import Path
-from typing import Any, Iterable, Iterator
-
-import numpy as np
+from typing import TYPE_CHECKING, Any, Iterable, Iterator
 
 from . import __version__
 from .store import (REF_FIELDS, STORE_FORMAT, MissingArtifact, Ref, StoreError, decode_group, encode_group,
                     parse_refs, parse_tables, read_group, read_objects, table_line, write_group, write_objects)
+
+if TYPE_CHECKING:
+    import numpy as np
 
 SNAPSHOT_FORMAT = 1
 # Parsing 120,000 JSON ref lines takes ~0.7 s, loading them from a snapshot ~0.2 s. A reader
@@ -291,14 +292,28 @@ class LocalRefLog:
         if end == 0:
             return
         try:
+            shared: dict = {}
             snap = {"format": SNAPSHOT_FORMAT, "fields": REF_FIELDS, "offset": offset + end,
                     "tail": tail[max(0, end - 256):end],
-                    "rows": [tuple(getattr(r, k) for k in REF_FIELDS) for r in refs.values()]}
+                    "rows": [tuple(_shared(getattr(r, k), shared) for k in REF_FIELDS) for r in refs.values()]}
             tmp = self.staging / f"refs.snapshot.{uuid.uuid4().hex[:8]}"  # a killed writer's leftover: clear_staging
             tmp.write_bytes(marshal.dumps(snap))
             os.replace(tmp, self.snapshot_path)
         except OSError:
             pass
+
+
+def _shared(v, seen: dict):
+    """v with each string in it replaced by the first equal one seen: marshal writes a repeated
+    object once, so the digests that recur (an upstream's output digest is its readers' input
+    digest; a stage's code and params digests) are read back once (120,000 refs: 3x faster)."""
+    if isinstance(v, str):
+        return seen.setdefault(v, v)
+    if isinstance(v, dict):
+        return {seen.setdefault(k, k): _shared(x, seen) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_shared(x, seen) for x in v]
+    return v
 
 
 def _read_bytes(path: Path, offset: int = 0) -> bytes:

@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import json
 import threading
-from typing import Any, Iterable, Iterator
-
-import numpy as np
+from typing import TYPE_CHECKING, Any, Iterable, Iterator
 
 from .store import MissingArtifact, Ref, StoreError, parse_refs, parse_tables, read_group, table_line, write_group
+
+if TYPE_CHECKING:
+    import numpy as np
 
 _STORES: dict[str, tuple[MemoryArtifacts, MemoryRefLog]] = {}
 _LOCK = threading.Lock()

@@ -178,3 +178,51 @@ def test_an_input_view_other_than_attrs_or_arrays_is_a_spec_error(engine_project
     engine_project.write_text(engine_project.read_text().replace("inputs: {read: read}", "inputs: {read: read#points}"))
     with pytest.raises(SpecError, match="may end in #attrs or #arrays"):
         load(engine_project)
+
+
+def test_a_plan_does_not_import_the_stages_while_their_code_is_unchanged(engine_project, monkeypatch):
+    import pytest
+
+    import doughbuild.plan
+    from doughbuild.config import SpecError
+
+    run(engine_project)  # the build saves each stage function's description in the stat cache
+    first = [(d.stage, d.partition, d.status, d.key) for d in Project(engine_project).planner().plan()]
+
+    def no_import(ref):
+        raise AssertionError(f"described {ref}")
+
+    monkeypatch.setattr(doughbuild.plan, "describe", no_import)
+    again = [(d.stage, d.partition, d.status, d.key) for d in Project(engine_project).planner().plan()]
+    assert again == first and all(s == "fresh" for _, _, s, _ in again)
+    with pytest.raises(AssertionError, match="per_state"):  # a value not validated before: the model decides
+        Project(engine_project, None, ["per_state.factor=2"]).planner()
+    monkeypatch.undo()
+    with pytest.raises(SpecError, match="factor"):  # and still says what is wrong with it
+        Project(engine_project, None, ["per_state.factor=not-a-number"]).planner()
+
+
+def test_an_edited_stage_module_is_described_afresh(tmp_path):
+    import pytest
+
+    from doughbuild.config import SpecError
+
+    (tmp_path / "rec" / "s1" / "e1").mkdir(parents=True)
+    (tmp_path / "rec" / "s1" / "e1" / "a.bin").write_bytes(b"x")
+    mod = tmp_path / "memo_stages_mod.py"
+    mod.write_text("import numpy as np\n\ndef count(files: list):\n    return {'n': np.array(len(files))}\n")
+    p = tmp_path / "pipeline.yaml"
+    p.write_text(f"pythonpath: [{tmp_path}]\nsources:\n  rec: {{glob: 'rec/{{session}}/{{episode}}/*.bin'}}\n"
+                 "stages:\n  count: {function: 'memo_stages_mod:count', partition: episode, inputs: {files: source.rec}}\n")
+    res, _ = run(p)
+    assert len(res.built) == 1
+    mod.write_text(mod.read_text().replace("files: list", "files: list, other"))  # a new input, not wired
+    from doughbuild.stageapi import code_digest, describe
+
+    describe.cache_clear()
+    code_digest.cache_clear()
+    import sys
+
+    sys.modules.pop("memo_stages_mod", None)
+    with pytest.raises(SpecError, match="input 'other' of 'memo_stages_mod:count' is not wired"):
+        Project(p).planner()
