@@ -100,12 +100,12 @@ def overrides(pipeline: Pipeline) -> list[tuple[str, dict, str]]:
     from .stageapi import describe
 
     rejected, patches = current(load(pipeline))
-    out = [(target, patch, f"{FILE} ({target})") for target, patch in sorted(patches.items())]
+    out = [(target, patch, f"the review of {target} in {FILE}") for target, patch in sorted(patches.items())]
     if rejected:
         for name, st in pipeline.spec.stages.items():
             model = describe(st.function).params_model if st.partition == "dataset" else None
             if model is not None and "rejected" in model.model_fields:
-                out.append(("*", {f"{name}.rejected": dict(sorted(rejected.items()))}, f"{FILE} (rejections)"))
+                out.append(("*", {f"{name}.rejected": dict(sorted(rejected.items()))}, f"the rejections in {FILE}"))
     return out
 
 

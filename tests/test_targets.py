@@ -112,7 +112,7 @@ def test_the_plan_leads_with_its_cause(engine_project):
     src = engine_project.parent / "rec" / "s1" / "e2" / "a.bin"
     src.write_bytes(b"\x07" * 100)
     out = doughbuild_cli("build", "--dry-run", "-p", str(engine_project))
-    assert "input: files: source files 'rec' changed: rec/s1/e2/a.bin changed: 1 units (1 read)" in out.stdout
+    assert "input: files: source files 'rec' changed: rec/s1/e2/a.bin changed: 1 unit (1 read)" in out.stdout
 
 
 def test_params_lists_defaults_values_and_their_sources(engine_project):
