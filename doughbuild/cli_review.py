@@ -95,8 +95,9 @@ def review(target: Optional[str] = typer.Argument(None, help="EPISODE or EPISODE
     _episode(proj, ep)
     verdict, patches = rv.replay(rv.load(proj.pipeline))
     if remove and target not in verdict:
-        raise UsageError(f"{target} has no decision to remove" +
-                         (f" (decisions in force: {', '.join(sorted(verdict))})" if verdict else ""))
+        hint = (f"; its overrides go with --unset {' '.join(sorted(patches[target]))}" if patches.get(target)
+                else f" (decisions in force: {', '.join(sorted(verdict))})" if verdict else "")
+        raise UsageError(f"{target} has no accept/reject decision to remove{hint}")
     missing = [k for k in unset if k not in patches.get(target, {})]
     if missing:
         have = sorted(patches.get(target, {}))

@@ -59,7 +59,9 @@ def test_review_list_remove_and_unset(engine_project):
     assert out.returncode == 0, out.stderr
     assert [r["target"] for r in json.loads(cli("review", "--list", "--json", *p).stdout)] == ["e1/0"]
     out = cli("review", "e1", "--remove", *p)
-    assert out.returncode == 2 and "e1 has no decision to remove" in out.stderr
+    assert out.returncode == 2 and "e1 has no accept/reject decision to remove" in out.stderr
+    out = cli("review", "e1/0", "--remove", *p)   # an override is not a decision: say how it goes
+    assert out.returncode == 2 and "its overrides go with --unset per_state.factor" in out.stderr
     out = cli("review", "e1/0", "--unset", "per_state.nope", *p)
     assert out.returncode == 2 and "no --set per_state.nope" in out.stderr and "per_state.factor" in out.stderr
     res, _ = run(engine_project)
