@@ -1,6 +1,6 @@
 """doughtrain command line: fit-ae, fit-dynamics, evaluate, rollout, info.
 
-Every command takes --dataset (a published vN.zarr, its NAME folder or NAME/latest)
+Every command takes --dataset (a published vN.zarr, its NAME folder or NAME/latest, local or s3://)
 and writes into a run folder (see checkpoint.py). Problems with inputs are reported as
 one line, "doughtrain: error: ...", exit status 2, without a traceback.
 
@@ -42,7 +42,7 @@ Loss = _choices("Loss", LOSSES)
 Cloud = _choices("Cloud", ("volumetric", "shell"))
 Which = _choices("Which", ("best", "last"))
 
-DATASET = typer.Option(..., "--dataset", "-d", help="published dataset: vN.zarr, its NAME folder, or NAME/latest")
+DATASET = typer.Option(..., "--dataset", "-d", help="published dataset: vN.zarr, its NAME folder, or NAME/latest; locally or at s3://BUCKET/PREFIX/NAME")
 OUT = typer.Option(None, "--out", "-o", help="run folder (default: runs/<derived name>)")
 _TYPES = {"int": int, "float": float, "str": str, "bool": bool}
 
@@ -89,7 +89,7 @@ def _report_ae(result: dict) -> None:
 @app.command("fit-ae")
 @train_options
 def fit_ae(
-    dataset: Path = DATASET,
+    dataset: str = DATASET,
     encoder: Encoder = typer.Option("pointnet", help="encoder architecture (thesis A.2 sizes)"),
     decoder: Decoder = typer.Option("mlp", help="mlp: the thesis decoder; folding: FoldingNet-style"),
     cloud: Cloud = typer.Option("volumetric", help="which published cloud to learn"),
@@ -117,7 +117,7 @@ def fit_ae(
 @app.command("fit-dynamics")
 @train_options
 def fit_dynamics_cmd(
-    dataset: Path = DATASET,
+    dataset: str = DATASET,
     model: Model = typer.Option("latent", help="latent: the thesis (decode P_t+1 from a latent, --strategy); "
                                 "displacement: P_t + Δ(P_t, gripper)"),
     strategy: Strategy = typer.Option("B", help="latent: A from scratch; B frozen pre-trained AE; C fine-tuned AE"),
@@ -171,7 +171,7 @@ def fit_dynamics_cmd(
 @app.command()
 def evaluate(
     runs: List[Path] = typer.Argument(..., help="run folders (or checkpoint files); all on one dataset and cloud"),
-    dataset: Optional[Path] = typer.Option(None, "--dataset", "-d", help="default: the first run's dataset"),
+    dataset: Optional[str] = typer.Option(None, "--dataset", "-d", help="default: the first run's dataset"),
     checkpoint: Which = typer.Option("best", help="best: the step with the lowest VALIDATION loss; last"),
     ground_truth: Optional[Path] = typer.Option(None, "--ground-truth", help="simulated data: the simulator's "
                                                 "ground_truth/ folder; adds volume and IoU against the true meshes"),
@@ -203,7 +203,7 @@ def evaluate(
 @app.command()
 def rollout(
     runs: List[Path] = typer.Argument(..., help="dynamics run folders"),
-    dataset: Optional[Path] = typer.Option(None, "--dataset", "-d", help="default: the first run's dataset"),
+    dataset: Optional[str] = typer.Option(None, "--dataset", "-d", help="default: the first run's dataset"),
     checkpoint: Which = typer.Option("best"),
     horizon: int = typer.Option(5, help="longest window, in grasps"),
     split: str = typer.Option("test"),
@@ -225,7 +225,7 @@ def rollout(
 
 
 @app.command()
-def info(dataset: Path = DATASET):
+def info(dataset: str = DATASET):
     """Check a published dataset and print its summary (JSON)."""
     from .data import load_dataset
     typer.echo(json.dumps(load_dataset(dataset).summary(), indent=2))
