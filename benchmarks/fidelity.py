@@ -18,8 +18,9 @@ cameras saw through), per episode volume_prior, per state choose, inside_sample,
 Key frames are the ground truth's state times (this measures the geometry, not key-frame
 detection), with a looser frame skew (0.2 s; any for the still block take).
 `--baseline` runs the chain as it was before issue 19 (mesh: Poisson then alpha, first
-accepted, mesh-to-cloud limit 4 mm, no scene, no volume choice): the before/after table
-on the same states. `--poses all` adds the calibration comparison of issue 5 (no
+accepted, mesh-to-cloud limit 4 mm, no scene, no volume choice; FPS keeps stray points; the
+floor keeps the shadow's holes and the inset everywhere): the before/after table on the
+same states. `--poses all` adds the calibration comparison of issue 5 (no
 calibrate, each calibrate method, the true extrinsics) on the first session only.
 
 Figures, per state unless said (a state that fails to build fails every state target):
@@ -61,7 +62,7 @@ from doughbuild.stage import StageError  # noqa: E402
 from stages.calibrate import CalibrateParams, angle_deg, calibrate  # noqa: E402
 from stages.crop import CropParams, crop  # noqa: E402
 from stages.floor import FloorParams, floor  # noqa: E402
-from stages.fps import FpsParams, fps_shell  # noqa: E402
+from stages.fps import ShellParams, fps_shell  # noqa: E402
 from stages.hsv_mask import HsvParams, hsv_mask  # noqa: E402
 from stages.ingest import IngestParams, ingest, ingest_block  # noqa: E402
 from stages.inside_sample import InsideParams, inside_sample  # noqa: E402
@@ -117,13 +118,16 @@ class Chain:
         self.crop = CropParams(**params("crop"))
         self.hsv = HsvParams(**params("hsv_mask"))
         self.outliers = OutlierParams(**params("outliers"))
-        self.shell = FpsParams(**params("fps_shell"))
-        self.fps_mesh = FpsParams(**params("fps_mesh"))
+        self.shell = ShellParams(**params("fps_shell"))
+        self.fps_mesh = ShellParams(**params("fps_mesh"))
         self.floor = FloorParams(**params("floor"))
         self.mesh = MeshParams(**params("mesh"))
-        if baseline:  # MeshParams before issue 19
+        if baseline:  # the parameters before issue 19
             self.mesh = self.mesh.model_copy(update={"methods": ["poisson", "alpha"], "alternatives": 1,
                                                      "max_mesh_to_cloud": 0.004})
+            self.shell, self.fps_mesh = (p.model_copy(update={"max_plane_offset": None})
+                                         for p in (self.shell, self.fps_mesh))
+            self.floor = self.floor.model_copy(update={"fill_holes": 0.0, "wall_band": None})
         self.prior = PriorParams(**params("volume_prior"))
         self.choose = ChooseParams(**params("mesh_choice"))
         self.inside = InsideParams(**params("inside_sample"))

@@ -11,7 +11,16 @@ Too few points (`too_few`): `fail` (the default) fails the state; `all` keeps ev
 distinct input point, in input order, and raises a quality flag of kind `fps`. `all` gives
 fewer than `n_points` rows, so it suits a sampling whose consumers take any size (the
 denser `fps_mesh` cloud that floor and mesh work on), not the fixed-size shell and
-volumetric states that publish stacks."""
+volumetric states that publish stacks.
+
+FPS seeks out what lies far from everything else, so a surface cloud's stray points (flying
+pixels beside a silhouette edge, which keep the dough's colour) are picked first: on the
+simulated rig 1.2 % of the outlier-filtered points lie over 2 mm outside the dough, but
+9.7 % of a 1024-point FPS of them, and Poisson's surface bulges towards them. `fps_shell`
+therefore drops, before sampling, every point farther than `max_plane_offset` (or
+`noise_ratio` times the cloud's median such distance, where more: a noisier rig) from the
+plane through its `noise_neighbors` nearest points (`ShellParams`); `fps_volume` samples
+inside points, which lie in no plane, and keeps them all."""
 
 from typing import Literal
 
@@ -20,7 +29,7 @@ import numpy as np
 from pydantic import Field
 
 from doughbuild.stage import StageError, StageParams
-from stages.lib.cloud import cameras, points_of
+from stages.lib.cloud import cameras, plane_offsets, points_of
 
 
 class FpsParams(StageParams):
@@ -40,15 +49,44 @@ class FpsParams(StageParams):
     )
 
 
+class ShellParams(FpsParams):
+    max_plane_offset: float | None = Field(
+        0.001, gt=0,
+        description="before FPS, drop points farther than this from the plane through their noise_neighbors nearest "
+        "points, m (stray points, which FPS would seek out); None: keep all",
+    )
+    noise_ratio: float | None = Field(
+        5.0, gt=0,
+        description="or, where more, this many times the cloud's median such distance (a noisier rig's surface "
+        "lies less flat; the simulated rig's median is 0.2 mm, RoboCook's 0.95 mm); None: max_plane_offset alone",
+    )
+    noise_neighbors: int = Field(16, ge=3, description="neighbours whose plane judges a point (max_plane_offset)")
+
+
+def surface_points(points: np.ndarray, params: ShellParams) -> np.ndarray | None:
+    """Indices (ascending) of the points that lie on the surface their neighbours describe;
+    None when every point is kept (max_plane_offset None)."""
+    if params.max_plane_offset is None:
+        return None
+    offsets = plane_offsets(points, params.noise_neighbors)
+    limit = params.max_plane_offset
+    if params.noise_ratio is not None and len(offsets):
+        limit = max(limit, params.noise_ratio * float(np.median(offsets)))
+    return np.flatnonzero(offsets <= limit)
+
+
 def _distinct(points: np.ndarray) -> np.ndarray:
     """Indices of the distinct rows, first occurrence each, in input order."""
     return np.sort(np.unique(points, axis=0, return_index=True)[1]).astype(np.int64)
 
 
-def farthest_points(points: np.ndarray, params: FpsParams) -> np.ndarray:
+def farthest_points(points: np.ndarray, params: FpsParams, dropped: int = 0) -> np.ndarray:
     """Indices of `n_points` distinct rows of `points` by FPS; under `too_few: all`, with fewer
-    distinct rows than that, the index of every distinct row instead (fewer than n_points)."""
+    distinct rows than that, the index of every distinct row instead (fewer than n_points).
+    `dropped`: how many stray points were left out before (for the message)."""
     hint = "(n_points; too_few: all would keep them all)" if params.too_few == "fail" else "(n_points)"
+    if dropped:
+        hint = f"{hint[:-1]}; {dropped} more lay off the surface, beyond max_plane_offset)"
     if len(points) < params.n_points:
         if params.too_few == "all":
             return _distinct(points)
@@ -69,23 +107,36 @@ def farthest_points(points: np.ndarray, params: FpsParams) -> np.ndarray:
     return index
 
 
-def _sample(cloud: dict, params: FpsParams, partition: dict | None) -> dict:
+def _sample(cloud: dict, params: FpsParams, partition: dict | None, candidates: np.ndarray | None = None) -> dict:
+    """FPS of the cloud's points, or of its `candidates` rows (ascending indices) only."""
     points = np.asarray(points_of(cloud), dtype=np.float32)
-    index = farthest_points(points, params)
-    attrs = {"points_in": len(points), "points_out": len(index)}
+    attrs = {"points_in": len(points)}
+    if candidates is None:
+        index = farthest_points(points, params)
+    else:
+        dropped = len(points) - len(candidates)
+        index = candidates[farthest_points(points[candidates], params, dropped)]
+        attrs["off_surface"] = dropped
+    attrs["points_out"] = len(index)
     if len(index) < params.n_points:  # too_few: all kept every distinct point
         part = partition or {}
         target = "/".join(str(part[k]) for k in ("episode", "state") if part.get(k) is not None) or "?"
         attrs["flags"] = [{"kind": "fps", "target": target,
-                           "detail": f"{len(index)} distinct of {len(points)} points, fewer than n_points "
-                                     f"{params.n_points}: kept them all (too_few: all)"}]
+                           "detail": f"{len(index)} distinct of {len(points)} points"
+                                     + (f" ({attrs['off_surface']} off the surface left out)" if attrs.get("off_surface") else "")
+                                     + f", fewer than n_points {params.n_points}: kept them all (too_few: all)"}]
     return {"points": np.ascontiguousarray(cloud["points"][index], dtype=np.float32), "index": index,
             **cameras(cloud, index), "attrs": attrs}
 
 
-def fps_shell(cloud: dict, params: FpsParams, partition: dict | None = None) -> dict:
-    return _sample(cloud, params, partition)
+def fps_shell(cloud: dict, params: ShellParams, partition: dict | None = None) -> dict:
+    """FPS of a surface cloud, its stray points left out (`max_plane_offset`). Plain
+    FpsParams get ShellParams' defaults for the rest."""
+    if not isinstance(params, ShellParams):
+        params = ShellParams(**params.model_dump())
+    return _sample(cloud, params, partition, candidates=surface_points(points_of(cloud), params))
 
 
 def fps_volume(cloud: dict, params: FpsParams, partition: dict | None = None) -> dict:
+    """FPS of a volumetric cloud (inside samples): every point is a candidate."""
     return _sample(cloud, params, partition)

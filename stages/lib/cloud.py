@@ -87,6 +87,28 @@ def surface_spacing(points: np.ndarray, k: int = 8, tree: cKDTree | None = None)
     return float(np.median(distances[:, k]) * np.sqrt(np.pi / k))
 
 
+def plane_offsets(points: np.ndarray, k: int, tree: cKDTree | None = None, chunk: int = 50_000) -> np.ndarray:
+    """Each point's distance from the least-squares plane through its k nearest other points.
+
+    On a surface cloud a point on the surface lies in its neighbours' plane up to the depth
+    noise; an isolated stray point (a flying pixel beside a silhouette edge) lies off it by
+    about its distance from the surface, however sparse the cloud around it."""
+    points = np.asarray(points, dtype=np.float64)
+    k = min(k, len(points) - 1)
+    if k < 3:
+        return np.zeros(len(points))
+    _, near = (tree if tree is not None else cKDTree(points)).query(points, k=k + 1)
+    out = np.empty(len(points))
+    for first in range(0, len(points), chunk):
+        part = slice(first, first + chunk)
+        neighbours = points[near[part, 1:]]  # column 0 is the point itself
+        centre = neighbours.mean(axis=1)
+        spread = neighbours - centre[:, None]
+        _, vectors = np.linalg.eigh(spread.transpose(0, 2, 1) @ spread)
+        out[part] = np.abs(np.einsum("ni,ni->n", points[part] - centre, vectors[:, :, 0]))
+    return out
+
+
 def disk(radius_cells: float) -> np.ndarray:
     """A disk-shaped structuring element for grid morphology."""
     r = int(np.ceil(radius_cells))
