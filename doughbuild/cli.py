@@ -596,8 +596,11 @@ def publish(pipeline: Path = PIPELINE_OPT, name: str = typer.Option("dough", "--
                 dest = to.rstrip("/") if to.startswith("s3://") else Path(to)
             else:
                 dest = (out or proj.published_root()) / name
-            path, outcome = export(proj.store, stage, ref.key, dest, lineage(proj.store, proj.pipeline, stage),
-                                   ref.digest)
+            from .cli_review import counted_bar
+
+            with counted_bar(not quiet and not json_out, "export") as tick:
+                path, outcome = export(proj.store, stage, ref.key, dest, lineage(proj.store, proj.pipeline, stage),
+                                       ref.digest, progress=tick)
     finally:
         lease.release()
     left_out = sorted({b["of"] for b in blockers})

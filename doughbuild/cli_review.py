@@ -22,13 +22,28 @@ def progress_bar(enabled: bool, total: int, label: str):
     if not enabled or total <= 0:
         yield lambda item="": None
         return
+    with _bar(label, total) as (bar, task):
+        yield lambda item="": bar.update(task, advance=1, item=str(item))
+
+
+@contextmanager
+def counted_bar(enabled: bool, label: str):
+    """A bar for work that learns its size as it goes: yields update(done, total, item)."""
+    if not enabled:
+        yield lambda done, total, item="": None
+        return
+    with _bar(label, None) as (bar, task):
+        yield lambda done, total, item="": bar.update(task, completed=done, total=total, item=str(item))
+
+
+@contextmanager
+def _bar(label: str, total):
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(TextColumn(f"{label:<10}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[item]}"),
                   TimeElapsedColumn(), console=Console(stderr=True), transient=False) as bar:
-        task = bar.add_task(label, total=total, item="")
-        yield lambda item="": bar.update(task, advance=1, item=str(item))
+        yield bar, bar.add_task(label, total=total, item="")
 
 
 def _views(proj: Project) -> dict:

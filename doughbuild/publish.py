@@ -70,13 +70,16 @@ def _point_latest(dest: Path, version: int) -> None:
     os.replace(pointer, dest / "latest")
 
 
-def export(store: Store, stage: str, key: str, dest: Path | str, lineage: dict, digest: str) -> tuple[Path | str, str]:
+def export(store: Store, stage: str, key: str, dest: Path | str, lineage: dict, digest: str,
+           progress=None) -> tuple[Path | str, str]:
     """Publish the artifact (stage, key) whose content digest is `digest` under dest (a folder,
     or an s3:// URL). Returns (path or URL, what): "created" a new version; "unchanged" (latest
     holds this dataset); "reverted" (an older version holds it: latest points back at it, no
-    duplicate)."""
+    duplicate). progress(done, total, item), if given, is called as arrays are written (and,
+    on S3, as files are uploaded)."""
+    progress = progress or (lambda done, total, item: None)
     if _is_url(dest):
-        return _export_s3(store, stage, key, str(dest), lineage, digest)
+        return _export_s3(store, stage, key, str(dest), lineage, digest, progress)
     dest.mkdir(parents=True, exist_ok=True)
     cur = latest(dest)
     if cur is not None and cur.exists() and _digest_of(cur) == digest:
@@ -87,14 +90,15 @@ def export(store: Store, stage: str, key: str, dest: Path | str, lineage: dict, 
             return dest / f"v{n}.zarr", "reverted"
     n = (versions(dest) or [0])[-1] + 1
     tmp = dest / f".v{n}.zarr.tmp-{uuid.uuid4().hex[:8]}"
-    _write_version(store, stage, key, tmp, lineage, digest, n)
+    _write_version(store, stage, key, tmp, lineage, digest, n, progress)
     final = dest / f"v{n}.zarr"
     os.rename(tmp, final)
     _point_latest(dest, n)
     return final, "created"
 
 
-def _write_version(store: Store, stage: str, key: str, folder: Path, lineage: dict, digest: str, n: int) -> None:
+def _write_version(store: Store, stage: str, key: str, folder: Path, lineage: dict, digest: str, n: int,
+                   progress) -> None:
     """Version n of the dataset, as a zarr v2 group in a local folder."""
     import numcodecs
     import zarr
@@ -105,7 +109,9 @@ def _write_version(store: Store, stage: str, key: str, folder: Path, lineage: di
     dims = attrs.pop("dims", {})
     root = zarr.open_group(store=LocalStore(str(folder)), mode="w", zarr_format=2)
     blosc = numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.SHUFFLE)  # lz4: fast to load
-    for name in sorted(art):
+    names = sorted(art)
+    progress(0, len(names), "")
+    for i, name in enumerate(names):
         a = np.ascontiguousarray(art[name])
         rows = max(1, CHUNK_BYTES // max(1, a[0].nbytes if a.ndim and len(a) else 1)) if a.ndim else None
         chunks = (min(rows, max(1, a.shape[0])),) + a.shape[1:] if a.ndim else ()
@@ -114,7 +120,8 @@ def _write_version(store: Store, stage: str, key: str, folder: Path, lineage: di
         arr = root.create_array(name, shape=a.shape, dtype=a.dtype, chunks=chunks, compressors=blosc,
                                 fill_value=None)
         arr[...] = a
-        arr.attrs["_ARRAY_DIMENSIONS"] = dims.get(name, [f"{name.replace('/', '_')}_{i}" for i in range(a.ndim)])
+        arr.attrs["_ARRAY_DIMENSIONS"] = dims.get(name, [f"{name.replace('/', '_')}_{d}" for d in range(a.ndim)])
+        progress(i + 1, len(names), name)
     root.attrs.update({**attrs, "source_stage": stage, "source_key": key, "dataset_digest": digest, "version": n,
                        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                        "doughbuild_version": __version__, "lineage": lineage})
@@ -183,11 +190,12 @@ class _S3Dataset:
             except Exists:
                 n += 1
 
-    def upload(self, n: int, folder: Path) -> None:
+    def upload(self, n: int, folder: Path, progress) -> None:
         files = {p.relative_to(folder).as_posix(): p for p in sorted(folder.rglob("*")) if p.is_file()}
         first = [r for r in files if r not in ROOT_LAST and r != ".zgroup"]
         for i in range(0, len(first), 64):  # in parallel, a bounded batch in memory at a time
             self.c.put_many({f"v{n}.zarr/{r}": files[r].read_bytes() for r in first[i:i + 64]})
+            progress(min(i + 64, len(first)), len(first), "upload")
         for r in ROOT_LAST:  # the attributes, then the consolidated metadata: now it is complete
             self.c.put(f"v{n}.zarr/{r}", files[r].read_bytes())
 
@@ -205,7 +213,8 @@ def check_destination(url: str) -> None:
         raise
 
 
-def _export_s3(store: Store, stage: str, key: str, url: str, lineage: dict, digest: str) -> tuple[str, str]:
+def _export_s3(store: Store, stage: str, key: str, url: str, lineage: dict, digest: str,
+               progress) -> tuple[str, str]:
     import shutil
     import tempfile
 
@@ -221,8 +230,8 @@ def _export_s3(store: Store, stage: str, key: str, url: str, lineage: dict, dige
     n = d.claim((d.claimed() or [0])[-1] + 1)
     tmp = Path(tempfile.mkdtemp(prefix=f"doughbuild-publish-v{n}-"))
     try:
-        _write_version(store, stage, key, tmp / "v.zarr", lineage, digest, n)
-        d.upload(n, tmp / "v.zarr")
+        _write_version(store, stage, key, tmp / "v.zarr", lineage, digest, n, progress)
+        d.upload(n, tmp / "v.zarr", progress)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     d.point_latest(n)

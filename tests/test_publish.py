@@ -52,8 +52,12 @@ def test_export_versions_readers_and_no_new_version_when_unchanged(tmp_path):
     store = Store(tmp_path / "store.zarr")
     store.write_artifact("publish", "k1", out, {"stage": "publish"})
     dest = tmp_path / "published" / "dough"
-    p1, outcome = export(store, "publish", "k1", dest, {"pipeline_digest": "x"}, "d1")
+    seen = []
+    p1, outcome = export(store, "publish", "k1", dest, {"pipeline_digest": "x"}, "d1",
+                         progress=lambda done, total, item: seen.append((done, total, item)))
     assert outcome == "created" and p1.name == "v1.zarr" and latest(dest) == p1
+    n = len([k for k in out if k != "attrs"])   # progress: one call per array written, then done
+    assert seen[0] == (0, n, "") and seen[-1][:2] == (n, n) and len(seen) == n + 1
     p2, outcome = export(store, "publish", "k1", dest, {}, "d1")
     assert outcome == "unchanged" and p2 == p1 and versions(dest) == [1]
 
