@@ -28,6 +28,8 @@ WORKER_DEATH_TIMEOUT_S = 5
 
 class Executor(Protocol):
     slots: int                                  # units worth keeping in flight
+    # Optional: `batches = True` says submit(run.execute_batch, ...) is welcome: several short
+    # units in one call (an executor that inspects each task, or wraps one that does, leaves it out).
 
     def submit(self, fn: Callable, task: dict, priority: int) -> Any: ...
     def wait(self, pending: set) -> set: ...    # blocks until at least one is done; returns the done
@@ -85,6 +87,8 @@ class SyncExecutor:
 class PoolExecutor:
     """A local pool of threads or spawned processes."""
 
+    batches = True
+
     def __init__(self, kind: str, jobs: int):
         self.slots = jobs + 1  # one queued behind the running ones hides the round trip
         if kind == "threads":
@@ -116,6 +120,8 @@ class PoolExecutor:
 
 class DistributedExecutor:
     """dask.distributed: an existing scheduler (tcp://HOST:PORT) or a local-cluster:N."""
+
+    batches = True
 
     def __init__(self, address: str, kind: str, workers: int):
         from distributed import Client, LocalCluster

@@ -114,6 +114,12 @@ def execute(task: dict) -> dict:
     return out
 
 
+def execute_batch(task: dict) -> list[dict]:
+    """Several short units in one round trip to a worker (the runner batches units that are
+    expected to take milliseconds): their results, in order."""
+    return [execute(t) for t in task["batch"]]
+
+
 LOG_LIMIT = 1 << 20  # a unit's log keeps its first and last half MB
 
 
@@ -226,6 +232,8 @@ def format_error(e: BaseException) -> str:
 
 DEPTH = 4             # at most this many times an executor's slots in flight ...
 SHORT_WORK_S = 0.05   # ... while their expected seconds stay under this per slot
+BATCH_S = 0.02        # units expected to take less go to a worker together, this many seconds' worth ...
+BATCH_UNITS = 32      # ... and at most this many
 
 @dataclass
 class BuildResult:
@@ -491,6 +499,20 @@ class _Build:
             return False
         return self.inflight_s + self.expected_s(self.runq[0][2].stage) <= SHORT_WORK_S * self.ex.slots
 
+    def next_batch(self) -> tuple[int, list[Decision]]:
+        """The next ready unit by priority, and after it, where the executor takes batches, the
+        next ones while they are all expected to be short (BATCH_S, BATCH_UNITS): units of a
+        millisecond otherwise spend most of their time in the pool's round trip, one by one."""
+        prio, _, d = heapq.heappop(self.runq)
+        batch, work = [d], self.expected_s(d.stage)
+        if getattr(self.ex, "batches", False):
+            while self.runq and len(batch) < BATCH_UNITS and work + self.expected_s(self.runq[0][2].stage) <= BATCH_S:
+                d = heapq.heappop(self.runq)[2]
+                batch.append(d)
+                work += self.expected_s(d.stage)
+        self.inflight_s += work
+        return int(-prio * 1000), batch
+
     def run(self) -> BuildResult:
         t0 = time.time()
         inflight: dict = {}
@@ -500,22 +522,28 @@ class _Build:
                 while self.decide_next:
                     self.decide(self.decide_next.popleft())
                 while self.runq and self.room(inflight):
-                    prio, _, d = heapq.heappop(self.runq)
-                    self.inflight_s += self.expected_s(d.stage)
-                    inflight[self.ex.submit(execute, make_task(self.p, d, self.pythonpath), int(-prio * 1000))] = d
+                    prio, batch = self.next_batch()
+                    tasks = [make_task(self.p, d, self.pythonpath) for d in batch]
+                    if len(batch) == 1:
+                        fut = self.ex.submit(execute, tasks[0], prio)
+                    else:
+                        fut = self.ex.submit(execute_batch, {"stage": batch[0].stage, "key": f"batch-{batch[0].key}",
+                                                             "batch": tasks}, prio)
+                    inflight[fut] = batch
                 if not inflight:
                     break
                 for fut in self.ex.wait(set(inflight)):
-                    d = inflight.pop(fut)
+                    batch = inflight.pop(fut)
                     try:
-                        result = self.ex.result(fut)
+                        results = self.ex.result(fut)
                     except Exception as e:  # the worker itself died (a distributed retry ran out)
-                        result = {"status": "failed", "error": f"worker lost: {format_error(e)}"}
-                    self.inflight_s = max(0.0, self.inflight_s - self.expected_s(d.stage)) if inflight else 0.0
-                    ran = self.ran[d.stage]
-                    ran[0] += result.get("seconds", 0.0)
-                    ran[1] += 1
-                    self.commit(d, result)
+                        results = [{"status": "failed", "error": f"worker lost: {format_error(e)}"}] * len(batch)
+                    for d, result in zip(batch, results if isinstance(results, list) else [results]):
+                        self.inflight_s = max(0.0, self.inflight_s - self.expected_s(d.stage)) if inflight else 0.0
+                        ran = self.ran[d.stage]
+                        ran[0] += result.get("seconds", 0.0)
+                        ran[1] += 1
+                        self.commit(d, result)
         except KeyboardInterrupt:
             self.res.seconds = time.time() - t0
             raise Interrupted(self.res) from None

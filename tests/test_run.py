@@ -204,3 +204,25 @@ def test_ctrl_c_prints_one_line_and_a_rerun_continues(engine_project):
     again = doughbuild("build", "-q", "--json", "-p", str(engine_project))
     j = json.loads(again.stdout)
     assert again.returncode == 0 and j["built"] + j["restored"] == 22 - committed, (committed, j)
+
+
+def test_short_units_go_to_the_workers_in_batches_and_build_the_same(tmp_path, monkeypatch):
+    import doughbuild.run as runner
+    from doughbuild.executors import PoolExecutor, SyncExecutor
+    from doughbuild.project import Project
+
+    episodes = tuple(f"e{i}" for i in range(8))
+    sizes: list[int] = []
+    real = runner.execute_batch
+    monkeypatch.setattr(runner, "execute_batch", lambda task: sizes.append(len(task["batch"])) or real(task))
+    results = []
+    for name, ex in (("pool", PoolExecutor("threads", 2)), ("one", SyncExecutor())):
+        proj = Project(write_engine_project(tmp_path / name, episodes=episodes))
+        try:
+            res = runner.build(proj.planner(), ex)
+        finally:
+            ex.close()
+        assert not res.failed and len(res.built) == 8 + 24 + 24 + 1
+        results.append({k: (r.key, r.digest) for k, r in proj.store.refs.items()})
+    assert max(sizes) > 1  # milliseconds units: after the first of a stage, they travel together
+    assert results[0] == results[1]  # and each one is committed as it was built alone
