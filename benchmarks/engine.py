@@ -2,8 +2,9 @@
 
     python benchmarks/engine.py [--episodes 1000] [--workdir DIR]
 
-Prints figures and ratios against the targets (no-op <= 0.5 s warm at 12,000 units;
-runner overhead <= 5 % of a 1 s stage) and the reference tools measured on these machines
+Prints figures and ratios against the targets (no-op <= 0.5 s warm at 12,000 units in
+process; runner overhead <= 2 % of a 1 s stage; benchmarks/scale.py has every target of the
+runner) and the reference tools measured on these machines
 (Snakemake 9.27 dry-run 6.4 s, DVC 3.67 status 49.9 s, GNU make 0.04 s, same shape).
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -29,6 +31,17 @@ def noop_seconds(p: Path, repeats: int = 3) -> tuple[float, float]:
                         lambda: doughbuild("build", "-q", "--json", "-p", p))
     assert all(d.status == "fresh" for d in plan.result)
     return plan.best, cli.best
+
+
+def runner_overhead(root: Path, n: int = 6) -> float:
+    """Per cent of a build's wall time, in process, beyond its units' work: a chain of `n` units
+    of a 1 s CPU-bound stage (after one cheap unit) built from an empty store. The engine's
+    cost around each unit: deciding it, reading its input, writing its artifact, the commit."""
+    shutil.rmtree(root, ignore_errors=True)
+    proj = Project(make_project(root, 1, n + 1, busy=1.0))
+    wall, res = timed(lambda: build(proj.planner(), SyncExecutor()))
+    assert len(res.built) == n + 1 and not res.failed
+    return (wall - n) / n * 100
 
 
 def main() -> None:
@@ -62,15 +75,8 @@ def main() -> None:
     for tool, s in (("GNU make (mtimes only)", 0.04), ("Snakemake 9.27 dry-run", 6.4), ("DVC 3.67 status", 49.9)):
         print(f"  vs {tool:<24} {s:6.2f} s  ratio ours/theirs = {cli_s / s:.2f}")
 
-    # Runner overhead against a 1 s CPU-bound stage, one process.
-    n = 6
-    q = make_project(work / "overhead", 1, n + 1, busy=1.0)
-    proj = Project(q)
-    wall, res = timed(lambda: build(proj.planner(), SyncExecutor()))
-    work_s = sum(1.0 for d in res.built if d.stage != "s00")
-    over = (wall - work_s) / work_s * 100
-    print(f"runner overhead: {n} units of a 1 s stage took {wall:.2f} s: {over:.1f} % "
-          f"(target <= 5 %: {'PASS' if over <= 5 else 'FAIL'})")
+    over = runner_overhead(work / "overhead")
+    print(f"runner overhead: 6 units of a 1 s stage: {over:.1f} % (target <= 2 %: {'PASS' if over <= 2 else 'FAIL'})")
     print(json.dumps({"units": units, "cold_s": round(cold, 2), "noop_plan_s": round(plan_s, 3),
                       "noop_cli_s": round(cli_s, 3), "plan_us_per_unit": round(plan_s / units * 1e6, 1),
                       "runner_overhead_pct": round(over, 2)}))

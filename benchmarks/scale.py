@@ -1,18 +1,30 @@
-"""Scale: --jobs 2 against --jobs 1 on the demo, the distributed scheduler's overhead, and
-the planner and status over many episodes of recorded artifacts.
+"""Scale: every figure of the runner's targets (issue 15), measured in one run, each printed
+with its target, its aim, what bounds it, and the machine's load when it was measured.
 
-    python benchmarks/scale.py [--demo DIR] [--skip-demo] [--scale-episodes 10000] [--scale-dir DIR]
+    python benchmarks/scale.py [--demo DIR] [--skip-demo] [--engine-episodes 1000]
+                               [--scale-episodes 10000] [--scale-dir DIR] [--workdir DIR]
 
 1. Speedup: the demo recordings (simulated into DIR if it has none) built from an empty
-   store with `-j 1` and with `-j 2` (spawned processes), divided by this machine's ceiling
-   measured in the same run (two single-threaded copies of the mesh kernel side by side
-   against one after the other). Target: speedup / ceiling >= 0.90 (aim 0.95).
-2. Distributed overhead: the same build with `--scheduler local-cluster:2`, against `-j 2`.
-   Target <= +5 % (aim +2 %).
-3. Scale: N episodes x 12 cheap stand-in stages (benchmarks/engine_stages.py), built once
-   for real (about 17 min at N = 10,000 on 2 cores; --scale-dir keeps and reuses it), then a
-   warm no-op build, `status --json` and the status grid. Targets: <= 2 s each at N = 10,000.
-   --scale-episodes 0 skips it.
+   store with `-j 1` and with `-j 2` (spawned processes), divided by this machine's ceiling:
+   two single-threaded copies of the mesh kernel (the demo's dearest stage) side by side
+   against one after the other, over the demo's states. Every build and the probe run with
+   one OpenMP/BLAS thread per process (as each `-j 2` worker gets), so `-j 1` is one
+   single-threaded process too and the ratio compares like with like. The ceiling is
+   measured before and after the builds (the machine is shared: its load moves) and their
+   mean is used. Also printed: how full `-j 2` kept its two slots, and the bound the unit DAG
+   itself puts on the speedup (its longest chain of unit seconds). Target >= 0.90 (aim 0.95).
+2. Distributed overhead: the same build with `--scheduler local-cluster:2`, against `-j 2`:
+   the whole command (the cluster's start-up and shut-down included, the target's figure)
+   and the build alone (the JSON's `seconds`). Target <= +5 % (aim +2 %).
+3. Runner overhead on a 1 s CPU-bound stage, in process (benchmarks/engine.py). Target <= 2 %.
+4. Cold build of N x 12 cheap units (benchmarks/engine_stages.py), the whole `doughbuild
+   build -j 2` command, per unit. Target <= 3 ms at N = 1,000 (aim 1 ms).
+5. Whole no-op `doughbuild build` of that project, best of 5 (interpreter start-up included).
+   Target <= 0.25 s (aim 0.15 s, Bazel's no-op).
+6. The same at 10,000 episodes (120,000 units; built once, --scale-dir keeps and reuses it),
+   with `status --json` and the status grid beside it. Target <= 1.2 s (aim 1.0 s).
+
+--engine-episodes 0 skips 4 and 5, --scale-episodes 0 skips 6.
 """
 
 from __future__ import annotations
@@ -24,80 +36,206 @@ import shutil
 import subprocess
 import sys
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import (REPO, doughbuild, json_output, make_project, simulate_unless_recorded,  # noqa: E402
                                timed, timings)
+from benchmarks.engine import runner_overhead  # noqa: E402
+
+ONE_THREAD = {name: "1" for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                                     "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")}
 
 
-def timed_json(p: Path, *args) -> tuple[float, dict]:
+def load() -> float:
+    """The machine's 1-minute load average now (shared machine: read each figure with it)."""
+    return os.getloadavg()[0]
+
+
+@dataclass
+class Row:
+    figure: str
+    value: float
+    shown: str          # the value as printed
+    must: float
+    aim: float
+    higher: bool        # higher is better (a speedup ratio) or lower (seconds, per cent)
+    beside: str         # the ceiling or bound it is read against
+    load: float
+
+    @property
+    def met(self) -> bool:
+        return self.value >= self.must if self.higher else self.value <= self.must
+
+    @property
+    def aim_met(self) -> bool:
+        return self.value >= self.aim if self.higher else self.value <= self.aim
+
+
+def print_rows(rows: list[Row]) -> None:
+    op = {True: ">=", False: "<="}
+    print()
+    print(f"{'figure':<58} {'measured':>12} {'must':>9} {'aim':>9}  {'met':<8} {'load':>5}  beside it")
+    for r in rows:
+        verdict = "aim met" if r.aim_met else "met" if r.met else "NOT MET"
+        print(f"{r.figure:<58} {r.shown:>12} {op[r.higher]}{r.must:>7g} {op[r.higher]}{r.aim:>7g}  {verdict:<8} "
+              f"{r.load:5.1f}  {r.beside}")
+
+
+def timed_json(p: Path, *args, env: dict | None = None) -> tuple[float, dict]:
     """Seconds of `doughbuild *args -p p` (a failed unit does not stop it), and its JSON."""
-    t, out = timed(lambda: doughbuild(*args, "-p", p, check=False))
+    t, out = timed(lambda: doughbuild(*args, "-p", p, check=False, env=env))
     return t, json_output(out)
 
 
 def fresh_build(demo: Path, *args) -> tuple[float, dict]:
     store = demo / "artifacts" / "store.zarr"
     shutil.rmtree(store, ignore_errors=True)
-    return timed_json(demo / "pipeline.yaml", "build", "-q", "--json", *args)
+    return timed_json(demo / "pipeline.yaml", "build", "-q", "--json", *args, env=ONE_THREAD)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--demo", type=Path, default=Path(tempfile.gettempdir()) / "doughbuild-scale-demo")
     ap.add_argument("--episodes", type=int, default=3, help="demo episodes to simulate if DIR is empty")
-    ap.add_argument("--scale-episodes", type=int, default=10000)
     ap.add_argument("--skip-demo", action="store_true")
+    ap.add_argument("--engine-episodes", type=int, default=1000)
+    ap.add_argument("--scale-episodes", type=int, default=10000)
     ap.add_argument("--scale-dir", type=Path, default=None, help="keep the scale project here (reused if built)")
+    ap.add_argument("--workdir", type=Path, default=None, help="where the engine projects go (default: a temp dir)")
     args = ap.parse_args()
-    figures = {}
+    work = args.workdir or Path(tempfile.mkdtemp(prefix="doughbuild-scale-"))
+    rows: list[Row] = []
+    figures: dict = {}
     if not args.skip_demo:
-        simulate_unless_recorded(args.demo, episodes=args.episodes)
-        shutil.copyfile(REPO / "pipeline.yaml", args.demo / "pipeline.yaml")
-        t1, r1 = fresh_build(args.demo, "-j", "1")
-        t2, r2 = fresh_build(args.demo, "-j", "2", "--scheduler", "processes")
-        td, rd = fresh_build(args.demo, "-j", "2", "--scheduler", "local-cluster:2")
-        ceiling = parallel_ceiling(args.demo / "artifacts" / "store.zarr")
-        eff = t1 / t2 / ceiling
-        over = 100 * (td / t2 - 1)
-        # How full the runner kept its 2 slots: the units' own seconds over wall x 2. Unlike the
-        # speedup, it does not fall when other work on the machine slows every unit alike.
-        busy = r2.get("unit_seconds", 0.0) / (2 * r2["seconds"]) if r2.get("seconds") else float("nan")
-        print(f"demo ({r1['built']} units): -j 1 {t1:.1f} s, -j 2 {t2:.1f} s: speedup {t1 / t2:.2f}x")
-        print(f"  ceiling, no engine: the mesh stage over the demo's states in 1 process, then in 2 at once: "
-              f"throughput x{ceiling:.2f}; speedup / ceiling {eff:.2f} (target >= 0.90: {'PASS' if eff >= 0.9 else 'FAIL'})")
-        print(f"  -j 2 slot occupancy: the units' own seconds / (build seconds x 2) = {busy:.2f}")
-        print(f"distributed local-cluster:2 {td:.1f} s: {over:+.1f} % over -j 2 processes "
-              f"(target <= +5 %: {'PASS' if over <= 5 else 'FAIL'})")
-        figures.update(j1_s=round(t1, 2), j2_s=round(t2, 2), speedup=round(t1 / t2, 2), ceiling=round(ceiling, 2),
-                       efficiency=round(eff, 3), occupancy_j2=round(busy, 3), distributed_s=round(td, 2), distributed_overhead_pct=round(over, 1))
-
+        rows += demo_rows(args.demo, args.episodes, figures)
+    over, ld = runner_overhead(work / "overhead"), load()
+    figures["runner_overhead_pct"] = round(over, 2)
+    rows.append(Row("runner overhead on a 1 s stage", over, f"{over:.2f} %", 2, 1, False,
+                    "6 units of a 1 s CPU-bound stage, in process", ld))
+    if args.engine_episodes > 0:
+        rows += engine_rows(work / "engine", args.engine_episodes, figures)
     if args.scale_episodes > 0:
-        figures.update(scale(args.scale_episodes, args.scale_dir))
+        rows += scale_rows(args.scale_dir or work / "scale", args.scale_episodes, figures)
+    print_rows(rows)
+    figures["met"] = {r.figure: r.met for r in rows}
     print(json.dumps(figures))
 
 
-def scale(episodes: int, workdir: Path | None) -> dict:
-    work = workdir or Path(tempfile.mkdtemp(prefix="doughbuild-scale-"))
+def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
+    simulate_unless_recorded(demo, episodes=episodes)
+    shutil.copyfile(REPO / "pipeline.yaml", demo / "pipeline.yaml")
+    store = demo / "artifacts" / "store.zarr"
+    ceiling_before = parallel_ceiling(store) if store.exists() and any(store.glob("objects/floor/*")) else None
+    t1, r1 = fresh_build(demo, "-j", "1")
+    l1 = load()
+    if ceiling_before is None:  # the first run on these recordings: the probe reads floor's artifacts
+        ceiling_before = parallel_ceiling(store)
+    t2, r2 = fresh_build(demo, "-j", "2", "--scheduler", "processes")
+    l2 = load()
+    td, rd = fresh_build(demo, "-j", "2", "--scheduler", "local-cluster:2")
+    ld = load()
+    ceiling_after = parallel_ceiling(store)
+    ceiling = (ceiling_before + ceiling_after) / 2
+    total, chain = dag_seconds(demo / "pipeline.yaml")
+    dag_bound = total / max(total / 2, chain)
+    speedup = t1 / t2
+    eff = speedup / ceiling
+    # How full the runner kept its 2 slots: the units' own seconds over wall x 2. Unlike the
+    # speedup, it does not fall when other work on the machine slows every unit alike.
+    busy = r2.get("unit_seconds", 0.0) / (2 * r2["seconds"]) if r2.get("seconds") else float("nan")
+    over = 100 * (td / t2 - 1)
+    over_build = 100 * (rd["seconds"] / r2["seconds"] - 1)
+    print(f"demo ({r1['built']} units, one thread per process): -j 1 {t1:.1f} s, -j 2 {t2:.1f} s: speedup "
+          f"{speedup:.2f}x (load {l1:.1f}, {l2:.1f})")
+    print(f"  ceiling, no engine: the mesh kernel over the demo's states in 1 process, then in 2 at once: "
+          f"throughput x{ceiling_before:.2f} before the builds, x{ceiling_after:.2f} after (mean x{ceiling:.2f})")
+    print(f"  -j 2 slot occupancy (units' own seconds / (build seconds x 2)): {busy:.2f}; the unit DAG bounds "
+          f"the speedup at x{dag_bound:.2f} (units {total:.1f} s, longest chain {chain:.1f} s)")
+    print(f"local-cluster:2 {td:.1f} s (the build alone {rd['seconds']:.1f} s, -j 2's {r2['seconds']:.1f} s): "
+          f"{over:+.1f} % over -j 2 with the cluster's start-up and shut-down, {over_build:+.1f} % without")
+    figures.update(j1_s=round(t1, 2), j2_s=round(t2, 2), speedup=round(speedup, 2), ceiling=round(ceiling, 2),
+                   ceiling_before=round(ceiling_before, 2), ceiling_after=round(ceiling_after, 2),
+                   efficiency=round(eff, 3), occupancy_j2=round(busy, 3), dag_bound=round(dag_bound, 2),
+                   distributed_s=round(td, 2), distributed_overhead_pct=round(over, 1),
+                   distributed_build_overhead_pct=round(over_build, 1))
+    return [Row("demo -j 2 speedup over -j 1 / machine ceiling", eff, f"{eff:.2f}", 0.90, 0.95, True,
+                f"speedup x{speedup:.2f}, ceiling x{ceiling:.2f} ({ceiling_before:.2f}/{ceiling_after:.2f}), "
+                f"DAG bound x{dag_bound:.2f}, occupancy {busy:.2f}", l2),
+            Row("local-cluster:2 against -j 2, whole command", over, f"{over:+.1f} %", 5, 2, False,
+                f"{td:.1f} s vs {t2:.1f} s; cluster start-up and shut-down included", ld),
+            Row("local-cluster:2 against -j 2, the build alone", over_build, f"{over_build:+.1f} %", 5, 2, False,
+                f"{rd['seconds']:.1f} s vs {r2['seconds']:.1f} s (JSON seconds: no cluster start-up)", ld)]
+
+
+def engine_rows(work: Path, episodes: int, figures: dict) -> list[Row]:
+    units = episodes * 12
+    shutil.rmtree(work, ignore_errors=True)
+    p = make_project(work, episodes, 12)
+    t, r = timed_json(p, "build", "-q", "--json", "-j", "2")
+    lc = load()
+    assert r["built"] == units and not r["failed"], r
+    per_unit = 1000 * t / units
+    (noop,) = timings(5, lambda: doughbuild("build", "-q", "--json", "-p", p))
+    ln = load()
+    print(f"{units} cheap units: cold `build -j 2` {t:.1f} s ({per_unit:.2f} ms/unit, load {lc:.1f}); "
+          f"warm no-op build best {noop.best:.3f} s, worst {noop.worst:.3f} s of 5 (load {ln:.1f})")
+    figures.update(engine_units=units, engine_cold_s=round(t, 1), engine_ms_per_unit=round(per_unit, 2),
+                   engine_noop_s=round(noop.best, 3), engine_noop_worst_s=round(noop.worst, 3))
+    return [Row(f"cold build, {units:,} cheap units, per unit", per_unit, f"{per_unit:.2f} ms", 3, 1, False,
+                f"whole `build -j 2` {t:.1f} s, 2 processes", lc),
+            Row(f"whole no-op `build`, {episodes:,} episodes x 12 stages", noop.best, f"{noop.best:.3f} s", 0.25,
+                0.15, False, f"best of 5 (worst {noop.worst:.3f} s), interpreter start-up included", ln)]
+
+
+def scale_rows(work: Path, episodes: int, figures: dict) -> list[Row]:
     units = episodes * 12
     p = work / "pipeline.yaml"
-    reuse = p.exists() and len(list((work / "rec" / "s0").iterdir())) == episodes
+    reuse = p.exists() and (work / "rec" / "s0").exists() and len(list((work / "rec" / "s0").iterdir())) == episodes
     if not reuse:
+        shutil.rmtree(work, ignore_errors=True)
         p = make_project(work, episodes, 12)
     t, r = timed_json(p, "build", "-q", "--json", "-j", "2")
     what = "checked (reused)" if reuse and r["built"] == 0 else "built cold"
     print(f"scale: {units} units {what} in {t:.0f} s ({1000 * t / units:.1f} ms/unit with 2 processes)")
     assert r["fresh"] + r["built"] == units, r
-    (noop,) = timings(3, lambda: doughbuild("build", "-q", "--json", "-p", p))
-    (status,) = timings(3, lambda: doughbuild("status", "--json", "-p", p))
-    (grid,) = timings(3, lambda: doughbuild("status", "-p", p))
+    noop, status, grid = timings(3, lambda: doughbuild("build", "-q", "--json", "-p", p),
+                                 lambda: doughbuild("status", "--json", "-p", p), lambda: doughbuild("status", "-p", p))
+    ld = load()
     print(f"{units} units: warm no-op build {noop.best:.2f} s (worst of 3 {noop.worst:.2f}); status --json "
           f"{status.best:.2f} s ({status.worst:.2f}); status grid {grid.best:.2f} s ({grid.worst:.2f}); "
-          "targets <= 2 s; all include interpreter start-up")
-    return {"scale_units": units, "cold_s": round(t, 1) if what == "built cold" else None,
-            "noop_s": round(noop.best, 2), "status_s": round(status.best, 2), "status_grid_s": round(grid.best, 2)}
+          f"all include interpreter start-up (load {ld:.1f})")
+    figures.update(scale_units=units, scale_cold_s=round(t, 1) if what == "built cold" else None,
+                   noop_s=round(noop.best, 2), status_s=round(status.best, 2), status_grid_s=round(grid.best, 2))
+    return [Row(f"whole no-op `build`, {episodes:,} episodes x 12 stages", noop.best, f"{noop.best:.2f} s", 1.2, 1.0,
+                False, f"best of 3 (worst {noop.worst:.2f} s); status --json {status.best:.2f} s, grid "
+                f"{grid.best:.2f} s", ld)]
+
+
+def dag_seconds(pipeline: Path) -> tuple[float, float]:
+    """(the demo's unit seconds summed, its longest chain of unit seconds) as last built: no
+    schedule on any number of workers finishes before the chain does."""
+    from doughbuild.project import Project
+
+    proj = Project(pipeline)
+    planner = proj.planner()
+    planner.plan()
+    finish: dict[tuple[str, str], float] = {}
+    total = 0.0
+    for stage in proj.pipeline.order:
+        sf = proj.pipeline.spec.stages[stage].states_from
+        for sc in planner.scopes(stage)[0]:
+            ref = proj.store.refs.get((stage, sc.name))
+            own = (ref.seconds or 0.0) if ref is not None else 0.0
+            start = finish.get((sf, sc.episode), 0.0) if sc.level == "state" and sf else 0.0
+            for kind, up, name in planner.unit_deps(stage, sc):
+                ups = [name] if kind == "u" else [s.name for s in planner.episode_states(up, name)[0]]
+                start = max([start] + [finish.get((up, u), 0.0) for u in ups])
+            finish[(stage, sc.name)] = start + own
+            total += own
+    return total, max(finish.values(), default=0.0)
 
 
 MESH_WORKER = """
@@ -115,12 +253,13 @@ print(time.perf_counter() - t)
 
 
 def parallel_ceiling(store: Path) -> float:
-    """Throughput of two processes running the same stage kernel at once over one alone.
+    """Throughput of two processes running the same single-threaded stage kernel at once over
+    one alone.
 
     Two cores do not give 2x on this kind of work when their caches and memory bandwidth are
     shared: the engine's speedup is bounded by this, whatever its scheduling."""
     code = MESH_WORKER.format(repo=str(REPO), store=str(store))
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, **ONE_THREAD}
     run = [sys.executable, "-c", code]
     alone = float(subprocess.run(run, capture_output=True, text=True, check=True, env=env).stdout)
     pair = [subprocess.Popen(run, stdout=subprocess.PIPE, text=True, env=env) for _ in range(2)]
