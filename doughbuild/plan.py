@@ -324,11 +324,59 @@ class Planner:
     def plan_stage(self, stage: str) -> list[Decision]:
         self.forget_scopes(stage)
         scopes, placeholders = self.scopes(stage)
-        decisions = [self.decide(stage, sc) for sc in scopes] + placeholders
+        decisions = self._decide_all(stage, scopes) + placeholders
         decided = self.decided
         for d in decisions:
             decided[(stage, d.scope.name)] = d
         return decisions
+
+    def _decide_all(self, stage: str, scopes: list[Scope]) -> list[Decision]:
+        """decide() for every scope of a stage. Where the stage's parameters are the same in
+        every partition and each input is one upstream unit or source files (most stages), a
+        unit that is fresh is recognised in one tight loop, by decide()'s own rules (same key,
+        a good ref, its artifact stored); every other unit goes through decide(), which says
+        why. A no-op plan of 120,000 units spends most of its time here."""
+        info = self.stages[stage]
+        if info.patches or any(kind == "stage" and arg not in info.single for arg, (kind, _) in info.sorted_inputs):
+            return [self.decide(stage, sc) for sc in scopes]
+        params, pdigest, sources = self._params_for(info, scopes[0]) if scopes else (None, "", {})
+        spec = [(arg, kind, ref, info.single.get(arg), info.views.get(arg, "full"))
+                for arg, (kind, ref) in info.sorted_inputs]
+        stored = self._stored.get(stage)
+        if stored is None:
+            stored = self._stored[stage] = self.store.object_keys(stage)
+        refs, decided, code, digest = self.store.refs, self.decided, info.code, self.statcache.digest
+        out = []
+        for sc in scopes:
+            old = refs.get((stage, sc.name))
+            if old is None or old.status != "ok":
+                out.append(self.decide(stage, sc))
+                continue
+            inputs, loads = {}, {}
+            for arg, kind, ref, level, view in spec:
+                if level is None:  # source files
+                    files = self._files(kind, ref, sc)
+                    inputs[arg] = combine((self._relative(f), digest(f)) for f in files)
+                    loads[arg] = Load("files", files=tuple(files))
+                    continue
+                part = _ancestor(sc, level)
+                up = decided.get((ref, part))
+                got = refs.get((ref, part)) if up is None or up.status == "fresh" else None
+                if got is None or got.status != "ok":
+                    break
+                inputs[arg] = got.digest if view == "full" else _view_digest(got, view)
+                loads[arg] = Load("artifact", artifacts={part: (ref, got.key)}, view=view)
+            else:
+                key = stage_key(stage, sc.name, code, pdigest, inputs)
+                base = None
+                if old.base == key:  # a --force rebuild of exactly this: its artifact stands
+                    key, base = old.key, old.base
+                if key == old.key and key in stored:
+                    out.append(Decision(stage, sc, "fresh", None, key, params, pdigest, code, inputs, loads, sources,
+                                        base))
+                    continue
+            out.append(self.decide(stage, sc))
+        return out
 
     def _params_for(self, info: _StageInfo, scope: Scope) -> tuple[dict, str, dict]:
         applied = tuple(i for i, (match, _, _, _) in enumerate(info.patches) if _matches(match, scope)) \

@@ -226,3 +226,31 @@ def test_an_edited_stage_module_is_described_afresh(tmp_path):
     sys.modules.pop("memo_stages_mod", None)
     with pytest.raises(SpecError, match="input 'other' of 'memo_stages_mod:count' is not wired"):
         Project(p).planner()
+
+
+def test_the_fresh_units_fast_path_decides_exactly_as_decide(engine_project, monkeypatch):
+    import shutil
+
+    from doughbuild.plan import Planner
+    from doughbuild.run import build
+    from doughbuild.executors import SyncExecutor
+    from doughbuild.targets import parse
+
+    run(engine_project)
+    proj = Project(engine_project)
+    force = parse(["per_state/e1/1"], proj.pipeline, proj.parts.episodes)
+    build(proj.planner(), SyncExecutor(), force=force)  # a forced artifact: its ref keeps the unforced key as base
+    store = Project(engine_project).store
+    shutil.rmtree(store.artifact_path("per_state", store.refs[("per_state", "e2/0")].key))  # one artifact gone
+    store.commit_ref(store.refs[("read", "e3")].as_corrupt("flipped byte"))  # and one ref marked corrupt
+
+    def fields(decisions):
+        return [(d.stage, d.partition, d.status, d.reason, d.key, d.base, d.params, d.params_digest, d.code,
+                 d.inputs, d.loads, d.overrides) for d in decisions]
+
+    fast = fields(Project(engine_project).planner().plan())
+    monkeypatch.setattr(Planner, "_decide_all", lambda self, stage, scopes: [self.decide(stage, sc) for sc in scopes])
+    assert fields(Project(engine_project).planner().plan()) == fast
+    status = {(s, p): st for s, p, st, *_ in fast}
+    assert status[("per_state", "e1/1")] == "fresh" and status[("per_state", "e2/0")] == "stale"
+    assert status[("read", "e3")] == "stale" and status[("read", "e1")] == "fresh"
