@@ -6,6 +6,7 @@ named beside its target.
     python benchmarks/fidelity.py [--workdir DIR] [--seed S] [--episodes 5] [--sessions 5]
                                   [--resolution 320x240] [--baseline] [--poses pipeline|all]
                                   [--json FILE] [--limit N]
+    python benchmarks/fidelity.py --robocook
 
 It simulates into DIR (seed S, sessions x episodes) unless DIR already holds recordings,
 which are reused. Quote figures from a seed nobody tuned on: the defaults (seed 202, 5 x 5
@@ -38,7 +39,14 @@ Figures, per state unless said (a state that fails to build fails every state ta
   true meshes drift by up to 0.3 %: the simulator's voxel model conserves volume);
 - where the error lies: the volume the mesh has and the truth has not (FP) and the reverse
   (FN), cm³, below and above 6 mm over the platform (the floor's and the unseen base's
-  band, and the rest)."""
+  band, and the rest).
+
+`--robocook` instead runs pipelines/pointcloud.yaml's chain, with its parameters, on the real
+RoboCook capture (../shared/real/dough/robocook/alphabet_B_000, state 000) and compares the
+dense cloud with their 000_dense.h5: Chamfer (mean nearest-neighbour distance each way,
+non-squared, averaged, mm) beside the sampling floor (the same Chamfer between a random part
+of our dense cloud as large as theirs and the rest), whose own spread over 20 random splits
+is printed too: target Chamfer - floor <= 0.05 mm."""
 
 from __future__ import annotations
 
@@ -265,6 +273,48 @@ def pose_errors(capture: dict, calibration: dict | None, truth, point: np.ndarra
     return np.array(mm), np.array(deg)
 
 
+# --- the RoboCook capture, --robocook ----------------------------------------------------------
+
+ROBOCOOK = REPO / ".." / "shared" / "real" / "dough" / "robocook" / "alphabet_B_000"
+
+
+def chamfer_mm(a: np.ndarray, b: np.ndarray) -> float:
+    return float((cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean()) / 2 * 1000)
+
+
+def robocook() -> None:
+    import h5py
+
+    from stages.pointcloud import PointcloudParams, pointcloud
+
+    stages = yaml.safe_load((REPO / "pipelines" / "pointcloud.yaml").read_text())["stages"]
+
+    def params(name):
+        return (stages.get(name) or {}).get("params") or {}
+
+    cloud = pointcloud([str(ROBOCOOK / "000_raw.ply")], {"session": "robocook", "episode": ROBOCOOK.name,
+                                                          "state": "000"}, PointcloudParams(**params("pointcloud")))
+    dough = outliers(hsv_mask(crop(cloud, CropParams(**params("crop"))), HsvParams(**params("hsv_mask"))),
+                     OutlierParams(**params("outliers")))
+    sampled = fps_shell(dough, ShellParams(**params("fps_mesh")))
+    floored = floor(sampled, FloorParams(**params("floor")))
+    surface = mesh(floored, MeshParams(**params("mesh")), seed=11)
+    ours = refine(inside_sample(surface, InsideParams(**params("inside_sample")), seed=12), floored,
+                  RefineParams(**params("refine")))["points"].astype(np.float64)
+    theirs = h5py.File(ROBOCOOK / "000_dense.h5")["positions"][:].astype(np.float64)
+    floors = []
+    for split in range(20):
+        order = np.random.default_rng(split).permutation(len(ours))
+        floors.append(chamfer_mm(ours[order[: len(theirs)]], ours[order[len(theirs):]]))
+    value, floor_mm = chamfer_mm(ours, theirs), float(np.mean(floors))
+    print(f"RoboCook {ROBOCOOK.name}/000, pipelines/pointcloud.yaml chain: {len(dough['points'])} dough points, "
+          f"{sampled['attrs'].get('off_surface', 0)} off the surface; mesh {surface['attrs']['method']}, "
+          f"{surface['attrs']['volume_m3'] * 1e6:.1f} cm³; dense {len(ours)} points vs their {len(theirs)}")
+    print(f"  Chamfer {value:.3f} mm; sampling floor {floor_mm:.3f} mm (20 splits: sd {np.std(floors):.3f}, "
+          f"{min(floors):.3f}-{max(floors):.3f}); above the floor {value - floor_mm:+.3f} mm (target ≤ 0.05): "
+          f"{'PASS' if value - floor_mm <= 0.05 else 'FAIL'}")
+
+
 # --- main --------------------------------------------------------------------------------------
 
 def main() -> None:
@@ -279,7 +329,11 @@ def main() -> None:
                         help="all: also compare the ways of posing the cameras (first session)")
     parser.add_argument("--limit", type=int, default=None, help="only the first N episodes")
     parser.add_argument("--json", type=Path, default=None, help="write every state's figures here")
+    parser.add_argument("--robocook", action="store_true", help="only the RoboCook capture against their dense cloud")
     args = parser.parse_args()
+    if args.robocook:
+        robocook()
+        return
     out = args.workdir or Path(f"/tmp/doughbuild-fidelity-seed{args.seed}")
     width, height = (int(v) for v in args.resolution.split("x"))
     simulated = simulate_unless_recorded(out, episodes=args.episodes, sessions=args.sessions, seed=args.seed,
