@@ -128,8 +128,17 @@ class DistributedExecutor:
 
         self.cluster = None
         if kind == "local-cluster":
-            self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                        dashboard_address=None, death_timeout=WORKER_DEATH_TIMEOUT_S)
+            import dask
+
+            # The cluster's workers are the build's own, short-lived ones: they get what the
+            # process pool's workers get. dask's defaults cost the demo's units time: a
+            # statistical profiler that samples each running task every 10 ms, and
+            # MALLOC_TRIM_THRESHOLD_=65536 (to hand memory back to the OS), which also turns
+            # off glibc's adaptive mmap threshold, so every large numpy temporary is a fresh mmap.
+            with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+                                  "distributed.worker.profile.enabled": False}):
+                self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                            dashboard_address=None, death_timeout=WORKER_DEATH_TIMEOUT_S)
             self.client = Client(self.cluster)
         else:
             try:
