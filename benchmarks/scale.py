@@ -5,14 +5,16 @@ with its target, its aim, what bounds it, and the machine's load when it was mea
                                [--scale-episodes 10000] [--scale-dir DIR] [--workdir DIR]
 
 1. Speedup: the demo recordings (simulated into DIR if it has none) built from an empty
-   store with `-j 1` and with `-j 2` (spawned processes), divided by this machine's ceiling:
-   two single-threaded copies of the mesh kernel (the demo's dearest stage) side by side
-   against one after the other, over the demo's states. Every build and the probe run with
-   one OpenMP/BLAS thread per process (as each `-j 2` worker gets), so `-j 1` is one
+   store with `-j 1` and with `-j 2` (spawned processes), each twice (in the order j1 j2 lc
+   j2 lc j1; the faster of each counts), divided by this machine's ceiling: two
+   single-threaded copies of the mesh kernel (the demo's dearest stage) side by side against
+   one after the other, over the demo's states. Every build and the probe run with one
+   OpenMP/BLAS thread per process (as each `-j 2` worker gets), so `-j 1` is one
    single-threaded process too and the ratio compares like with like. The ceiling is
    measured before and after the builds (the machine is shared: its load moves) and their
-   mean is used. Also printed: how full `-j 2` kept its two slots, and the bound the unit DAG
-   itself puts on the speedup (its longest chain of unit seconds). Target >= 0.90 (aim 0.95).
+   mean is used; when they differ by more than 15 % the row is marked "?" (noise). Also
+   printed: how full `-j 2` kept its two slots, and the bound the unit DAG itself puts on the
+   speedup (its longest chain of unit seconds). Target >= 0.90 (aim 0.95).
 2. Distributed overhead: the same build with `--scheduler local-cluster:2`, against `-j 2`:
    the whole command (the cluster's start-up and shut-down included, the target's figure)
    and the build alone (the JSON's `seconds`). Target <= +5 % (aim +2 %).
@@ -64,6 +66,7 @@ class Row:
     higher: bool        # higher is better (a speedup ratio) or lower (seconds, per cent)
     beside: str         # the ceiling or bound it is read against
     load: float
+    steady: bool = True  # False: the machine's load moved while it was measured (read it as noise)
 
     @property
     def met(self) -> bool:
@@ -77,9 +80,10 @@ class Row:
 def print_rows(rows: list[Row]) -> None:
     op = {True: ">=", False: "<="}
     print()
-    print(f"{'figure':<58} {'measured':>12} {'must':>9} {'aim':>9}  {'met':<8} {'load':>5}  beside it")
+    print(f"{'figure':<58} {'measured':>12} {'must':>9} {'aim':>9}  {'met':<8} {'load':>5}  beside it"
+          "   (met? : measured while the machine's load moved)")
     for r in rows:
-        verdict = "aim met" if r.aim_met else "met" if r.met else "NOT MET"
+        verdict = ("aim met" if r.aim_met else "met" if r.met else "NOT MET") + ("" if r.steady else "?")
         print(f"{r.figure:<58} {r.shown:>12} {op[r.higher]}{r.must:>7g} {op[r.higher]}{r.aim:>7g}  {verdict:<8} "
               f"{r.load:5.1f}  {r.beside}")
 
@@ -120,7 +124,7 @@ def main() -> None:
     if args.scale_episodes > 0:
         rows += scale_rows(args.scale_dir or work / "scale", args.scale_episodes, figures)
     print_rows(rows)
-    figures["met"] = {r.figure: r.met for r in rows}
+    figures["met"] = {r.figure: r.met if r.steady else None for r in rows}
     print(json.dumps(figures))
 
 
@@ -129,16 +133,25 @@ def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
     shutil.copyfile(REPO / "pipeline.yaml", demo / "pipeline.yaml")
     store = demo / "artifacts" / "store.zarr"
     ceiling_before = parallel_ceiling(store) if store.exists() and any(store.glob("objects/floor/*")) else None
-    t1, r1 = fresh_build(demo, "-j", "1")
-    l1 = load()
-    if ceiling_before is None:  # the first run on these recordings: the probe reads floor's artifacts
-        ceiling_before = parallel_ceiling(store)
-    t2, r2 = fresh_build(demo, "-j", "2", "--scheduler", "processes")
-    l2 = load()
-    td, rd = fresh_build(demo, "-j", "2", "--scheduler", "local-cluster:2")
-    ld = load()
+    # Each build twice, in the order j1 j2 lc j2 lc j1 (a drift of the machine's load falls on
+    # each alike); the faster of each pair counts.
+    runs: dict[str, list[tuple[float, dict, float]]] = {"j1": [], "j2": [], "lc": []}
+    args = {"j1": ("-j", "1"), "j2": ("-j", "2", "--scheduler", "processes"),
+            "lc": ("-j", "2", "--scheduler", "local-cluster:2")}
+    for name in ("j1", "j2", "lc", "j2", "lc", "j1"):
+        t, r = fresh_build(demo, *args[name])
+        runs[name].append((t, r, load()))
+        if ceiling_before is None:  # the first run on these recordings: the probe reads floor's artifacts
+            ceiling_before = parallel_ceiling(store)
     ceiling_after = parallel_ceiling(store)
+    (t1, r1, l1), (t2, r2, l2), (td, rd, ld) = (min(runs[k], key=lambda x: x[0]) for k in ("j1", "j2", "lc"))
+    bd = min(r["seconds"] for _, r, _ in runs["lc"])
+    b2 = min(r["seconds"] for _, r, _ in runs["j2"])
     ceiling = (ceiling_before + ceiling_after) / 2
+    # The probe and the builds share the machine with whatever else runs: when the two probes
+    # disagree, the machine's load moved during the run and the ratio says more about it than
+    # about the engine.
+    steady = abs(ceiling_before - ceiling_after) <= 0.15 * ceiling and ceiling >= 1.0
     total, chain = dag_seconds(demo / "pipeline.yaml")
     dag_bound = total / max(total / 2, chain)
     speedup = t1 / t2
@@ -147,27 +160,29 @@ def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
     # speedup, it does not fall when other work on the machine slows every unit alike.
     busy = r2.get("unit_seconds", 0.0) / (2 * r2["seconds"]) if r2.get("seconds") else float("nan")
     over = 100 * (td / t2 - 1)
-    over_build = 100 * (rd["seconds"] / r2["seconds"] - 1)
-    print(f"demo ({r1['built']} units, one thread per process): -j 1 {t1:.1f} s, -j 2 {t2:.1f} s: speedup "
-          f"{speedup:.2f}x (load {l1:.1f}, {l2:.1f})")
+    over_build = 100 * (bd / b2 - 1)
+    times = {k: " ".join(f"{t:.1f}" for t, _, _ in v) for k, v in runs.items()}
+    print(f"demo ({r1['built']} units, one thread per process): -j 1 {times['j1']} s, -j 2 {times['j2']} s: "
+          f"speedup {speedup:.2f}x of the faster of each (load {l1:.1f}, {l2:.1f})")
     print(f"  ceiling, no engine: the mesh kernel over the demo's states in 1 process, then in 2 at once: "
-          f"throughput x{ceiling_before:.2f} before the builds, x{ceiling_after:.2f} after (mean x{ceiling:.2f})")
+          f"throughput x{ceiling_before:.2f} before the builds, x{ceiling_after:.2f} after (mean x{ceiling:.2f}"
+          f"{'' if steady else ': they disagree, the machine load moved'})")
     print(f"  -j 2 slot occupancy (units' own seconds / (build seconds x 2)): {busy:.2f}; the unit DAG bounds "
           f"the speedup at x{dag_bound:.2f} (units {total:.1f} s, longest chain {chain:.1f} s)")
-    print(f"local-cluster:2 {td:.1f} s (the build alone {rd['seconds']:.1f} s, -j 2's {r2['seconds']:.1f} s): "
+    print(f"local-cluster:2 {times['lc']} s (the build alone {bd:.1f} s, -j 2's {b2:.1f} s): "
           f"{over:+.1f} % over -j 2 with the cluster's start-up and shut-down, {over_build:+.1f} % without")
     figures.update(j1_s=round(t1, 2), j2_s=round(t2, 2), speedup=round(speedup, 2), ceiling=round(ceiling, 2),
                    ceiling_before=round(ceiling_before, 2), ceiling_after=round(ceiling_after, 2),
-                   efficiency=round(eff, 3), occupancy_j2=round(busy, 3), dag_bound=round(dag_bound, 2),
-                   distributed_s=round(td, 2), distributed_overhead_pct=round(over, 1),
+                   ceiling_steady=steady, efficiency=round(eff, 3), occupancy_j2=round(busy, 3),
+                   dag_bound=round(dag_bound, 2), distributed_s=round(td, 2), distributed_overhead_pct=round(over, 1),
                    distributed_build_overhead_pct=round(over_build, 1))
     return [Row("demo -j 2 speedup over -j 1 / machine ceiling", eff, f"{eff:.2f}", 0.90, 0.95, True,
                 f"speedup x{speedup:.2f}, ceiling x{ceiling:.2f} ({ceiling_before:.2f}/{ceiling_after:.2f}), "
-                f"DAG bound x{dag_bound:.2f}, occupancy {busy:.2f}", l2),
+                f"DAG bound x{dag_bound:.2f}, occupancy {busy:.2f}", l2, steady),
             Row("local-cluster:2 against -j 2, whole command", over, f"{over:+.1f} %", 5, 2, False,
                 f"{td:.1f} s vs {t2:.1f} s; cluster start-up and shut-down included", ld),
             Row("local-cluster:2 against -j 2, the build alone", over_build, f"{over_build:+.1f} %", 5, 2, False,
-                f"{rd['seconds']:.1f} s vs {r2['seconds']:.1f} s (JSON seconds: no cluster start-up)", ld)]
+                f"{bd:.1f} s vs {b2:.1f} s (JSON seconds: no cluster start-up)", ld)]
 
 
 def engine_rows(work: Path, episodes: int, figures: dict) -> list[Row]:
