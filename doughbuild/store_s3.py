@@ -929,7 +929,9 @@ class S3Lease:
 
 def fence_commits(store, lease: S3Lease) -> None:
     """Make every ref (and table) append of this store call lease.check() first: once the lease
-    is lost nothing more is committed (gc's grace bounds what an unfenced writer could name)."""
+    is lost no commit starts (gc's grace bounds what an unfenced writer could name). An object
+    store has no fencing token, so one append already past its check when the process was
+    paused can still land as it resumes; the next one stops."""
     log = getattr(store, "log", None)
     if isinstance(log, S3RefLog):
         log.fence = lease

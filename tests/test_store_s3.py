@@ -458,6 +458,7 @@ PAUSED_HOLDER = """
     fence_commits(s, lease)
     lease.acquire(wait=False)
     for i in range(400):
+        print("start", i, time.time(), flush=True)
         try:
             s.commit_ref(Ref(stage="a", partition=f"e{i}", key=f"k{i}", status="ok"))
         except LeaseLost as e:
@@ -476,6 +477,7 @@ def test_a_build_paused_past_its_lease_commits_nothing_once_another_took_it(url)
         assert line, p.stderr.read()
         if line.startswith("committed 2 "):
             break
+    stopped = time.time()
     p.send_signal(signal.SIGSTOP)  # a laptop lid closed, a VM paused: no heartbeat either
     try:
         time.sleep(5.0)  # past ttl 3 s (+1 s of Last-Modified rounding) by the server's clock
@@ -488,8 +490,11 @@ def test_a_build_paused_past_its_lease_commits_nothing_once_another_took_it(url)
     assert p.returncode == 3, err
     lost = [ln for ln in out.splitlines() if ln.startswith("lost")]
     assert len(lost) == 1 and "taken over by machine-x:1" in lost[0] and "stopped committing" in lost[0]
-    late = [float(ln.split()[2]) for ln in out.splitlines() if ln.startswith("committed") and float(ln.split()[2]) > taken]
-    assert late == []
+    # No commit starts once the lease is gone. One already past its lease check when the
+    # process was paused may still land on resuming (the window README and store_s3 name).
+    started = {int(ln.split()[1]): float(ln.split()[2]) for ln in out.splitlines() if ln.startswith("start")}
+    late = [int(ln.split()[1]) for ln in out.splitlines() if ln.startswith("committed") and float(ln.split()[2]) > taken]
+    assert len(late) <= 1 and all(started[i] < stopped for i in late), (late, started, stopped)
     n = int(lost[0].split()[1])
     assert sorted(k[1] for k in Store(url).refs) == sorted(f"e{i}" for i in range(n))  # every commit before, none after
 
