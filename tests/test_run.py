@@ -194,6 +194,7 @@ def test_ctrl_c_prints_one_line_and_a_rerun_continues(engine_project):
         if log.exists() and log.read_text().count("\n") >= 4:
             break
         time.sleep(0.05)
+    assert proc.poll() is None, "the build ended before it could be interrupted"
     os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the client and its workers
     out, errs = proc.communicate(timeout=60)
     assert proc.returncode == 130, errs
