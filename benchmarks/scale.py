@@ -6,15 +6,20 @@ with its target, its aim, what bounds it, and the machine's load when it was mea
 
 1. Speedup: the demo recordings (simulated into DIR if it has none) built from an empty
    store with `-j 1` and with `-j 2` (spawned processes), each twice (in the order j1 j2 lc
-   j2 lc j1; the faster of each counts), divided by this machine's ceiling: two
-   single-threaded copies of the mesh kernel (the demo's dearest stage) side by side against
-   one after the other, over the demo's states. Every build and the probe run with one
-   OpenMP/BLAS thread per process (as each `-j 2` worker gets), so `-j 1` is one
-   single-threaded process too and the ratio compares like with like. The ceiling is
-   measured before and after the builds (the machine is shared: its load moves) and their
-   mean is used; when they differ by more than 15 % the row is marked "?" (noise). Also
-   printed: how full `-j 2` kept its two slots, and the bound the unit DAG itself puts on the
-   speedup (its longest chain of unit seconds). Target >= 0.90 (aim 0.95).
+   j2 lc j1; the faster of each counts), divided by this machine's ceiling for that work:
+   the build's own units run again with no engine (each as a worker runs it: inputs read,
+   stage called, artifact written) in one single-threaded process, then split between two
+   such processes at once, balanced by their seconds and free of the DAG. Every build and
+   probe runs one OpenMP/BLAS thread per process (as each `-j 2` worker gets), so `-j 1` is
+   one single-threaded process too. The mesh kernel alone (two copies side by side against
+   one after the other) is printed beside it; it is not the ceiling: it leaves out what
+   every worker pays once (importing Open3D, SciPy, OpenCV: seconds of each worker's first
+   units) and the stages whose memory traffic makes a pair slower than mesh's does, so it
+   reads about 1.6 where the demo's units give about 1.4. The kernel probe runs before and
+   after the builds (the machine is shared: its load moves); when the two differ by more
+   than 15 % the row is marked "?" (noise). Also printed: how full `-j 2` kept its two slots,
+   and the bound the unit DAG puts on the speedup (its longest chain of unit seconds).
+   Target >= 0.90 (aim 0.95).
 2. Distributed overhead: the same build with `--scheduler local-cluster:2`, against `-j 2`:
    the whole command (the cluster's start-up and shut-down included, the target's figure)
    and the build alone (the JSON's `seconds`). Target <= +5 % (aim +2 %).
@@ -143,15 +148,17 @@ def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
         runs[name].append((t, r, load()))
         if ceiling_before is None:  # the first run on these recordings: the probe reads floor's artifacts
             ceiling_before = parallel_ceiling(store)
+    replay, replay_alone = replay_ceiling(demo / "pipeline.yaml")  # the last build was -j 1: every unit is there
     ceiling_after = parallel_ceiling(store)
     (t1, r1, l1), (t2, r2, l2), (td, rd, ld) = (min(runs[k], key=lambda x: x[0]) for k in ("j1", "j2", "lc"))
     bd = min(r["seconds"] for _, r, _ in runs["lc"])
     b2 = min(r["seconds"] for _, r, _ in runs["j2"])
-    ceiling = (ceiling_before + ceiling_after) / 2
-    # The probe and the builds share the machine with whatever else runs: when the two probes
-    # disagree, the machine's load moved during the run and the ratio says more about it than
-    # about the engine.
-    steady = abs(ceiling_before - ceiling_after) <= 0.15 * ceiling and ceiling >= 1.0
+    kernel = (ceiling_before + ceiling_after) / 2
+    # The probes and the builds share the machine with whatever else runs: when the two kernel
+    # probes disagree, the machine's load moved during the run and the ratio says more about
+    # it than about the engine.
+    steady = abs(ceiling_before - ceiling_after) <= 0.15 * kernel and kernel >= 1.0
+    ceiling = replay
     total, chain = dag_seconds(demo / "pipeline.yaml")
     dag_bound = total / max(total / 2, chain)
     speedup = t1 / t2
@@ -164,21 +171,24 @@ def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
     times = {k: " ".join(f"{t:.1f}" for t, _, _ in v) for k, v in runs.items()}
     print(f"demo ({r1['built']} units, one thread per process): -j 1 {times['j1']} s, -j 2 {times['j2']} s: "
           f"speedup {speedup:.2f}x of the faster of each (load {l1:.1f}, {l2:.1f})")
-    print(f"  ceiling, no engine: the mesh kernel over the demo's states in 1 process, then in 2 at once: "
-          f"throughput x{ceiling_before:.2f} before the builds, x{ceiling_after:.2f} after (mean x{ceiling:.2f}"
-          f"{'' if steady else ': they disagree, the machine load moved'})")
+    print(f"  ceiling, no engine: the build's own units again in 1 process ({replay_alone:.1f} s), then split "
+          f"between 2 at once: x{replay:.2f}; the mesh kernel alone over the demo's states: throughput "
+          f"x{ceiling_before:.2f} before the builds, x{ceiling_after:.2f} after (mean x{kernel:.2f}"
+          f"{'' if steady else ': they disagree, the machine load moved'}; speedup over it {speedup / kernel:.2f})")
     print(f"  -j 2 slot occupancy (units' own seconds / (build seconds x 2)): {busy:.2f}; the unit DAG bounds "
           f"the speedup at x{dag_bound:.2f} (units {total:.1f} s, longest chain {chain:.1f} s)")
     print(f"local-cluster:2 {times['lc']} s (the build alone {bd:.1f} s, -j 2's {b2:.1f} s): "
           f"{over:+.1f} % over -j 2 with the cluster's start-up and shut-down, {over_build:+.1f} % without")
     figures.update(j1_s=round(t1, 2), j2_s=round(t2, 2), speedup=round(speedup, 2), ceiling=round(ceiling, 2),
+                   kernel_ceiling=round(kernel, 2), efficiency_over_kernel=round(speedup / kernel, 3),
                    ceiling_before=round(ceiling_before, 2), ceiling_after=round(ceiling_after, 2),
                    ceiling_steady=steady, efficiency=round(eff, 3), occupancy_j2=round(busy, 3),
                    dag_bound=round(dag_bound, 2), distributed_s=round(td, 2), distributed_overhead_pct=round(over, 1),
                    distributed_build_overhead_pct=round(over_build, 1))
     return [Row("demo -j 2 speedup over -j 1 / machine ceiling", eff, f"{eff:.2f}", 0.90, 0.95, True,
-                f"speedup x{speedup:.2f}, ceiling x{ceiling:.2f} ({ceiling_before:.2f}/{ceiling_after:.2f}), "
-                f"DAG bound x{dag_bound:.2f}, occupancy {busy:.2f}", l2, steady),
+                f"speedup x{speedup:.2f}, ceiling x{ceiling:.2f} (its units, no engine); mesh kernel x{kernel:.2f} "
+                f"({ceiling_before:.2f}/{ceiling_after:.2f}: {speedup / kernel:.2f}); DAG bound x{dag_bound:.2f}; "
+                f"occupancy {busy:.2f}", l2, steady),
             Row("local-cluster:2 against -j 2, whole command", over, f"{over:+.1f} %", 5, 2, False,
                 f"{td:.1f} s vs {t2:.1f} s; cluster start-up and shut-down included", ld),
             Row("local-cluster:2 against -j 2, the build alone", over_build, f"{over_build:+.1f} %", 5, 2, False,
@@ -265,6 +275,68 @@ for c in clouds:
     mesh(c, MeshParams(), seed=1)
 print(time.perf_counter() - t)
 """
+
+
+REPLAY_WORKER = """
+import json, sys, time
+sys.path.insert(0, {repo!r})
+from pathlib import Path
+from doughbuild.project import Project
+from doughbuild.run import execute, make_task
+proj = Project(Path({pipeline!r}))
+planner = proj.planner()
+decisions = {{(d.stage, d.partition): d for d in planner.plan()}}
+tasks = []
+for stage, part in json.loads(sys.stdin.read()):
+    task = make_task(planner, decisions[(stage, part)])
+    task["key"] += "-replay{tag}"  # a key of its own: the artifact is written again, as the build wrote it
+    tasks.append(task)
+t = time.perf_counter()
+failed = sum(execute(task)["status"] != "ok" for task in tasks)
+print(time.perf_counter() - t, failed)
+"""
+
+
+def replay_ceiling(pipeline: Path) -> tuple[float, float]:
+    """The speedup two processes get on the demo's own units, with no engine and no DAG: every
+    unit of the last build run again (inputs read, stage called, artifact written, as a worker
+    does) in one process, then split between two processes at once (balanced by the units'
+    seconds, longest first). (speedup, seconds alone). The fair ceiling for `-j 2` over `-j 1`:
+    the same work mix, the same worker imports and reads, only the scheduling left out."""
+    from doughbuild.store import Store
+
+    refs = Store(pipeline.parent / "artifacts" / "store.zarr", create=False).refs
+    order = {k: r.time for k, r in refs.items()}
+    units = sorted(((r.seconds or 0.0, k) for k, r in refs.items() if r.status == "ok"), reverse=True)
+    halves: list[list] = [[], []]
+    load_s = [0.0, 0.0]
+    for sec, k in units:  # longest processing time first, to the lighter half
+        i = 0 if load_s[0] <= load_s[1] else 1
+        halves[i].append(k)
+        load_s[i] += sec
+    units = sorted(units, key=lambda u: order[u[1]])  # each process runs its units in the build's order
+    halves = [sorted(h, key=order.get) for h in halves]
+    env = {**os.environ, **ONE_THREAD}
+
+    def start(keys, tag):
+        code = REPLAY_WORKER.format(repo=str(REPO), pipeline=str(pipeline), tag=tag)
+        p = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                             env=env)
+        p.stdin.write(json.dumps(keys))
+        p.stdin.close()
+        return p
+
+    def seconds(p) -> float:
+        out = p.stdout.read()
+        p.wait()
+        t, failed = out.split()
+        assert int(failed) == 0, f"{failed} units failed in the replay"
+        return float(t)
+
+    alone = seconds(start([k for _, k in units], "a"))
+    pair = [start(h, f"p{i}") for i, h in enumerate(halves)]
+    together = max(seconds(p) for p in pair)
+    return alone / together, alone
 
 
 def parallel_ceiling(store: Path) -> float:
