@@ -909,7 +909,8 @@ class S3Lease:
                 return
             try:  # no renewal for a whole ttl: it may have expired; renew now or stop
                 self._renew()
-                return
+                if not self.lost.is_set():  # the heartbeat may have lost it just before: _renew is then a no-op
+                    return
             except LeaseLost:
                 pass
             except StoreError as e:

@@ -187,8 +187,10 @@ def test_kill9_of_the_client_leaves_no_worker_behind(engine_project):
 def test_ctrl_c_prints_one_line_and_a_rerun_continues(engine_project):
     engine_project.write_text(engine_project.read_text().replace(
         "inputs: {read: read}", "inputs: {read: read}\n    params: {delay: 1.0}"))
+    # its own process group, as a terminal's foreground job; and SIGINT at its default, as in a
+    # terminal (a shell's background job, e.g. `.ci/run &`, hands its children SIGINT ignored)
     proc = cli("build", "-q", "-j", "2", "--scheduler", "processes", "-p", str(engine_project),
-               start_new_session=True)  # its own process group, as a terminal's foreground job
+               start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     log = engine_project.parent / "artifacts" / "store.zarr" / "refs.log"
     for _ in range(600):  # until a few units are committed (the three reads, then states)
         if log.exists() and log.read_text().count("\n") >= 4:
