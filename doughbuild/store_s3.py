@@ -878,8 +878,10 @@ class S3Lease:
     def _renew(self) -> None:
         """One renewal; LeaseLost (and `lost` set) if the lease is no longer ours."""
         with self._renew_lock:
-            if self.lost.is_set() or self.held is None:
+            if self.held is None:
                 return
+            if self.lost.is_set():  # lost by another caller (the heartbeat, or a check) a moment before
+                raise LeaseLost(self.lost_why)
             sent = time.monotonic()
             try:
                 self.held = renew_lease(self.c, self.held, self.ttl)
@@ -909,8 +911,7 @@ class S3Lease:
                 return
             try:  # no renewal for a whole ttl: it may have expired; renew now or stop
                 self._renew()
-                if not self.lost.is_set():  # the heartbeat may have lost it just before: _renew is then a no-op
-                    return
+                return
             except LeaseLost:
                 pass
             except StoreError as e:
