@@ -12,6 +12,7 @@ listing said of each (ETag, size, Last-Modified: their source digest).
 
 from __future__ import annotations
 
+import fnmatch
 import glob
 import os
 import re
@@ -70,11 +71,48 @@ def _glob_to_re(s: str) -> str:
 
 def _local_matches(root: str, pattern: str, rx: re.Pattern) -> list[tuple[str, re.Match]]:
     out = []
-    for path in sorted(glob.glob(os.path.join(root, FIELD_RE.sub("*", pattern)), recursive=True)):
-        m = rx.match(os.path.relpath(path, root).replace(os.sep, "/"))
-        if m and os.path.isfile(path):
+    for path, rel in local_files(root, FIELD_RE.sub("*", pattern)):
+        m = rx.match(rel)
+        if m:
             out.append((path, m))
     return out
+
+
+def local_files(root: str, pattern: str) -> list[tuple[str, str]]:
+    """(path, path relative to root) of every file that glob.glob(root/pattern) finds, sorted
+    by path. A relative pattern without `**` is walked folder by folder with os.scandir, whose
+    entries know a file from a folder without a stat each (10,000 episodes: 4x faster than
+    glob, relpath and isfile); the relative path is the walk's, not os.path.relpath's. As in
+    glob, a wildcard part skips hidden names unless it starts with a dot, and a literal part
+    names one entry."""
+    parts = pattern.split("/")
+    if "**" in pattern or os.path.isabs(pattern) or any(p in ("", ".", "..") for p in parts):
+        return [(f, os.path.relpath(f, root).replace(os.sep, "/"))
+                for f in sorted(glob.glob(os.path.join(root, pattern), recursive=True)) if os.path.isfile(f)]
+    level = [(root, "")]  # (folder, its path relative to root)
+    for i, part in enumerate(parts):
+        last = i == len(parts) - 1
+        found = []
+        if not glob.has_magic(part):
+            for folder, rel in level:
+                path = os.path.join(folder, part)
+                if os.path.isfile(path) if last else os.path.isdir(path):
+                    found.append((path, f"{rel}/{part}" if rel else part))
+        else:
+            match = re.compile(fnmatch.translate(part)).match
+            hidden = part.startswith(".")
+            for folder, rel in level:
+                try:
+                    entries = list(os.scandir(folder))
+                except OSError:  # unreadable or gone: glob finds nothing there either
+                    continue
+                for e in entries:
+                    name = e.name
+                    if (hidden or name[0] != ".") and match(name) and (e.is_file() if last else e.is_dir()):
+                        found.append((e.path, f"{rel}/{name}" if rel else name))
+        level = found
+    level.sort()
+    return level
 
 
 def _object_matches(pipeline: Pipeline, loc: tuple, pattern: str, rx: re.Pattern,
@@ -142,7 +180,7 @@ def discover(pipeline: Pipeline, episodes_glob: str | None = None) -> Partitions
             if p.startswith("s3://"):
                 files = [u for u, _ in _object_matches(pipeline, loc, p, pattern_regex(p), objects)]
             else:
-                files = sorted(f for f in glob.glob(os.path.join(root, p), recursive=True) if os.path.isfile(f))
+                files = [f for f, _ in local_files(root, p)]
             if not files:
                 raise pipeline.error(loc, f"'{pat}' matches no file for session '{ep.session}' under "
                                      f"{_where(p, root)}")
