@@ -85,10 +85,20 @@ def describe(ref: str) -> StageFunction:
 
 # --- code digests --------------------------------------------------------------------------
 
-def _local_imports(path: Path, module: str, package: str) -> set[str]:
-    tree = ast.parse(path.read_bytes(), filename=str(path))
+_IMPORTS: dict[tuple[str, str, str], frozenset[str]] = {}  # (file digest, module, package) -> its local imports
+
+
+def _local_imports(data: bytes, digest: str, path: Path, module: str, package: str) -> frozenset[str]:
+    """The modules of `package` that a module's source (`data`) imports, anywhere in it. Parsed
+    once per process per file content (stages share helper modules), and only statement
+    bodies are walked: an import is a statement, never part of an expression."""
+    hit = _IMPORTS.get((digest, module, package))
+    if hit is not None:
+        return hit
     found = set()
-    for node in ast.walk(tree):
+    todo: list = [ast.parse(data, filename=str(path))]
+    while todo:
+        node = todo.pop()
         if isinstance(node, ast.Import):
             for a in node.names:
                 found.add(a.name)
@@ -103,14 +113,41 @@ def _local_imports(path: Path, module: str, package: str) -> set[str]:
             found.add(mod)
             for a in node.names:
                 found.add(f"{mod}.{a.name}")  # 'from pkg import helper' may name a module
-    return {m for m in found if m == package or m.startswith(package + ".")}
+        else:  # compound statements: their bodies, branches, handlers and match cases
+            for f in ("body", "orelse", "finalbody", "handlers", "cases"):
+                todo.extend(getattr(node, f, ()))
+    out = _IMPORTS[(digest, module, package)] = frozenset(m for m in found if m == package or m.startswith(package + "."))
+    return out
 
 
 def _module_file(name: str) -> Path | None:
-    spec = importlib.util.find_spec(name) if name else None
+    spec = _find_spec(name) if name else None
     if spec is None or not spec.origin or not spec.origin.endswith(".py"):
         return None
     return Path(spec.origin)
+
+
+def _find_spec(name: str):
+    """importlib.util.find_spec(name) without importing the parent packages: find_spec runs
+    each parent's __init__ (stages.lib.cloud's imports SciPy and Open3D: a second of a no-op),
+    where a digest needs only where the module's file is. The parent's spec gives the folders
+    to search, as its __path__ would (a package that edits its own __path__ is not followed);
+    then the import system's own finders search them."""
+    mod = sys.modules.get(name)
+    if mod is not None:
+        return getattr(mod, "__spec__", None)
+    parent, _, _ = name.rpartition(".")
+    if not parent:
+        return importlib.util.find_spec(name)  # a top-level name: nothing above it to import
+    up = _find_spec(parent)
+    if up is None or up.submodule_search_locations is None:  # not a package: it has no submodules
+        return None
+    for finder in sys.meta_path:
+        find = getattr(finder, "find_spec", None)
+        spec = find(name, list(up.submodule_search_locations)) if find is not None else None
+        if spec is not None:
+            return spec
+    return None
 
 
 @lru_cache(maxsize=None)
@@ -132,7 +169,8 @@ def code_digest(ref: str) -> tuple[str, tuple[tuple[str, str], ...]]:
             continue
         data = f.read_bytes()
         seen[m] = xxhash.xxh3_128_hexdigest(data)
-        todo.extend(_local_imports(f, m if f.name != "__init__.py" else m + ".__init__", package) - set(seen))
+        todo.extend(_local_imports(data, seen[m], f, m if f.name != "__init__.py" else m + ".__init__", package)
+                    - set(seen))
     files = tuple(sorted(seen.items()))
     h = xxhash.xxh3_128()
     for m, d in files:

@@ -79,3 +79,32 @@ def test_describe_reads_the_signature(pkg):
     # A broken annotation is reported as what it is, not as a missing params model.
     with pytest.raises(stageapi.StageLoadError, match="NameError: name 'Dikt' is not defined"):
         stageapi.describe("mypkg.p:typo")
+
+
+def test_digest_imports_nothing(pkg):
+    """The digest reads files: a package's __init__ (SciPy, Open3D in stages.lib) never runs,
+    yet the modules under it are found, and imports in function bodies and branches count."""
+    heavy = pkg / "heavy"
+    heavy.mkdir()
+    (heavy / "__init__.py").write_text("raise RuntimeError('imported')\n")
+    (heavy / "kernel.py").write_text("K = 1\n")
+    (heavy / "lazy.py").write_text("L = 1\n")
+    (pkg / "stage2.py").write_text(textwrap.dedent("""
+        from mypkg.heavy import kernel
+
+        def run(x: dict) -> dict:
+            try:
+                if x:
+                    from .heavy import lazy
+            except ImportError:
+                import mypkg.deep
+            return {}
+    """))
+    stageapi.code_digest.cache_clear()
+    d0, files = stageapi.code_digest("mypkg.stage2:run")
+    assert {m for m, _ in files} == {"mypkg.stage2", "mypkg.heavy", "mypkg.heavy.kernel", "mypkg.heavy.lazy",
+                                     "mypkg.deep"}
+    assert not any(m.startswith("mypkg") for m in sys.modules)
+    (heavy / "lazy.py").write_text("L = 2\n")
+    stageapi.code_digest.cache_clear()
+    assert stageapi.code_digest("mypkg.stage2:run")[0] != d0
