@@ -9,15 +9,20 @@ committed is kept).
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections import Counter, defaultdict
 from fnmatch import fnmatchcase
 from pathlib import Path
 from typing import Optional
 
+# Before pydantic loads (where it does: a pipeline file not validated before, a stage's
+# parameters): looking for plugins reads every installed distribution's metadata (16-20 ms).
+os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "__all__")
+
 import typer
 
-from .config import SpecError, UsageError, json_schema, load
+from .config import SpecError, UsageError, load
 from .lock import LockBusy, StoreNotWritable
 from .partitions import discover
 from .plan import render_plan, status_word
@@ -751,6 +756,8 @@ def demo(dir: Path = typer.Argument(Path("demo"), help="Demo folder (default ./d
 def schema(pipeline: Path = PIPELINE_OPT):
     """Print the JSON Schema of pipeline.yaml (for editor completion), with each stage's
     parameter model when the pipeline file is found."""
+    from .schema import json_schema
+
     typer.echo(json.dumps(json_schema(load(pipeline) if pipeline.exists() else None), indent=2))
 
 
@@ -758,7 +765,6 @@ from . import cli_review  # noqa: E402,F401  (registers inspect, report and revi
 
 
 def main():
-    import os
     import sys
 
     if "COLUMNS" not in os.environ and not sys.stdout.isatty():  # a pipe or CI: help at a readable width

@@ -1,17 +1,22 @@
-"""pipeline.yaml: the pydantic schema, and loading with errors that name file, line and field.
+"""pipeline.yaml: loading it, with errors that name file, line and field, into the records
+the engine reads.
 
-The engine reads only this module's models; it never interprets stage parameters beyond
-validating them against the stage's own parameter model (see stageapi.py).
+The schema itself (pydantic models) is schema.py, imported only when a file's bytes were not
+validated before (speccache.py). The engine reads only this module's records; it never
+interprets stage parameters beyond validating them against the stage's own parameter
+model (see stageapi.py).
 """
 
 from __future__ import annotations
 
+import io
 import re
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any
 
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+if TYPE_CHECKING:
+    from pydantic import ValidationError
 
 FIELD_RE = re.compile(r"\{([A-Za-z_][A-Za-z0-9_]*)\}")
 
@@ -24,100 +29,73 @@ class UsageError(Exception):
     """A command's arguments cannot work (an unknown episode, stage or scheduler): exit 2."""
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+# --- the validated pipeline, as the engine reads it -----------------------------------------
+# Plain records of what schema.py's models validated (their dump), field for field and under
+# the same names: a pipeline file validated before is loaded from speccache.py's entry
+# without importing pydantic. tests/test_config.py checks the fields against the models.
+
+@dataclass
+class SourceSpec:
+    glob: str
 
 
-class SourceSpec(_Strict):
-    """Files discovered by a glob pattern with named fields, relative to the pipeline file."""
-
-    glob: str = Field(description="Pattern like 'recordings/{session}/{episode}/*.bag'. "
-                      "{episode} is required; {session} and {state} are optional.")
-
-    @field_validator("glob")
-    @classmethod
-    def _needs_episode(cls, v: str) -> str:
-        names = FIELD_RE.findall(v)
-        if "episode" not in names:
-            raise ValueError("the pattern must contain the field {episode}")
-        unknown = set(names) - {"session", "episode", "state"}
-        if unknown:
-            raise ValueError(f"unknown field(s) {sorted(unknown)}; allowed: session, episode, state")
-        if len(names) != len(set(names)):
-            raise ValueError("each field may appear only once")
-        return v
+@dataclass
+class SessionsSpec:
+    inputs: dict[str, str]
 
 
-class SessionsSpec(_Strict):
-    """Per-session inputs. Each pattern is formatted with {session} and then globbed."""
-
-    inputs: dict[str, str] = Field(default_factory=dict,
-                                   description="name -> pattern, e.g. calibration: 'calibration/{session}/*.yaml'")
-
-
-class ViewSpec(_Strict):
-    """How reviewer tools (`inspect`, `report`) show a stage's artifacts; presentation only,
-    not part of any key. The engine knows the array conventions, not the stages."""
-
-    kind: Literal["cloud", "cameras", "mesh", "width", "skew", "calibration"] = Field(description=(
-        "cloud: `points` top and side views; cameras: the same coloured by `camera`; mesh: `vertices`/`faces`; "
-        "width: a finger-width trace (`width_t`, `width`, `grasp_start`, `grasp_end`, `times`); "
-        "skew: the `skew` metric per state; calibration: the `per_camera` metrics table"))
-    without: list[str] = Field(default_factory=list, description=(
-        "cameras: also show the stage re-run with these optional inputs left out (merge without calibrate: "
-        "the hand-eye poses)"))
-    thumbnail: bool = Field(default=False, description="report: a thumbnail of this stage per state")
+@dataclass
+class ViewSpec:
+    kind: str
+    without: list[str]
+    thumbnail: bool
 
 
-class StageSpec(_Strict):
-    function: str = Field(description="'module:function', e.g. 'stages.crop:crop'")
-    partition: Literal["session", "episode", "state", "dataset"] = Field(
-        description="The partition level this stage runs at.")
-    inputs: dict[str, str] = Field(default_factory=dict, description=(
-        "argument name -> 'STAGE' (another stage's output; 'STAGE#attrs' for its metrics only, "
-        "'STAGE#arrays' for its arrays only), 'source.NAME' or 'session.NAME'"))
-    params: dict[str, Any] = Field(default_factory=dict, description="Validated by the stage's parameter model.")
-    states_from: str | None = Field(default=None, description=(
-        "For partition: state. A stage whose output attrs list 'partitions', or 'source.NAME' whose "
-        "pattern has a {state} field."))
-    version: str | None = Field(default=None, description=(
-        "Explicit code version. When set, the code digest is this string and source edits are ignored."))
-    view: ViewSpec | None = Field(default=None, description="How `inspect` and `report` show this stage.")
-
-    @field_validator("inputs")
-    @classmethod
-    def _views(cls, inputs: dict[str, str]) -> dict[str, str]:
-        for arg, ref in inputs.items():
-            name, sep, view = ref.partition("#")
-            if sep and (view not in ("attrs", "arrays") or "." in name):
-                raise ValueError(f"input {arg}: '{ref}': a stage input may end in #attrs or #arrays, nothing else")
-        return inputs
+@dataclass
+class StageSpec:
+    function: str
+    partition: str
+    inputs: dict[str, str]
+    params: dict[str, Any]
+    states_from: str | None
+    version: str | None
+    view: ViewSpec | None
 
 
-class OverrideSpec(_Strict):
-    match: str = Field(description="Episode glob ('s00_e01*') or EPISODE/STATE glob ('s00_e010/2').")
-    set: dict[str, Any] = Field(description="'STAGE.PARAM' (dotted for nested fields) -> value")
-    reason: str | None = None
+@dataclass
+class OverrideSpec:
+    match: str
+    set: dict[str, Any]
+    reason: str | None
 
 
-class PipelineSpec(_Strict):
-    version: Literal[1] = 1
-    store: str = Field(default="artifacts/store.zarr", description="Store path, relative to the pipeline file.")
-    pythonpath: list[str] = Field(default_factory=list,
-                                  description="Folders (relative to the pipeline file) added to sys.path for stage modules.")
-    shared: dict[str, Any] = Field(default_factory=dict,
-                                   description="Free-form; a place for YAML anchors. The engine does not read it.")
+@dataclass
+class PipelineSpec:
+    version: int
+    store: str
+    pythonpath: list[str]
+    shared: dict[str, Any]
     sources: dict[str, SourceSpec]
-    sessions: SessionsSpec = Field(default_factory=SessionsSpec)
+    sessions: SessionsSpec
     stages: dict[str, StageSpec]
-    overrides: list[OverrideSpec] = Field(default_factory=list)
+    overrides: list[OverrideSpec]
+
+    @classmethod
+    def from_dump(cls, d: dict) -> PipelineSpec:
+        """The records of schema.PipelineSpec's model_dump()."""
+        stages = {name: StageSpec(**{**st, "view": ViewSpec(**st["view"]) if st["view"] is not None else None})
+                  for name, st in d["stages"].items()}
+        return cls(d["version"], d["store"], d["pythonpath"], d["shared"],
+                   {name: SourceSpec(**src) for name, src in d["sources"].items()}, SessionsSpec(**d["sessions"]),
+                   stages, [OverrideSpec(**o) for o in d["overrides"]])
 
 
 class Pipeline:
     """A validated pipeline, with its file location and stages in dependency order."""
 
-    def __init__(self, spec: PipelineSpec, path: Path, lines: dict[tuple, int]):
+    def __init__(self, spec: PipelineSpec, spec_json: dict, path: Path, lines: dict[tuple, int]):
         self.spec = spec
+        self.spec_json = spec_json  # the validated file as JSON data (publish digests it)
         self.path = path
         self.root = path.parent
         self._lines = lines
@@ -243,6 +221,8 @@ class DuplicateKey(Exception):
 def _line_map(node, loc=(), out=None) -> dict[tuple, int]:
     """(key path) -> line, for every node. A key given twice in one mapping is an error: YAML
     loaders keep the last silently, so a second `mesh:` would replace the first unseen."""
+    import yaml
+
     out = {} if out is None else out
     if node is None:
         return out
@@ -298,8 +278,15 @@ def format_validation_error(e: ValidationError, path: Path, lines, prefix: tuple
 
 def read_yaml(path: Path) -> tuple[Any, dict[tuple, int]]:
     """(data, line map) of a YAML file; invalid YAML and duplicate keys are SpecErrors naming
-    the file and line. One parse: the node tree gives the lines and constructs the data."""
-    loader = yaml.SafeLoader(path.read_text())
+    the file and line."""
+    return parse_yaml(path.read_text(), path)
+
+
+def parse_yaml(text: str, path: Path) -> tuple[Any, dict[tuple, int]]:
+    """read_yaml of a file's text. One parse: the node tree gives the lines and constructs the data."""
+    import yaml  # here: a pipeline loaded from speccache is never parsed
+
+    loader = yaml.SafeLoader(text)
     try:
         node = loader.get_single_node()
         data = loader.construct_document(node) if node is not None else None
@@ -316,40 +303,23 @@ def read_yaml(path: Path) -> tuple[Any, dict[tuple, int]]:
 
 
 def load(path: str | Path) -> Pipeline:
+    from . import speccache
+
     path = Path(path).resolve()
     if not path.is_file():
         raise SpecError(f"{path}: pipeline file not found (pass --pipeline PATH)")
-    data, lines = read_yaml(path)
+    raw = path.read_bytes()
+    hit = speccache.get(raw)
+    if hit is not None:
+        dump, lines = hit
+        return Pipeline(PipelineSpec.from_dump(dump), dump, path, lines)
+    # The same bytes the entry is keyed by, decoded as path.read_text() would.
+    data, lines = parse_yaml(io.TextIOWrapper(io.BytesIO(raw)).read(), path)
     if not isinstance(data, dict):
         raise SpecError(f"{path}:1: (top level): expected a mapping with 'sources' and 'stages'")
-    try:
-        spec = PipelineSpec.model_validate(data)
-    except ValidationError as e:
-        raise SpecError(format_validation_error(e, path, lines)) from None
-    return Pipeline(spec, path, lines)
+    from .schema import validate
 
-
-def json_schema(pipeline: "Pipeline | None" = None) -> dict:
-    """The schema of pipeline.yaml; given a pipeline, each of its stages' `params` is
-    described by that stage's own parameter model."""
-    schema = PipelineSpec.model_json_schema()
-    if pipeline is None:
-        return schema
-    from .stageapi import StageLoadError, describe
-
-    defs = schema.setdefault("$defs", {})
-    stages = {}
-    for name, st in pipeline.spec.stages.items():
-        try:
-            model = describe(st.function).params_model
-        except StageLoadError:
-            model = None
-        if model is None:
-            continue
-        sub = model.model_json_schema(ref_template="#/$defs/{model}")
-        defs.update(sub.pop("$defs", {}))
-        defs[f"params_{name}"] = sub
-        stages[name] = {"allOf": [{"$ref": "#/$defs/StageSpec"}],
-                        "properties": {"params": {"$ref": f"#/$defs/params_{name}"}}}
-    schema["properties"]["stages"]["properties"] = stages
-    return schema
+    dump, dump_json = validate(data, path, lines)
+    pipeline = Pipeline(PipelineSpec.from_dump(dump), dump_json, path, lines)
+    speccache.put(raw, dump, dump_json, lines)  # a file whose graph holds: loading it again is a lookup
+    return pipeline

@@ -49,6 +49,20 @@ def digest_text(text: str) -> str:
     return xxhash.xxh3_128_hexdigest(text.encode())
 
 
+def package_file_digest(package: str, name: str) -> str:
+    """The digest of one file of an installed package (its version file, say), found without
+    importing the package: what a cached fact derived with a library's help records of it."""
+    import importlib.util
+
+    spec = importlib.util.find_spec(package)
+    if spec is None or not spec.origin:
+        return "absent"
+    try:
+        return hash_file(os.path.join(os.path.dirname(spec.origin), name))
+    except OSError:
+        return "absent"
+
+
 def stage_key(stage: str, partition: str, code: str, params_digest: str, inputs: dict[str, str]) -> str:
     # The partition is part of the key: a stage may read its partition name (e.g. the state
     # index), so two partitions with equal inputs are still different units.

@@ -23,12 +23,9 @@ from dataclasses import dataclass, field
 from fnmatch import fnmatchcase
 from typing import Any
 
-import yaml
-from pydantic import ValidationError
-
 from .bulk import gc_paused
 from .config import Pipeline, SpecError, format_validation_error, input_views, stage_inputs
-from .keys import StatCache, canonical, combine, digest_text, stage_key
+from .keys import StatCache, canonical, combine, digest_text, package_file_digest, stage_key
 from .partitions import Partitions, state_sort_key
 from .stageapi import StageLoadError, add_pythonpath, code_digest, describe, explicit_version_digest
 from .store import Store
@@ -177,6 +174,8 @@ class Planner:
             hit = facts["valid"].get(text) if text is not None else None
             if hit is not None:
                 return _deepcopy(hit)
+            from pydantic import ValidationError  # here: a no-op plan validates from its memo
+
             model = self._describe(name, st).params_model
             try:
                 out = model.model_validate(raw).model_dump(mode="json")
@@ -606,13 +605,11 @@ _API: list[str] = []
 def _api_digest() -> str:
     """What a stage's description depends on besides its own code: the stage API (the
     StageParams base, the rules of describe) and pydantic."""
-    if not _API:
-        import pydantic
-
-        from . import stage, stageapi
-
-        _API.append(combine([(m.__name__, digest_text(open(m.__file__, encoding="utf-8").read()))
-                             for m in (stage, stageapi)] + [("pydantic", pydantic.VERSION)]))
+    if not _API:  # their files, read without importing them (pydantic: its version file)
+        here = os.path.dirname(__file__)
+        api = [(f"doughbuild.{m}", digest_text(open(os.path.join(here, f"{m}.py"), encoding="utf-8").read()))
+               for m in ("stage", "stageapi")]
+        _API.append(combine(api + [("pydantic", package_file_digest("pydantic", "version.py"))]))
     return _API[0]
 
 
@@ -663,6 +660,8 @@ def _parse_sets(sets: list[str], pipeline: Pipeline) -> list[dict]:
     for s in sets:
         if "=" not in s or "." not in s.split("=", 1)[0]:
             raise SpecError(f"--set '{s}': expected STAGE.PARAM=VALUE, e.g. --set mesh.depth=7")
+        import yaml  # here: most builds have no --set
+
         k, v = s.split("=", 1)
         try:
             value = yaml.safe_load(v) if v.strip() else ""

@@ -251,5 +251,5 @@ def lineage(store: Store, pipeline, stage: str) -> dict:
         for arg, (kind, name) in stage_inputs(pipeline.spec.stages[st]).items():
             if kind != "stage" and arg in ref.inputs:
                 sources.setdefault(part, {})[f"{kind}.{name}"] = ref.inputs[arg]
-    return {"pipeline_digest": digest_text(canonical(pipeline.spec.model_dump(mode="json"))),
+    return {"pipeline_digest": digest_text(canonical(pipeline.spec_json)),
             "stage_keys": keys, "source_digests": sources}

@@ -19,8 +19,6 @@ import socket
 import time
 from pathlib import Path
 
-import yaml
-
 from .config import Pipeline, SpecError, read_yaml
 
 FILE = "reviews.yaml"
@@ -131,6 +129,12 @@ def record(pipeline: Pipeline, target: str, decision: str | None, reason: str | 
     items.append(entry)
     tmp = p.with_suffix(f".tmp{os.getpid()}")
     tmp.write_text("# Review decisions, written by `doughbuild review`. Later entries win.\n" +
-                   yaml.safe_dump({"decisions": items}, sort_keys=False))
+                   _yaml().safe_dump({"decisions": items}, sort_keys=False))
     os.replace(tmp, p)
     return entry
+
+
+def _yaml():
+    import yaml  # on use: loading a pipeline without reviews.yaml imports no YAML library
+
+    return yaml

@@ -24,10 +24,9 @@ from functools import lru_cache
 from pathlib import Path
 
 import xxhash
-from pydantic import BaseModel
 
-from .stage import RESERVED
-
+if typing.TYPE_CHECKING:
+    from pydantic import BaseModel
 
 
 class StageLoadError(Exception):
@@ -62,6 +61,10 @@ def import_function(ref: str) -> typing.Callable:
 
 @lru_cache(maxsize=None)
 def describe(ref: str) -> StageFunction:
+    from pydantic import BaseModel  # here: a no-op plan describes no stage (plan.py's stat cache)
+
+    from .stage import RESERVED
+
     fn = import_function(ref)
     sig = inspect.signature(fn)
     try:

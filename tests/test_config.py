@@ -118,3 +118,56 @@ def test_no_pipeline_creates_no_store(tmp_path):
         out = doughbuild(cmd, cwd=tmp_path)
         assert out.returncode == 2 and "pipeline file not found" in out.stderr, cmd
     assert list(tmp_path.iterdir()) == []
+
+
+# --- the validated-file cache (speccache.py) ---------------------------------------------------
+
+def test_records_have_the_schemas_fields():
+    """config.py's records, which the engine reads, mirror schema.py's models field for field."""
+    import dataclasses
+
+    from doughbuild import config, schema
+
+    for name in ("SourceSpec", "SessionsSpec", "ViewSpec", "StageSpec", "OverrideSpec", "PipelineSpec"):
+        model, record = getattr(schema, name), getattr(config, name)
+        assert list(model.model_fields) == [f.name for f in dataclasses.fields(record)], name
+
+
+def test_a_file_validated_before_loads_without_pydantic_or_yaml(engine_project, tmp_path, monkeypatch):
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("DOUGHBUILD_CACHE_DIR", str(cache))
+    t = engine_project.read_text() + "overrides:\n  - {match: 'e1', set: {per_state.factor: 3}, reason: why}\n"
+    engine_project.write_text(t + "shared: {a: &x [1, 2.5, null, true]}\n")
+    first = load(engine_project)  # validated, then kept
+    assert len(list((cache / "pipelines").iterdir())) == 1
+    check = ("import json, sys; from doughbuild.config import load; p = load(sys.argv[1]); "
+             "print(json.dumps([p.spec_json, sorted([list(k), v] for k, v in p._lines.items()), "
+             "'pydantic' in sys.modules, 'yaml' in sys.modules]))")
+    out = subprocess.run([sys.executable, "-c", check, str(engine_project)], capture_output=True, text=True,
+                         check=True)
+    spec, lines, pydantic, yaml = json.loads(out.stdout)
+    assert not pydantic and not yaml
+    assert spec == first.spec_json and lines == sorted([list(k), v] for k, v in first._lines.items())
+    again = load(engine_project)
+    assert again.spec == first.spec and again.order == first.order and again.line_of("overrides", 0) == \
+        first.line_of("overrides", 0) == t.splitlines().index("overrides:") + 2
+
+
+def test_an_edited_file_is_validated_again(engine_project, tmp_path, monkeypatch):
+    monkeypatch.setenv("DOUGHBUILD_CACHE_DIR", str(tmp_path / "cache"))
+    load(engine_project)
+    engine_project.write_text(engine_project.read_text().replace("  read: {function", "  read: {colour: red, function"))
+    with pytest.raises(SpecError, match="stages.read.colour: unknown key"):
+        load(engine_project)
+
+
+def test_data_json_cannot_hold_is_validated_every_time(engine_project, tmp_path, monkeypatch):
+    """A YAML date keeps its type, as validation gave it; such a file is not kept."""
+    import datetime
+
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("DOUGHBUILD_CACHE_DIR", str(cache))
+    engine_project.write_text(engine_project.read_text() + "shared: {when: 2024-05-01}\n")
+    for _ in range(2):
+        assert load(engine_project).spec.shared == {"when": datetime.date(2024, 5, 1)}
+    assert not (cache / "pipelines").exists()
