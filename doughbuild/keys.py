@@ -14,7 +14,7 @@ import json
 import math
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable
+from typing import TYPE_CHECKING, Any, Callable, Iterable
 
 import xxhash
 
@@ -64,15 +64,24 @@ def package_file_digest(package: str, name: str) -> str:
 
 
 def stage_key(stage: str, partition: str, code: str, params_digest: str, inputs: dict[str, str]) -> str:
+    return stage_keyer(stage, code, params_digest)(partition, inputs)
+
+
+def stage_keyer(stage: str, code: str, params_digest: str) -> Callable[[str, dict[str, str]], str]:
+    """stage_key with the parts a stage's units share fixed: key(partition, inputs). A plan of
+    10^5 units builds their text once per stage, not once per unit."""
     # The partition is part of the key: a stage may read its partition name (e.g. the state
     # index), so two partitions with equal inputs are still different units.
-    if len(inputs) == 1:  # most units: the same text, without the sort and join
-        (name, digest), = inputs.items()
-        tail = f"{name}={digest}\0"
-    else:
+    head, mid = f"doughbuild-key/{KEY_FORMAT}\0{stage}\0", f"\0{code}\0{params_digest}\0"
+    hexdigest = xxhash.xxh3_128_hexdigest
+
+    def key(partition: str, inputs: dict[str, str]) -> str:
+        if len(inputs) == 1:  # most units: the same text, without the sort and join
+            (name, digest), = inputs.items()
+            return hexdigest(f"{head}{partition}{mid}{name}={digest}\0".encode())
         tail = "".join(f"{name}={inputs[name]}\0" for name in sorted(inputs))
-    return xxhash.xxh3_128_hexdigest(
-        f"doughbuild-key/{KEY_FORMAT}\0{stage}\0{partition}\0{code}\0{params_digest}\0{tail}".encode())
+        return hexdigest(f"{head}{partition}{mid}{tail}".encode())
+    return key
 
 
 def seed_from(partition: str, inputs: dict[str, str]) -> int:

@@ -21,11 +21,12 @@ import os
 from collections import Counter
 from dataclasses import dataclass, field
 from fnmatch import fnmatchcase
+from operator import attrgetter
 from typing import Any
 
 from .bulk import gc_paused
 from .config import Pipeline, SpecError, format_validation_error, input_views, stage_inputs
-from .keys import StatCache, canonical, combine, digest_text, package_file_digest, stage_key
+from .keys import StatCache, canonical, combine, digest_text, package_file_digest, stage_key, stage_keyer
 from .partitions import Partitions, state_sort_key
 from .stageapi import StageLoadError, add_pythonpath, code_digest, describe, explicit_version_digest
 from .store import Store
@@ -339,34 +340,37 @@ class Planner:
         if info.patches or any(kind == "stage" and arg not in info.single for arg, (kind, _) in info.sorted_inputs):
             return [self.decide(stage, sc) for sc in scopes]
         params, pdigest, sources = self._params_for(info, scopes[0]) if scopes else (None, "", {})
-        spec = [(arg, kind, ref, info.single.get(arg), info.views.get(arg, "full"))
-                for arg, (kind, ref) in info.sorted_inputs]
+        # Per input: (argument, kind, upstream, the upstream partition of a scope, view)
+        spec = [(arg, kind, ref, _ANCESTOR[info.single[arg]] if arg in info.single else None,
+                 info.views.get(arg, "full")) for arg, (kind, ref) in info.sorted_inputs]
         stored = self._stored.get(stage)
         if stored is None:
             stored = self._stored[stage] = self.store.object_keys(stage)
-        refs, decided, code, digest = self.store.refs, self.decided, info.code, self.statcache.digest
+        refs_get, decided_get, code, digest = self.store.refs.get, self.decided.get, info.code, self.statcache.digest
+        key_of = stage_keyer(stage, code, pdigest)
         out = []
         for sc in scopes:
-            old = refs.get((stage, sc.name))
+            old = refs_get((stage, sc.name))
             if old is None or old.status != "ok":
                 out.append(self.decide(stage, sc))
                 continue
             inputs, loads = {}, {}
-            for arg, kind, ref, level, view in spec:
-                if level is None:  # source files
+            for arg, kind, ref, part_of, view in spec:
+                if part_of is None:  # source files
                     files = self._files(kind, ref, sc)
                     inputs[arg] = combine((self._relative(f), digest(f)) for f in files)
                     loads[arg] = Load("files", files=tuple(files))
                     continue
-                part = _ancestor(sc, level)
-                up = decided.get((ref, part))
-                got = refs.get((ref, part)) if up is None or up.status == "fresh" else None
+                part = part_of(sc)
+                unit = (ref, part)
+                up = decided_get(unit)
+                got = refs_get(unit) if up is None or up.status == "fresh" else None
                 if got is None or got.status != "ok":
                     break
                 inputs[arg] = got.digest if view == "full" else _view_digest(got, view)
-                loads[arg] = Load("artifact", artifacts={part: (ref, got.key)}, view=view)
+                loads[arg] = Load("artifact", (), {part: (ref, got.key)}, {}, view)
             else:
-                key = stage_key(stage, sc.name, code, pdigest, inputs)
+                key = key_of(sc.name, inputs)
                 base = None
                 if old.base == key:  # a --force rebuild of exactly this: its artifact stands
                     key, base = old.key, old.base
@@ -621,6 +625,11 @@ def _view_digest(ref, view: str) -> str:
     if ref.views and view in ref.views:
         return ref.views[view]
     return combine([(f"{view}-of", ref.digest)])
+
+
+# level -> the name of a scope's partition at that level (what _ancestor says, without its tests)
+_ANCESTOR = {"dataset": lambda sc: "all", "session": attrgetter("session"), "episode": attrgetter("episode"),
+             "state": attrgetter("name")}
 
 
 def _ancestor(scope: Scope, level: str) -> str:

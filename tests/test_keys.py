@@ -1,0 +1,15 @@
+"""Keys: the recipe stays the same (a changed digest rebuilds every unit of every store)."""
+
+from doughbuild.keys import stage_key, stage_keyer
+
+
+def test_the_key_recipe_is_pinned():
+    assert stage_key("s", "e1/2", "c0de", "p1", {"a": "d1"}) == "596bda3217ed1ee1e2120e113bdd1b9f"
+    assert stage_key("s", "e1", "c", "p", {"b": "1", "a": "2"}) == "13d418df8dd6dbec171691423f17f781"
+    assert stage_key("s", "all", "c", "p", {}) == "4a8f78678e6f7e0adecc0bad5b65fe2b"
+
+
+def test_a_stages_keyer_gives_its_units_keys():
+    key = stage_keyer("mesh", "c0de", "p1")
+    for partition, inputs in (("e1/0", {"cloud": "d"}), ("e2/1", {"b": "x", "a": "y"}), ("all", {})):
+        assert key(partition, inputs) == stage_key("mesh", partition, "c0de", "p1", inputs)
