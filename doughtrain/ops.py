@@ -170,20 +170,19 @@ def earth_movers_distance(a: torch.Tensor, b: torch.Tensor, n_points: int | None
     return (a - gather(b, match)).pow(2).sum(-1).mean(-1)
 
 
-def local_volume_change(before: torch.Tensor, after: torch.Tensor, k: int = 10) -> torch.Tensor:
-    """(B,N,3) points and the same points moved -> (B,N) det F_i - 1, the relative change of
-    the volume around each point. F_i is the least-squares deformation gradient that maps
-    the offsets X to its k nearest neighbours in `before` onto the same offsets Y in
-    `after`, F_i = (Y^T X)(X^T X)^-1, so det F_i = det(Y^T X) / det(X^T X): exactly 0 where
-    the neighbourhood did not move, 0 under any rigid motion, and an incompressible
-    material (Play-Doh) keeps it near 0. A degenerate (flat or collinear) neighbourhood
-    has no volume to change and gives 0."""
-    with torch.no_grad():
-        nbr = knn(before, before, k + 1)[..., 1:]                      # self comes first: drop it
-    x = gather(before, nbr) - before[:, :, None]                       # (B,N,k,3)
-    y = gather(after, nbr) - after[:, :, None]
-    ref = torch.linalg.det(x.transpose(-1, -2) @ x)
-    scale = x.pow(2).sum((-1, -2)) / k                                 # mean squared offset
-    solid = ref > 1e-6 * (k * scale / 3) ** 3                          # well away from flat
-    ratio = torch.linalg.det(y.transpose(-1, -2) @ x) / torch.where(solid, ref, torch.ones_like(ref))
-    return torch.where(solid, ratio - 1.0, torch.zeros_like(ratio))
+@torch.no_grad()
+def median_spacing(points: torch.Tensor) -> float:
+    """Median nearest-neighbour distance within each cloud of (B,N,3)."""
+    d = square_distance(points, points)
+    d.diagonal(dim1=-2, dim2=-1).fill_(float("inf"))
+    return float(d.min(-1).values.sqrt().median())
+
+
+def crowding(points: torch.Tensor, h: float) -> torch.Tensor:
+    """(B,N,3) -> (B,) mean over points of (1 - d/h)^2 where d, the distance to the nearest
+    other point of the cloud, is below h; 0 for a cloud as evenly spread as an FPS sample.
+    The Chamfer tolerates points piled together; sampled clouds never have them."""
+    d = square_distance(points, points)
+    d = d + torch.diag_embed(torch.full(d.shape[:-1], float("inf"), dtype=d.dtype, device=d.device))
+    nearest = d.min(-1).values.clamp_min(1e-12).sqrt()
+    return (1 - nearest / h).clamp_min(0).pow(2).mean(-1)

@@ -18,8 +18,9 @@ Losses:
           latent z_Gl and the frozen encoder's latent of P_t+1. Only with strategy B: if
           the encoder trains too, both latents can collapse to a constant.
   displacement model: Chamfer + emd_weight x EMD (exact matching on random subsets of
-          emd_points points; volume is conserved and the EMD penalises the clumping that
-          the Chamfer tolerates), unrolled over `horizon` consecutive grasps, feeding the
+          emd_points points) + repulsion_weight x crowding (points nearer to each other
+          than the published FPS clouds ever are: the Chamfer tolerates such piles, and
+          they read as lost volume), unrolled over `horizon` consecutive grasps, feeding the
           prediction back, with Gaussian input noise on the first state.
 """
 
@@ -75,6 +76,8 @@ class TrainConfig:
     input_noise_m: float = _opt(0.0, "displacement: Gaussian noise (std, metres) on the first input state")
     emd_weight: float = _opt(0.0, "displacement: weight of the EMD term beside the Chamfer")
     emd_points: int = _opt(512, "displacement: points per cloud in the EMD term's matching")
+    repulsion_weight: float = _opt(0.0, "displacement: weight of the spacing term, mean (1 - d/h)^2 over predicted points "
+                                        "nearer than h (0.9 x the clouds' median spacing) to another")
     clip_grad: float = _opt(0.0, "clip the gradient's norm to this (0: off); steps with a non-finite loss or "
                                  "gradient are skipped either way (counted in history.json)")
     threads: int = _opt(0, "torch CPU threads while training (0: torch's default, one per core); small "
@@ -87,7 +90,7 @@ MODEL_DEFAULTS: dict[str, dict] = {
     # the CPU quick setting: 1000 steps of 8 two-grasp windows, 2-4 min on 2 cores (one thread)
     "displacement": {"steps": 1000, "batch_size": 8, "lr": 2e-3, "lr_schedule": "cosine", "eval_every": 50,
                      "horizon": 2, "input_noise_m": 0.0005, "emd_weight": 0.1, "emd_points": 256,
-                     "clip_grad": 1.0, "threads": 1},
+                     "repulsion_weight": 0.01, "clip_grad": 1.0, "threads": 1},
 }
 
 
@@ -226,7 +229,8 @@ def chain_lengths(data: TrainingData, split: str) -> torch.Tensor:
 class DisplacementObjective:
     """P̂ = P + Δ(P, a), unrolled over up to `horizon` consecutive training grasps.
 
-    Loss per predicted state: CD(P̂_k, P_k) + emd_weight * EMD(P̂_k, P_k); the mean over
+    Loss per predicted state: CD(P̂_k, P_k) + emd_weight * EMD(P̂_k, P_k)
+    + repulsion_weight * crowding(P̂_k, 0.9 x the clouds' median spacing); the mean over
     every (sample, step) pair. The first state gets N(0, input_noise) noise; the same
     augmentation moves every state and action of a sample."""
 
@@ -235,11 +239,15 @@ class DisplacementObjective:
         self.chains = chain_lengths(data, "train")
         self.noise = cfg.input_noise_m / data.normaliser.scale
         self.val_split, self.val_rows = _val_rows(data, "transitions", cfg)
+        # the published clouds are FPS samples: no two points nearer than ~0.9 x their median spacing
+        self.min_spacing = 0.9 * ops.median_spacing(data.points[data.transitions["train"][:32]])
 
     def step_loss(self, pred, target, g) -> torch.Tensor:
         loss = ops.chamfer_distance(pred, target, self.cfg.chamfer)
         if self.cfg.emd_weight > 0:
             loss = loss + self.cfg.emd_weight * ops.earth_movers_distance(pred, target, self.cfg.emd_points, g)
+        if self.cfg.repulsion_weight > 0:
+            loss = loss + self.cfg.repulsion_weight * ops.crowding(pred, self.min_spacing)
         return loss
 
     def train_loss(self, g: torch.Generator) -> torch.Tensor:

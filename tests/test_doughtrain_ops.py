@@ -86,32 +86,16 @@ def test_chamfer_convention_is_sum_of_mean_squared():
     assert ops.chamfer_distance(a * 2, b).item() == pytest.approx(2.0)
 
 
-def test_local_volume_change_is_zero_for_rigid_motion_and_measures_compression():
-    g = torch.Generator().manual_seed(0)
-    p = torch.rand(2, 400, 3, generator=g, dtype=torch.float64)
-    assert torch.equal(ops.local_volume_change(p, p), torch.zeros(2, 400, dtype=torch.float64))
-    r = torch.linalg.qr(torch.randn(3, 3, generator=g, dtype=torch.float64))[0]
-    r = r * torch.sign(torch.linalg.det(r))
-    assert ops.local_volume_change(p, p @ r.T + 0.3).abs().max() < 1e-9
-    # volume-preserving shear-and-stretch: 0; squeezing one axis to 0.8: -0.2 everywhere
-    assert ops.local_volume_change(p, p * torch.tensor([1.25, 0.8, 1.0], dtype=torch.float64)).abs().max() < 1e-9
-    squeezed = ops.local_volume_change(p, p * torch.tensor([0.8, 1.0, 1.0], dtype=torch.float64))
-    assert torch.allclose(squeezed, torch.full_like(squeezed, -0.2))
-    # a flat neighbourhood has no volume: 0, not NaN
-    flat = p.clone()
-    flat[..., 2] = 0
-    assert torch.equal(ops.local_volume_change(flat, 2 * flat), torch.zeros(2, 400, dtype=torch.float64))
-
-
-def test_local_volume_change_gradient_pushes_crowded_points_apart():
-    # a point pulled towards its neighbours shrinks its neighbourhood; descending the loss moves it back out
-    g = torch.Generator().manual_seed(1)
-    p = torch.rand(1, 200, 3, generator=g, dtype=torch.float64)
-    moved = p.clone()
-    moved[0, :100] = 0.5 + 0.7 * (p[0, :100] - 0.5)      # half the cloud contracted towards the centre
-    moved.requires_grad_(True)
-    loss = ops.local_volume_change(p, moved).pow(2).mean()
+def test_crowding_is_zero_for_an_even_cloud_and_pushes_piled_points_apart():
+    axis = torch.arange(6, dtype=torch.float64)
+    grid = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(1, -1, 3)   # spacing 1
+    assert ops.median_spacing(grid) == 1.0
+    assert ops.crowding(grid, 0.9).item() == 0.0
+    piled = grid.clone()
+    piled[0, 1] = torch.tensor([0.3, 0.0, 0.0], dtype=torch.float64)     # 0.3 from point 0, 0.7 from (1, 0, 0)
+    piled.requires_grad_(True)
+    loss = ops.crowding(piled, 0.9)
+    expected = (2 * (1 - 0.3 / 0.9) ** 2 + (1 - 0.7 / 0.9) ** 2) / 216
+    assert torch.isclose(loss, torch.tensor(expected, dtype=torch.float64))
     loss.backward()
-    assert loss.item() > 0
-    outward = ((moved[0, :100] - 0.5) * -moved.grad[0, :100]).sum(-1)
-    assert (outward > 0).float().mean() > 0.6
+    assert piled.grad[0, 1, 0] < 0 < piled.grad[0, 0, 0]       # descending moves them apart along x
