@@ -124,14 +124,23 @@ def build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, prog
     proj.store.clear_staging()  # leftovers of a killed build; nothing references them
     started = time.time()
     initial = proj.plan(targets, force)
-    totals = Counter(d.stage for d in initial if d.status in ("stale", "pending"))
+    totals: Counter = Counter()
+    fresh, blocked, waited = [], [], set()
+    for d in initial:  # one pass over what may be 10^5 decisions
+        if d.status == "fresh":
+            fresh.append(d)
+        elif d.status == "blocked":
+            blocked.append(d)
+        elif d.status in ("stale", "pending"):
+            totals[d.stage] += 1
+            if d.status == "pending" and d.scope.state != "*":  # may be cut off early
+                waited.add((d.stage, d.partition))
     if force:  # forced units run although the plan calls them fresh
-        totals.update(d.stage for d in initial if d.status == "fresh" and any(t.matches(d.stage, d.scope) for t in force))
+        totals.update(d.stage for d in fresh if any(t.matches(d.stage, d.scope) for t in force))
     if show_plan:
         say("\n".join(render_plan(initial, proj.pipeline.order)))
     if not totals:  # nothing stale: the plan already is the result
-        res = BuildResult(fresh=sum(d.status == "fresh" for d in initial),
-                          skipped=[d for d in initial if d.status == "blocked"], seconds=time.time() - started)
+        res = BuildResult(fresh=len(fresh), skipped=blocked, seconds=time.time() - started)
     else:
         reporter = make_reporter(dict(totals)) if progress and make_reporter else Reporter()
         executor = proj.executor(scheduler, jobs)
@@ -148,7 +157,6 @@ def build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, prog
             proj.statcache.save()
     proj.statcache.save()
     # Early cutoff: units that waited on an upstream rebuild and then turned out fresh.
-    waited = {(d.stage, d.partition) for d in initial if d.status == "pending" and d.scope.state != "*"}
     touched = {(d.stage, d.partition) for d in res.built + res.restored + res.skipped} | \
         {(d.stage, d.partition) for d, _ in res.failed}
     return res, len(waited - touched)

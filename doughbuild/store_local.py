@@ -7,6 +7,7 @@ a line at a time. refs.snapshot spares a reader most of a long refs.log.
 from __future__ import annotations
 
 import fcntl
+import itertools
 import json
 import marshal
 import os
@@ -22,7 +23,7 @@ from .store import (REF_FIELDS, STORE_FORMAT, MissingArtifact, Ref, StoreError, 
 if TYPE_CHECKING:
     import numpy as np
 
-SNAPSHOT_FORMAT = 1
+SNAPSHOT_FORMAT = 2
 # Parsing 120,000 JSON ref lines takes ~0.7 s, loading them from a snapshot ~0.2 s. A reader
 # that had to parse more than this many lines past the snapshot writes a new one.
 SNAPSHOT_AFTER_LINES = 2000
@@ -276,11 +277,8 @@ class LocalRefLog:
                 f.seek(max(0, offset - len(tail)))
                 if f.read(len(tail)) != tail:
                     return {}, 0
-            refs = {}
-            for row in snap["rows"]:
-                r = Ref(*row)
-                refs[(r.stage, r.partition)] = r
-            return refs, offset
+            # the keys come made (and hashed) with the rows: no per-ref tuple or insert in Python
+            return dict(zip(snap["keys"], itertools.starmap(Ref, snap["rows"]))), offset
         except (OSError, EOFError, ValueError, TypeError, KeyError):
             return {}, 0  # missing, torn or foreign: read the whole log
 
@@ -296,6 +294,7 @@ class LocalRefLog:
             snap = {"format": SNAPSHOT_FORMAT, "fields": REF_FIELDS, "offset": offset + end,
                     "tail": tail[max(0, end - 256):end],
                     "rows": [tuple(_shared(getattr(r, k), shared) for k in REF_FIELDS) for r in refs.values()]}
+            snap["keys"] = [(row[0], row[1]) for row in snap["rows"]]  # the same string objects: stored once
             tmp = self.staging / f"refs.snapshot.{uuid.uuid4().hex[:8]}"  # a killed writer's leftover: clear_staging
             tmp.write_bytes(marshal.dumps(snap))
             os.replace(tmp, self.snapshot_path)
