@@ -129,6 +129,9 @@ class Planner:
         self._episode_scopes: list[Scope] | None = None  # the same for every episode-level stage
         self._by_session: dict[str, list[str]] | None = None
         self._root_prefix = os.path.join(os.path.normpath(str(pipeline.root)), "")
+        # While plan() runs: the stages it planned whose every unit is fresh (a reader of one
+        # need not look each unit up; nothing else decides units meanwhile)
+        self._settled: set[str] | None = None
         add_pythonpath(str((pipeline.root / d).resolve()) for d in pipeline.spec.pythonpath)
         overrides = [(o.match, o.set, f"overrides[{i}] (match '{o.match}', line {pipeline.line_of('overrides', i)})")
                      for i, o in enumerate(pipeline.spec.overrides)]
@@ -316,8 +319,15 @@ class Planner:
     def plan(self) -> list[Decision]:
         """Decide every unit of every stage, looking ahead through stale upstream units."""
         out = []
-        for stage in self.p.order:
-            out += self.plan_stage(stage)
+        self._settled = set()
+        try:
+            for stage in self.p.order:
+                decisions = self.plan_stage(stage)
+                if all(d.status == "fresh" for d in decisions):
+                    self._settled.add(stage)
+                out += decisions
+        finally:
+            self._settled = None
         return out
 
     @gc_paused
@@ -340,9 +350,11 @@ class Planner:
         if info.patches or any(kind == "stage" and arg not in info.single for arg, (kind, _) in info.sorted_inputs):
             return [self.decide(stage, sc) for sc in scopes]
         params, pdigest, sources = self._params_for(info, scopes[0]) if scopes else (None, "", {})
-        # Per input: (argument, kind, upstream, the upstream partition of a scope, view)
+        # Per input: (argument, kind, upstream, the upstream partition of a scope, view, whether
+        # every upstream unit is known fresh)
+        settled = self._settled or ()
         spec = [(arg, kind, ref, _ANCESTOR[info.single[arg]] if arg in info.single else None,
-                 info.views.get(arg, "full")) for arg, (kind, ref) in info.sorted_inputs]
+                 info.views.get(arg, "full"), ref in settled) for arg, (kind, ref) in info.sorted_inputs]
         stored = self._stored.get(stage)
         if stored is None:
             stored = self._stored[stage] = self.store.object_keys(stage)
@@ -355,7 +367,7 @@ class Planner:
                 out.append(self.decide(stage, sc))
                 continue
             inputs, loads = {}, {}
-            for arg, kind, ref, part_of, view in spec:
+            for arg, kind, ref, part_of, view, fresh_up in spec:
                 if part_of is None:  # source files
                     files = self._files(kind, ref, sc)
                     inputs[arg] = combine((self._relative(f), digest(f)) for f in files)
@@ -363,8 +375,11 @@ class Planner:
                     continue
                 part = part_of(sc)
                 unit = (ref, part)
-                up = decided_get(unit)
-                got = refs_get(unit) if up is None or up.status == "fresh" else None
+                if not fresh_up:
+                    up = decided_get(unit)
+                    if up is not None and up.status != "fresh":
+                        break
+                got = refs_get(unit)
                 if got is None or got.status != "ok":
                     break
                 inputs[arg] = got.digest if view == "full" else _view_digest(got, view)
