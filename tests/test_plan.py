@@ -248,9 +248,17 @@ def test_the_fresh_units_fast_path_decides_exactly_as_decide(engine_project, mon
         return [(d.stage, d.partition, d.status, d.reason, d.key, d.base, d.params, d.params_digest, d.code,
                  d.inputs, d.loads, d.overrides) for d in decisions]
 
-    fast = fields(Project(engine_project).planner().plan())
-    monkeypatch.setattr(Planner, "_decide_all", lambda self, stage, scopes: [self.decide(stage, sc) for sc in scopes])
-    assert fields(Project(engine_project).planner().plan()) == fast
+    def fast_and_decided():
+        fast = fields(Project(engine_project).planner().plan())
+        with monkeypatch.context() as m:
+            m.setattr(Planner, "_decide_all", lambda self, stage, scopes: [self.decide(stage, sc) for sc in scopes])
+            return fast, fields(Project(engine_project).planner().plan())
+
+    fast, decided = fast_and_decided()
+    assert fast == decided
     status = {(s, p): st for s, p, st, *_ in fast}
     assert status[("per_state", "e1/1")] == "fresh" and status[("per_state", "e2/0")] == "stale"
     assert status[("read", "e3")] == "stale" and status[("read", "e1")] == "fresh"
+    run(engine_project)  # every unit fresh: each stage's readers also skip looking its units up
+    fast, decided = fast_and_decided()
+    assert fast == decided and {status for _, _, status, *_ in fast} == {"fresh"}
