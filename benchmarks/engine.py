@@ -19,10 +19,21 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import doughbuild, make_project, timed, timings  # noqa: E402
+from benchmarks.common import REPO, doughbuild, make_project, timed, timings  # noqa: E402
 from doughbuild.cli import Project  # noqa: E402
 from doughbuild.executors import SyncExecutor, make_executor  # noqa: E402
 from doughbuild.run import build  # noqa: E402
+
+
+def fresh_bytecode() -> None:
+    """Compile the packages a `doughbuild` command imports wherever a module's .pyc is missing or
+    older than its source. With PYTHONDONTWRITEBYTECODE set (as on the development machine),
+    the command would otherwise compile each module edited since at every start (plan.py:
+    12 ms of a 0.25 s no-op), which an installed doughbuild never does."""
+    import compileall
+
+    for package in ("doughbuild", "benchmarks", "stages"):
+        compileall.compile_dir(REPO / package, quiet=1)
 
 
 def noop_seconds(p: Path, repeats: int = 3) -> tuple[float, float]:
@@ -52,6 +63,7 @@ def main() -> None:
     ap.add_argument("--workdir", type=Path, default=None)
     args = ap.parse_args()
     work = args.workdir or Path(tempfile.mkdtemp(prefix="doughbuild-bench-"))
+    fresh_bytecode()
     units = args.episodes * args.stages
     p = make_project(work / "noop", args.episodes, args.stages)
 

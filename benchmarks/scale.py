@@ -26,7 +26,8 @@ with its target, its aim, what bounds it, and the machine's load when it was mea
 3. Runner overhead on a 1 s CPU-bound stage, in process (benchmarks/engine.py). Target <= 2 %.
 4. Cold build of N x 12 cheap units (benchmarks/engine_stages.py), the whole `doughbuild
    build -j 2` command, per unit. Target <= 3 ms at N = 1,000 (aim 1 ms).
-5. Whole no-op `doughbuild build` of that project, best of 5 (interpreter start-up included).
+5. Whole no-op `doughbuild build` of that project, best of 5 (interpreter start-up included;
+   the packages' bytecode compiled first, as an installed doughbuild has it).
    Target <= 0.25 s (aim 0.15 s, Bazel's no-op).
 6. The same at 10,000 episodes (120,000 units; built once, --scale-dir keeps and reuses it),
    with `status --json` and the status grid beside it. Target <= 1.2 s (aim 1.0 s).
@@ -50,7 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import (REPO, doughbuild, json_output, make_project, simulate_unless_recorded,  # noqa: E402
                                timed, timings)
-from benchmarks.engine import runner_overhead  # noqa: E402
+from benchmarks.engine import fresh_bytecode, runner_overhead  # noqa: E402
 
 ONE_THREAD = {name: "1" for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                                      "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")}
@@ -116,6 +117,7 @@ def main() -> None:
     ap.add_argument("--workdir", type=Path, default=None, help="where the engine projects go (default: a temp dir)")
     args = ap.parse_args()
     work = args.workdir or Path(tempfile.mkdtemp(prefix="doughbuild-scale-"))
+    fresh_bytecode()  # the commands' start-up as installed, not recompiling edited modules each time
     rows: list[Row] = []
     figures: dict = {}
     if not args.skip_demo:
