@@ -2,8 +2,8 @@
 (`doughbuild schema`).
 
 Imported only to validate a file's data that was not validated before (config.load keeps
-what validation made, by the file's bytes: speccache.py) and for the JSON schema: importing
-pydantic and building these models is most of a no-op build's start-up. The engine reads
+what validation made, by the file's bytes: speccache.py) and for the JSON schema: building
+these models and validating with them took 0.1-0.2 s of every command. The engine reads
 config.py's plain records, made from what these models dump; a test checks that both have
 the same fields.
 """

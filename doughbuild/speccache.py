@@ -1,12 +1,12 @@
-"""Validated pipeline files, kept by their bytes: loading a file validated before imports
-neither pydantic nor PyYAML (their imports and the schema's build are ~0.1 s of a no-op
-build's 0.25 s).
+"""Validated pipeline files, kept by their bytes: loading a file validated before is a JSON
+read, without PyYAML, the schema's pydantic models or a parse (pipeline.yaml: 25 ms against
+210 ms with pydantic already imported, load 4; the CLI's typer imports pydantic itself).
 
 An entry is what config.load made of one file: the data as schema.PipelineSpec dumps it and
 the line of every key (for error messages). It is keyed by the file's bytes and by the code
 that validates them (config.py, schema.py, this module, pydantic's and PyYAML's versions),
 so an edit to any of them is a miss, validated afresh. Only a file whose graph held is kept,
-and only when JSON holds its data exactly (a YAML date, a NaN or a tuple in `params` is
+and only when JSON holds its data exactly (a YAML date, a NaN or a number as a key is
 validated every time). Entries live in $DOUGHBUILD_CACHE_DIR, else $XDG_CACHE_HOME/doughbuild
 or ~/.cache/doughbuild, under pipelines/, at most MAX_ENTRIES of them (oldest dropped first).
 An entry that cannot be read or written only costs a validation.
@@ -87,7 +87,7 @@ def put(raw: bytes, spec: dict, spec_json: dict, lines: dict[tuple, int]) -> Non
 
 
 def _prune(where: Path) -> None:
-    entries = [e for e in os.scandir(where) if e.name.endswith(".json")]
+    entries = list(os.scandir(where))  # entries and a killed writer's temporary files alike
     if len(entries) <= MAX_ENTRIES:
         return
     entries.sort(key=lambda e: e.stat().st_mtime_ns)
