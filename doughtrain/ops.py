@@ -178,11 +178,28 @@ def median_spacing(points: torch.Tensor) -> float:
     return float(d.min(-1).values.sqrt().median())
 
 
-def crowding(points: torch.Tensor, h: float) -> torch.Tensor:
+def nearest_other(points: torch.Tensor, method: str = "auto") -> torch.Tensor:
+    """(B,N,3) -> (B,N): index of each point's nearest OTHER point of the same cloud
+    (kdtree on CPU, a dense distance matrix on accelerators, as nearest_index)."""
+    if method == "auto":
+        method = "kdtree" if points.device.type == "cpu" else "brute"
+    if method == "brute":
+        d = square_distance(points, points)
+        d.diagonal(dim1=-2, dim2=-1).fill_(float("inf"))
+        return d.argmin(-1)
+    p = points.detach().cpu().numpy()
+    out = np.empty(p.shape[:2], dtype=np.int64)
+    own = np.arange(p.shape[1])
+    for i in range(p.shape[0]):
+        idx = cKDTree(p[i]).query(p[i], k=2)[1]
+        out[i] = np.where(idx[:, 0] == own, idx[:, 1], idx[:, 0])     # a duplicate may come before self
+    return torch.from_numpy(out).to(points.device)
+
+
+def crowding(points: torch.Tensor, h: float, method: str = "auto") -> torch.Tensor:
     """(B,N,3) -> (B,) mean over points of (1 - d/h)^2 where d, the distance to the nearest
     other point of the cloud, is below h; 0 for a cloud as evenly spread as an FPS sample.
-    The Chamfer tolerates points piled together; sampled clouds never have them."""
-    d = square_distance(points, points)
-    d = d + torch.diag_embed(torch.full(d.shape[:-1], float("inf"), dtype=d.dtype, device=d.device))
-    nearest = d.min(-1).values.clamp_min(1e-12).sqrt()
+    The Chamfer tolerates points piled together; sampled clouds never have them. The
+    neighbour is found without gradients; the distance carries them."""
+    nearest = (points - gather(points, nearest_other(points, method))).pow(2).sum(-1).clamp_min(1e-12).sqrt()
     return (1 - nearest / h).clamp_min(0).pow(2).mean(-1)

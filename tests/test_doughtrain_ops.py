@@ -86,15 +86,16 @@ def test_chamfer_convention_is_sum_of_mean_squared():
     assert ops.chamfer_distance(a * 2, b).item() == pytest.approx(2.0)
 
 
-def test_crowding_is_zero_for_an_even_cloud_and_pushes_piled_points_apart():
+@pytest.mark.parametrize("method", ["kdtree", "brute"])
+def test_crowding_is_zero_for_an_even_cloud_and_pushes_piled_points_apart(method):
     axis = torch.arange(6, dtype=torch.float64)
     grid = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(1, -1, 3)   # spacing 1
     assert ops.median_spacing(grid) == 1.0
-    assert ops.crowding(grid, 0.9).item() == 0.0
+    assert ops.crowding(grid, 0.9, method).item() == 0.0
     piled = grid.clone()
     piled[0, 1] = torch.tensor([0.3, 0.0, 0.0], dtype=torch.float64)     # 0.3 from point 0, 0.7 from (1, 0, 0)
     piled.requires_grad_(True)
-    loss = ops.crowding(piled, 0.9)
+    loss = ops.crowding(piled, 0.9, method)
     expected = (2 * (1 - 0.3 / 0.9) ** 2 + (1 - 0.7 / 0.9) ** 2) / 216
     assert torch.isclose(loss, torch.tensor(expected, dtype=torch.float64))
     loss.backward()
