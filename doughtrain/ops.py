@@ -1,4 +1,5 @@
-"""Point-cloud kernels in plain torch: farthest point sampling, kNN, ball query, Chamfer.
+"""Point-cloud kernels in plain torch: farthest point sampling, kNN, ball query, Chamfer,
+EMD, crowding.
 
 No torch_cluster / pyg-lib (not installable here). All functions are batched over a
 leading dimension B and return long indices into the second dimension.
