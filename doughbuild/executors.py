@@ -135,13 +135,8 @@ class DistributedExecutor:
             # statistical profiler that samples each running task every 10 ms, and
             # MALLOC_TRIM_THRESHOLD_=65536 (to hand memory back to the OS), which also turns
             # off glibc's adaptive mmap threshold, so every large numpy temporary is a fresh mmap.
-            # And a worker holds one unit at a time (saturation 1.0): the unit queued behind the
-            # running ones waits at the scheduler for whichever worker frees first, as in the
-            # process pool, not at a worker picked when it was submitted (behind a long mesh
-            # there, while the other worker idles until the client submits more).
             with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
-                                  "distributed.worker.profile.enabled": False,
-                                  "distributed.scheduler.worker-saturation": 1.0}):
+                                  "distributed.worker.profile.enabled": False}):
                 self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                             dashboard_address=None, death_timeout=WORKER_DEATH_TIMEOUT_S)
             self.client = Client(self.cluster)
