@@ -363,8 +363,12 @@ def _prepare_run(out: Path, resume: bool, config: dict) -> None:
             raise RunError(f"--resume: {out} has no checkpoints/last.pt and config.json to resume from")
         old, new = read_json(cfg_file), json.loads(json.dumps(config))   # tuples -> lists, as stored
         changed = sorted(k for k in new if k not in ("train", "dataset") and old.get(k) != new[k])
+        # a setting newer than the run is missing from its config.json: the run went without
+        # it, which is the field's base default (a new field's default keeps the old behaviour)
+        base = {f.name: f.default for f in fields(TrainConfig)}
         changed += sorted(f"train.{k}" for k in new["train"]
-                          if k not in ("steps", "eval_every", "device", "threads") and old["train"].get(k) != new["train"][k])
+                          if k not in ("steps", "eval_every", "device", "threads")
+                          and old["train"].get(k, base.get(k)) != new["train"][k])
         if changed:
             raise RunError(f"--resume: settings differ from the run in {out}: {', '.join(changed)}; "
                            "only --steps, --eval-every, --device and --threads may change")

@@ -94,6 +94,22 @@ def test_existing_run_needs_resume_and_same_settings(dataset, ae_run):
         fit_autoencoder(dataset, ae_run, _ae_cfg(), _cfg(steps=60, lr=1e-4), resume=True, progress=False)
 
 
+def test_resume_of_a_run_older_than_a_setting_takes_the_settings_base_default(dataset, ae_run, tmp_path):
+    import json
+    import shutil
+    run = tmp_path / "old"
+    shutil.copytree(ae_run, run)
+    cfg_file = run / "config.json"
+    stored = json.loads(cfg_file.read_text())
+    del stored["train"]["repulsion_weight"]                  # as written before the setting existed
+    cfg_file.write_text(json.dumps(stored))
+    same = dict(steps=60, eval_every=30, lr=2e-3)              # ae_run's settings
+    fit_autoencoder(dataset, run, _ae_cfg(), _cfg(**same), resume=True, progress=False)
+    cfg_file.write_text(json.dumps(stored))
+    with pytest.raises(RunError, match="train.repulsion_weight"):
+        fit_autoencoder(dataset, run, _ae_cfg(), _cfg(**same, repulsion_weight=0.5), resume=True, progress=False)
+
+
 def test_strategy_b_freezes_the_autoencoder_and_c_tunes_it(dataset, ae_run, tmp_path):
     ae = load_checkpoint(ae_run)["model"]
     for strategy, frozen in (("B", True), ("C", False)):
