@@ -32,12 +32,9 @@ from scipy.spatial import cKDTree  # noqa: E402
 
 
 def fps(p: np.ndarray, n: int) -> np.ndarray:
-    idx, d = [0], ((p - p[0]) ** 2).sum(1)
-    for _ in range(n - 1):
-        i = int(d.argmax())
-        idx.append(i)
-        d = np.minimum(d, ((p - p[i]) ** 2).sum(1))
-    return p[idx]
+    import torch
+    from doughtrain.ops import farthest_point_sample
+    return p[farthest_point_sample(torch.from_numpy(p)[None], n)[0].numpy()]
 
 
 def main() -> None:

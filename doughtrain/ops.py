@@ -171,14 +171,6 @@ def earth_movers_distance(a: torch.Tensor, b: torch.Tensor, n_points: int | None
     return (a - gather(b, match)).pow(2).sum(-1).mean(-1)
 
 
-@torch.no_grad()
-def median_spacing(points: torch.Tensor) -> float:
-    """Median nearest-neighbour distance within each cloud of (B,N,3)."""
-    d = square_distance(points, points)
-    d.diagonal(dim1=-2, dim2=-1).fill_(float("inf"))
-    return float(d.min(-1).values.sqrt().median())
-
-
 def nearest_other(points: torch.Tensor, method: str = "auto") -> torch.Tensor:
     """(B,N,3) -> (B,N): index of each point's nearest OTHER point of the same cloud
     (kdtree on CPU, a dense distance matrix on accelerators, as nearest_index)."""
@@ -197,10 +189,20 @@ def nearest_other(points: torch.Tensor, method: str = "auto") -> torch.Tensor:
     return torch.from_numpy(out).to(points.device)
 
 
+def nearest_other_distance(points: torch.Tensor, method: str = "auto") -> torch.Tensor:
+    """(B,N,3) -> (B,N) distance of each point to its nearest other point; the neighbour
+    is found without gradients, the distance carries them."""
+    return (points - gather(points, nearest_other(points, method))).pow(2).sum(-1).clamp_min(1e-12).sqrt()
+
+
+@torch.no_grad()
+def median_spacing(points: torch.Tensor) -> float:
+    """Median nearest-neighbour distance within each cloud of (B,N,3)."""
+    return float(nearest_other_distance(points).median())
+
+
 def crowding(points: torch.Tensor, h: float, method: str = "auto") -> torch.Tensor:
     """(B,N,3) -> (B,) mean over points of (1 - d/h)^2 where d, the distance to the nearest
     other point of the cloud, is below h; 0 for a cloud as evenly spread as an FPS sample.
-    The Chamfer tolerates points piled together; sampled clouds never have them. The
-    neighbour is found without gradients; the distance carries them."""
-    nearest = (points - gather(points, nearest_other(points, method))).pow(2).sum(-1).clamp_min(1e-12).sqrt()
-    return (1 - nearest / h).clamp_min(0).pow(2).mean(-1)
+    The Chamfer tolerates points piled together; sampled clouds never have them."""
+    return (1 - nearest_other_distance(points, method) / h).clamp_min(0).pow(2).mean(-1)
