@@ -25,6 +25,27 @@ from .config import UsageError
 CONNECT_TIMEOUT_S = 5  # a tcp:// scheduler that does not answer within this is a usage error
 WORKER_DEATH_TIMEOUT_S = 5
 
+# dask's defaults for a long-lived cluster cost a build's units time when every core runs a
+# unit: each wake-up of a worker's, the nanny's or the scheduler's event loop takes a core
+# (and the GIL) from a unit. On the demo at 2 cores, units ran 7-12 % slower than in the
+# process pool; with these, as fast (benchmarks/scale.py). Each entry is one such wake-up:
+LOCAL_CLUSTER_CONFIG = {
+    # a statistical profiler that samples each running task every 10 ms
+    "distributed.worker.profile.enabled": False,
+    # MALLOC_TRIM_THRESHOLD_=65536 hands memory back to the OS, but also turns off glibc's
+    # adaptive mmap threshold, so every large numpy temporary is a fresh mmap
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    # the event-loop latency probe, 50 times a second in every process
+    "distributed.admin.tick.interval": "1s",
+    # a worker's memory (psutil) read 10 times a second by the nanny and the worker; a unit
+    # that runs away with memory is still stopped, within a second
+    "distributed.worker.memory.monitor-interval": "1s",
+    # CPU, memory and network counters for the dashboard, which a build's cluster does not have
+    "distributed.admin.system-monitor.interval": "5s",
+    # the runner keeps only a unit or two beyond the workers in flight: nothing to steal
+    "distributed.scheduler.work-stealing": False,
+}
+
 
 class Executor(Protocol):
     slots: int                                  # units worth keeping in flight
@@ -53,6 +74,41 @@ def parse_scheduler(scheduler: str, jobs: int) -> tuple[str, int]:
     if scheduler.startswith(("tcp://", "tls://")) and scheduler.split("://", 1)[1]:
         return "address", jobs
     raise UsageError(f"--scheduler '{scheduler}': expected threads, processes, local-cluster:N or tcp://HOST:PORT")
+
+
+def starts_slowly(scheduler: str, jobs: int) -> bool:
+    """A dask.distributed executor: importing distributed and starting (or reaching) a cluster
+    takes 1-3 s, worth doing beside the plan's own imports (Starting)."""
+    return parse_scheduler(scheduler, jobs)[0] in ("local-cluster", "address")
+
+
+class Starting:
+    """An executor being made in a background thread, so that the cluster's workers start
+    while the client imports and plans; `get` waits for it (and raises what making it raised)."""
+
+    def __init__(self, make: Callable[[], Executor]):
+        self._executor: Executor | None = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._make, args=(make,), daemon=True, name="doughbuild-executor")
+        self._thread.start()
+
+    def _make(self, make) -> None:
+        try:
+            self._executor = make()
+        except BaseException as e:  # handed to the caller of get()
+            self._error = e
+
+    def get(self) -> Executor:
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._executor
+
+    def discard(self) -> None:
+        """Not needed after all (nothing to build, or planning failed): close it if it started."""
+        self._thread.join()
+        if self._executor is not None:
+            self._executor.close()
 
 
 def make_executor(scheduler: str, jobs: int) -> Executor:
@@ -131,12 +187,8 @@ class DistributedExecutor:
             import dask
 
             # The cluster's workers are the build's own, short-lived ones: they get what the
-            # process pool's workers get. dask's defaults cost the demo's units time: a
-            # statistical profiler that samples each running task every 10 ms, and
-            # MALLOC_TRIM_THRESHOLD_=65536 (to hand memory back to the OS), which also turns
-            # off glibc's adaptive mmap threshold, so every large numpy temporary is a fresh mmap.
-            with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
-                                  "distributed.worker.profile.enabled": False}):
+            # process pool's workers get (LOCAL_CLUSTER_CONFIG).
+            with dask.config.set(LOCAL_CLUSTER_CONFIG):
                 self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                             dashboard_address=None, death_timeout=WORKER_DEATH_TIMEOUT_S)
             self.client = Client(self.cluster)

@@ -22,7 +22,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from fnmatch import fnmatchcase
 from operator import attrgetter
-from typing import Any
+from typing import Any, Callable
 
 from .bulk import gc_paused
 from .config import Pipeline, SpecError, format_validation_error, input_views, stage_inputs
@@ -117,8 +117,12 @@ class _StageInfo:
 class Planner:
     def __init__(self, pipeline: Pipeline, store: Store, parts: Partitions,
                  sets: list[str] | None = None, extra_overrides: list[tuple[str, dict, str]] | None = None,
-                 statcache: StatCache | None = None):
+                 statcache: StatCache | None = None, before_import: Callable[[], None] | None = None):
         self.p = pipeline
+        # Called once, before the plan first imports a stage's module: its code is new to this
+        # store's stat cache, so a build is about to run (project.build_locked starts a slow
+        # executor then, beside the imports)
+        self.before_import = before_import
         self.store = store
         self.parts = parts
         self.statcache = statcache or StatCache(None)
@@ -225,6 +229,9 @@ class Planner:
         facts = self.statcache.memo.get(key) if key else None
         if facts is not None and {"inputs", "optional", "model", "valid"} <= facts.keys():
             return facts
+        if self.before_import is not None:
+            hook, self.before_import = self.before_import, None
+            hook()
         desc = self._describe(name, st)
         facts = {"inputs": list(desc.inputs), "optional": sorted(desc.optional),
                  "model": desc.params_model is not None, "valid": {}}

@@ -12,7 +12,7 @@ from .keys import StatCache
 from .lock import Lease, LockBusy
 from .partitions import discover
 from .plan import Planner, render_plan
-from .executors import make_executor
+from .executors import Starting, make_executor, starts_slowly
 from .run import BuildResult, Interrupted, Reporter, build as run_build
 from .store import Store
 
@@ -34,6 +34,7 @@ class Project:
         else:
             self.statcache = StatCache(self.statcache_path())
         self._lease = None
+        self.before_import = None  # Planner.before_import of the planners made from here on
         self.sets = sets or []
         self.extra = review_overrides(self.pipeline)
 
@@ -58,7 +59,8 @@ class Project:
             from .sources_s3 import object_planner
 
             cls = object_planner(Planner)
-        return cls(self.pipeline, self.store, self.parts, self.sets, self.extra, self.statcache)
+        return cls(self.pipeline, self.store, self.parts, self.sets, self.extra, self.statcache,
+                   before_import=self.before_import)
 
     def executor(self, scheduler: str, jobs: int):
         """The executor units run on: objects among the sources are fetched into each worker's
@@ -123,7 +125,20 @@ def build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, prog
     proj.store.reload_if_changed()  # another build may have committed while we waited
     proj.store.clear_staging()  # leftovers of a killed build; nothing references them
     started = time.time()
-    initial = proj.plan(targets, force)
+    # A cluster takes seconds to start. When the plan must import stage code that is new to
+    # this store (a cold store, a changed stage), there is almost surely work, so the cluster
+    # starts then, beside those imports; a no-op plan imports nothing and starts nothing.
+    starting: list[Starting] = []
+    if starts_slowly(scheduler, jobs):
+        proj.before_import = lambda: starting.append(Starting(lambda: proj.executor(scheduler, jobs)))
+    try:
+        initial = proj.plan(targets, force)
+    except BaseException:
+        for s in starting:
+            s.discard()
+        raise
+    finally:
+        proj.before_import = None
     totals: Counter = Counter()
     fresh, blocked, waited = [], [], set()
     for d in initial:  # one pass over what may be 10^5 decisions
@@ -140,12 +155,16 @@ def build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, prog
     if show_plan:
         say("\n".join(render_plan(initial, proj.pipeline.order)))
     if not totals:  # nothing stale: the plan already is the result
+        for s in starting:
+            s.discard()
         res = BuildResult(fresh=len(fresh), skipped=blocked, seconds=time.time() - started)
     else:
-        reporter = make_reporter(dict(totals)) if progress and make_reporter else Reporter()
-        executor = proj.executor(scheduler, jobs)
+        executor = starting[0].get() if starting else proj.executor(scheduler, jobs)
         interrupted = False
+        reporter = Reporter()
         try:
+            if progress and make_reporter:
+                reporter = make_reporter(dict(totals))
             res = run_build(proj.planner(), executor, reporter, targets, force, force_downstream)
         except (Interrupted, LockBusy):  # Ctrl-C, or the S3 lease was lost (store_s3.LeaseLost)
             interrupted = True

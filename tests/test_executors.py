@@ -1,22 +1,40 @@
-"""Executors: the local cluster's workers are set up as the process pool's are."""
+"""Executors: the local cluster's workers are set up as the process pool's are, and quiet."""
 
 import os
 
-from doughbuild.executors import make_executor
+from doughbuild.executors import LOCAL_CLUSTER_CONFIG, Starting, make_executor
 
 
 def _worker_settings(_):
     import dask
 
-    return os.environ.get("MALLOC_TRIM_THRESHOLD_"), dask.config.get("distributed.worker.profile.enabled")
+    return (os.environ.get("MALLOC_TRIM_THRESHOLD_"), dask.config.get("distributed.worker.profile.enabled"),
+            dask.config.get("distributed.admin.tick.interval"),
+            dask.config.get("distributed.worker.memory.monitor-interval"))
 
 
-def test_local_cluster_workers_run_without_dasks_profiler_and_malloc_trim():
-    ex = make_executor("local-cluster:2", 2)
+def test_local_cluster_workers_run_without_dasks_profiler_malloc_trim_and_frequent_wakeups():
+    ex = Starting(lambda: make_executor("local-cluster:2", 2)).get()
     try:
         assert ex.slots == 3
         fut = ex.submit(_worker_settings, {"stage": "probe", "key": "k"}, 0)
         assert ex.wait({fut}) == {fut}
-        assert ex.result(fut) == (None, False)
+        assert ex.result(fut) == (None, False, "1s", "1s")
+        assert ex.client.run_on_scheduler(lambda dask_scheduler: "stealing" in dask_scheduler.extensions) is False
     finally:
         ex.close()
+    assert LOCAL_CLUSTER_CONFIG["distributed.scheduler.work-stealing"] is False
+
+
+def test_starting_hands_on_what_making_the_executor_raised():
+    def fail():
+        raise ValueError("no cluster")
+
+    s = Starting(fail)
+    try:
+        s.get()
+    except ValueError as e:
+        assert str(e) == "no cluster"
+    else:
+        raise AssertionError("get() did not raise")
+    s.discard()  # nothing was made: nothing to close
