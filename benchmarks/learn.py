@@ -1,7 +1,7 @@
 """Learning benchmark: simulate a dataset big enough to learn from, build and publish it,
 train the dynamics models on it and print one evaluation table, all in one run.
 
-    python benchmarks/learn.py [--workdir /work/learn100] [--episodes 120] [--seed 0]
+    python benchmarks/learn.py [--workdir DIR] [--episodes 120] [--seed 0]
                                [--test-fraction 0.25] [--thesis | --no-thesis] [--dataset vN.zarr]
 
 Phases (each one's wall time is printed):
@@ -34,6 +34,7 @@ import argparse
 import json
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -228,7 +229,8 @@ def targets(table: dict, roll: dict, train_s: float) -> list[dict]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--workdir", type=Path, default=Path("/work/learn100"))
+    ap.add_argument("--workdir", type=Path, default=Path(tempfile.gettempdir()) / "doughbuild-learn",
+                    help="simulation, published dataset and runs (reused when it holds them)")
     ap.add_argument("--episodes", type=int, default=120, help="simulated episodes (>= 100 for the issue's targets)")
     ap.add_argument("--seed", type=int, default=0, help="simulation seed")
     ap.add_argument("--test-fraction", type=float, default=0.25, help="publish.test_fraction (share of test episodes)")

@@ -1,6 +1,6 @@
 """How the evaluation's volume figure reads clouds of one true shape sampled unevenly.
 
-    python benchmarks/volume.py [--workdir /work/learn100] [--states 12]
+    python benchmarks/volume.py [--workdir DIR] [--states 12]
 
 `doughtrain evaluate --ground-truth` scores a predicted cloud's volume with the BallShape
 of `doughtrain.evaluate.ShapeScorer` (balls of half the clouds' median spacing, closed and
@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -39,7 +40,8 @@ def fps(p: np.ndarray, n: int) -> np.ndarray:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--workdir", type=Path, default=Path("/work/learn100"))
+    ap.add_argument("--workdir", type=Path, default=Path(tempfile.gettempdir()) / "doughbuild-learn",
+                    help="simulation, published dataset and runs (reused when it holds them)")
     ap.add_argument("--dataset", help="the published vN.zarr (default: WORKDIR/artifacts/published/dough/latest)")
     ap.add_argument("--states", type=int, default=12)
     ap.add_argument("--seed", type=int, default=0)
@@ -54,7 +56,7 @@ def main() -> None:
     train = ds.states("train")
     errors: dict[str, list[float]] = {}
     for i in train[np.linspace(0, len(train) - 1, args.states).round().astype(int)]:
-        v, f = sc.gt.mesh(*sc._key(i))
+        v, f = sc.gt.mesh(*sc.state_key(i))
         lo, hi = v.min(0), v.max(0)
         q = rng.uniform(lo, hi, size=(100_000, 3))
         q = q[M.mesh_contains(v, f, q)]

@@ -155,11 +155,12 @@ class ShapeScorer:
                                     "factor x voxel volume, factor = median over training states of the true volume "
                                     "over that of the measured cloud"}
 
-    def _key(self, i: int) -> tuple[str, int]:
+    def state_key(self, i: int) -> tuple[str, int]:
+        """(episode name, state index) of published state i: how the ground truth names it."""
         return str(self.ds.episode_name[self.ds.episode_of_state[i]]), int(self.ds.state_index[i])
 
     def true_volume(self, i: int) -> float:
-        return self.gt.volume(*self._key(i))
+        return self.gt.volume(*self.state_key(i))
 
     def _grid(self, clouds: list[np.ndarray], extra=None) -> M.Grid:
         allp = np.concatenate(clouds + ([extra] if extra is not None else []))
@@ -168,7 +169,7 @@ class ShapeScorer:
 
     def truth(self, i: int, clouds: list[np.ndarray]):
         """The grid over the true mesh and the clouds, and the true mesh's occupancy on it."""
-        v, f = self.gt.mesh(*self._key(i))
+        v, f = self.gt.mesh(*self.state_key(i))
         grid = self._grid(clouds, v)
         return grid, M.mesh_contains(v, f, grid.centres()).reshape(grid.shape)
 
