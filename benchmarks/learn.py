@@ -241,7 +241,8 @@ def main() -> None:
     ap.add_argument("--thesis", action=argparse.BooleanOptionalAction, default=True,
                     help="also train and evaluate the thesis latent models (the slow part)")
     ap.add_argument("--graph-steps", type=int, default=600,
-                    help="steps of the graph backbone (a step costs ~4x the MLP's); the MLP runs doughtrain's defaults")
+                    help="steps of the graph backbone (a step costs ~4x the MLP's; 0 leaves it out); the MLP runs "
+                         "doughtrain's defaults")
     ap.add_argument("--ae-steps", type=int, default=600)
     ap.add_argument("--dyn-steps", type=int, default=400)
     ap.add_argument("--batch-size", type=int, default=16, help="thesis models' batch")
@@ -269,6 +270,8 @@ def main() -> None:
         report["training"] = {}
         for name, model in (("disp-mlp", {}), ("disp-graph", {"backbone": "graph", "steps": args.graph_steps}),
                             ("disp-mlp-noaction", {"action_input": False})):
+            if name == "disp-graph" and args.graph_steps <= 0:
+                continue
             report["training"][name] = train_displacement(ds.path, runs_dir, name, args.train_seed, **model)
             runs.append(runs_dir / name)
     if args.thesis:
@@ -280,7 +283,7 @@ def main() -> None:
         gt = args.workdir / "ground_truth"
         table = evaluate(runs, ds.path, ground_truth=gt if gt.is_dir() else None,
                          out=args.workdir / f"evaluation-{ds.path.stem}.json", progress=False)
-        roll = rollout(runs[:2], ds.path, horizon=5, progress=False,
+        roll = rollout([r for r in runs if r.name in ("disp-mlp", "disp-graph")], ds.path, horizon=5, progress=False,
                        out=args.workdir / f"rollout-{ds.path.stem}.json")
     report["evaluation"] = {k: v for k, v in table.items() if k != "per_transition"}
     report["rollout"] = roll

@@ -5,8 +5,8 @@ with its target, its aim, what bounds it, and the machine's load when it was mea
                                [--scale-episodes 10000] [--scale-dir DIR] [--workdir DIR]
 
 1. Speedup: the demo recordings (simulated into DIR if it has none) built from an empty
-   store with `-j 1` and with `-j 2` (spawned processes), each twice (in the order j1 j2 lc
-   j2 lc j1; the faster of each counts), divided by this machine's ceiling for that work:
+   store with `-j 1` twice and with `-j 2` (spawned processes) three times (in the order j1
+   j2 lc lc j2 j2 lc j1; the fastest of each counts), divided by this machine's ceiling for that work:
    the build's own units run again with no engine (each as a worker runs it: inputs read,
    stage called, artifact written) in one single-threaded process, then split between two
    such processes at once, balanced by their seconds and free of the DAG. Every build and
@@ -140,12 +140,13 @@ def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
     shutil.copyfile(REPO / "pipeline.yaml", demo / "pipeline.yaml")
     store = demo / "artifacts" / "store.zarr"
     ceiling_before = parallel_ceiling(store) if store.exists() and any(store.glob("objects/floor/*")) else None
-    # Each build twice, in the order j1 j2 lc j2 lc j1 (a drift of the machine's load falls on
-    # each alike); the faster of each pair counts.
+    # In the order j1 j2 lc lc j2 j2 lc j1 (a drift of the machine's load falls on each alike);
+    # the fastest of each counts. -j 2 and the cluster run three times: their difference is a
+    # few per cent, and one build's time varies by 5 % on a shared machine.
     runs: dict[str, list[tuple[float, dict, float]]] = {"j1": [], "j2": [], "lc": []}
     args = {"j1": ("-j", "1"), "j2": ("-j", "2", "--scheduler", "processes"),
             "lc": ("-j", "2", "--scheduler", "local-cluster:2")}
-    for name in ("j1", "j2", "lc", "j2", "lc", "j1"):
+    for name in ("j1", "j2", "lc", "lc", "j2", "j2", "lc", "j1"):
         t, r = fresh_build(demo, *args[name])
         runs[name].append((t, r, load()))
         if ceiling_before is None:  # the first run on these recordings: the probe reads floor's artifacts
@@ -172,7 +173,7 @@ def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
     over_build = 100 * (bd / b2 - 1)
     times = {k: " ".join(f"{t:.1f}" for t, _, _ in v) for k, v in runs.items()}
     print(f"demo ({r1['built']} units, one thread per process): -j 1 {times['j1']} s, -j 2 {times['j2']} s: "
-          f"speedup {speedup:.2f}x of the faster of each (load {l1:.1f}, {l2:.1f})")
+          f"speedup {speedup:.2f}x of the fastest of each (load {l1:.1f}, {l2:.1f})")
     print(f"  ceiling, no engine: the build's own units again in 1 process ({replay_alone:.1f} s), then split "
           f"between 2 at once: x{replay:.2f}; the mesh kernel alone over the demo's states: throughput "
           f"x{ceiling_before:.2f} before the builds, x{ceiling_after:.2f} after (mean x{kernel:.2f}"
