@@ -84,9 +84,16 @@ def starts_slowly(scheduler: str, jobs: int) -> bool:
 
 class Starting:
     """An executor being made in a background thread, so that the cluster's workers start
-    while the client imports and plans; `get` waits for it (and raises what making it raised)."""
+    while the client imports and plans; `get` waits for it (and raises what making it raised).
+
+    distributed is imported first, in the calling thread: two threads importing the same
+    packages (numpy, yaml, ...) for the first time at once can deadlock in importlib, and
+    imports hold the GIL anyway, so only the workers' start-up runs beside the plan."""
 
     def __init__(self, make: Callable[[], Executor]):
+        import distributed  # noqa: F401
+        from distributed import LocalCluster  # noqa: F401
+
         self._executor: Executor | None = None
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._make, args=(make,), daemon=True, name="doughbuild-executor")
