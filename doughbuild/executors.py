@@ -175,10 +175,16 @@ class PoolExecutor:
         return fut.result()
 
     def close(self, now=False):
+        manager = getattr(self.pool, "_executor_manager_thread", None)
         if now:  # Ctrl-C: a running unit's artifact may be half-staged; the next build clears it
-            for proc in list(getattr(self.pool, "_processes", {}).values()):
+            for proc in list((getattr(self.pool, "_processes", None) or {}).values()):
                 proc.terminate()
         self.pool.shutdown(wait=not now, cancel_futures=True)
+        if now and manager is not None:
+            # CPython 3.11's exit hook wakes the pool's manager thread without its lock, while
+            # that thread may be closing the wake-up pipe: 'Bad file descriptor' printed at exit
+            # (fixed in 3.12). Once the thread has ended, the hook skips the closed pipe.
+            manager.join(timeout=5)
 
 
 class DistributedExecutor:
