@@ -91,8 +91,7 @@ class Starting:
     imports hold the GIL anyway, so only the workers' start-up runs beside the plan."""
 
     def __init__(self, make: Callable[[], Executor]):
-        import distributed  # noqa: F401
-        from distributed import LocalCluster  # noqa: F401
+        from distributed import LocalCluster  # noqa: F401  (imports distributed and its deploy module)
 
         self._executor: Executor | None = None
         self._error: BaseException | None = None
