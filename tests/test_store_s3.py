@@ -513,10 +513,16 @@ def test_a_build_whose_lease_is_taken_over_stops_at_once_with_exit_3(s3_server, 
         while not (Store(url).refs if read_lease(url) else {}):  # the build holds the lease and committed a unit
             assert build.poll() is None and time.time() - t0 < 120, build.stderr.read() if build.poll() else "slow"
             time.sleep(0.2)
-        held = read_lease(url)
-        assert held.body["command"] == "build" and not held.free
-        # another host judges it dead (say, a pid namespace it cannot see) and takes it over
-        assert acquire_lease(url, {"host": "machine-x", "pid": 7}, ttl=600, take_over=held) is not None
+        # another host judges it dead (say, a pid namespace it cannot see) and takes it over; the
+        # holder renews every second, so a renewal between our read and our take-over rightly beats
+        # it (If-Match on a stale ETag): read again and retry
+        for _ in range(20):
+            held = read_lease(url)
+            assert held.body["command"] == "build" and not held.free
+            if acquire_lease(url, {"host": "machine-x", "pid": 7}, ttl=600, take_over=held) is not None:
+                break
+        else:
+            raise AssertionError("the take-over lost to a renewal 20 times in a row")
         taken = time.time()
         out, err = build.communicate(timeout=60)
         stopped = time.time() - taken
