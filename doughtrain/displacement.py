@@ -270,9 +270,17 @@ class DisplacementModel(nn.Module):
         if self.cfg.side_pool:                            # the finger at +y and the one at -y (in this flip)
             y = v[:, :, 0, 1]
             pools += [m & (y > 0), m & (y < 0)]
-        pooled = [_masked_max(e, p) for p in pools]
-        out = self.head(torch.cat([e] + [p[:, None].expand(-1, M, -1) for p in pooled], -1)) * s_b[:, None, :]
+        pooled = torch.cat([_masked_max(e, p) for p in pools], -1)                # (B*G, k*h)
+        out = self.head[1:](self._head_in(e, pooled)) * s_b[:, None, :]
         return out.view(B, G, M, 3).mean(1)
+
+    def _head_in(self, e, pooled):
+        """The head's first layer on [e_i, pooled] without repeating `pooled` per point: its
+        weight splits into the point's columns and the pooled ones, and the pooled product is
+        made once per sample (the per-point product is 4x smaller: half the step's time)."""
+        first, h = self.head[0], e.shape[-1]
+        own = nn.functional.linear(e, first.weight[:, :h])
+        return own + nn.functional.linear(pooled, first.weight[:, h:], first.bias)[:, None]
 
     def forward(self, points, action):
         """(B,N,3) normalised points, (B,11) normalised actions -> P̂_t+1 (B,N,3)."""
