@@ -94,15 +94,19 @@ def knn_active(q: torch.Tensor, mask: torch.Tensor, k: int) -> tuple[torch.Tenso
     idx = torch.arange(M, device=q.device).expand(B, M)[..., None].repeat(1, 1, k)
     valid = torch.zeros(B, M, k, dtype=torch.bool, device=q.device)
     qn, mn = q.detach().cpu().numpy(), mask.cpu().numpy()
-    for b in range(B):
+
+    def one(b):
         act = np.flatnonzero(mn[b])
         kk = min(k, len(act) - 1)
         if kk <= 0:
-            continue
-        _, j = cKDTree(qn[b, act]).query(qn[b, act], k=kk + 1)
-        rows = torch.from_numpy(act).to(q.device)
-        idx[b, rows, :kk] = torch.from_numpy(act[j[:, 1:]]).to(q.device)
-        valid[b, rows, :kk] = True
+            return None
+        return act, kk, cKDTree(qn[b, act]).query(qn[b, act], k=kk + 1)[1]
+    for b, found in enumerate(ops.per_sample(one, B)):
+        if found is not None:
+            act, kk, j = found
+            rows = torch.from_numpy(act).to(q.device)
+            idx[b, rows, :kk] = torch.from_numpy(act[j[:, 1:]]).to(q.device)
+            valid[b, rows, :kk] = True
     return idx, valid
 
 

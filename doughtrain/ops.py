@@ -17,9 +17,32 @@ i.e. the SUM of both directions' MEAN SQUARED nearest-neighbour distances.
 
 from __future__ import annotations
 
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
+
+_POOL: tuple[int, ThreadPoolExecutor] | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def per_sample(fn, n: int) -> list:
+    """[fn(0), ..., fn(n-1)] on a small thread pool. The per-cloud scipy calls here (cKDTree,
+    linear_sum_assignment) release the GIL, and training runs torch on one thread, so the
+    other cores would sit idle. Each fn(i)
+    writes only its own sample, so the result does not depend on the threads."""
+    global _POOL
+    workers = min(4, os.cpu_count() or 1)
+    if n < 2 or workers < 2:
+        return [fn(i) for i in range(n)]
+    with _POOL_LOCK:
+        if _POOL is None or _POOL[0] != os.getpid():      # a forked child gets a fresh pool
+            _POOL = (os.getpid(), ThreadPoolExecutor(workers, thread_name_prefix="doughtrain-ops"))
+        pool = _POOL[1]
+    return list(pool.map(fn, range(n)))
 
 
 def square_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -115,8 +138,10 @@ def nearest_index(a: torch.Tensor, b: torch.Tensor, method: str = "auto") -> tor
     a_np = a.detach().cpu().numpy()
     b_np = b.detach().cpu().numpy()
     out = np.empty(a_np.shape[:2], dtype=np.int64)
-    for i in range(a_np.shape[0]):
+
+    def one(i):
         out[i] = cKDTree(b_np[i]).query(a_np[i], k=1)[1]
+    per_sample(one, a_np.shape[0])
     return torch.from_numpy(out).to(a.device)
 
 
@@ -148,9 +173,11 @@ def emd_assignment(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"EMD needs clouds of one size, got {tuple(a.shape)} and {tuple(b.shape)}")
     a_np, b_np = a.detach().cpu().double().numpy(), b.detach().cpu().double().numpy()
     out = np.empty(a.shape[:2], dtype=np.int64)
-    for i in range(len(a_np)):
+
+    def one(i):
         rows, cols = linear_sum_assignment(cdist(a_np[i], b_np[i], "sqeuclidean"))
         out[i, rows] = cols
+    per_sample(one, len(a_np))
     return torch.from_numpy(out).to(a.device)
 
 
@@ -183,9 +210,11 @@ def nearest_other(points: torch.Tensor, method: str = "auto") -> torch.Tensor:
     p = points.detach().cpu().numpy()
     out = np.empty(p.shape[:2], dtype=np.int64)
     own = np.arange(p.shape[1])
-    for i in range(p.shape[0]):
+
+    def one(i):
         idx = cKDTree(p[i]).query(p[i], k=2)[1]
         out[i] = np.where(idx[:, 0] == own, idx[:, 1], idx[:, 0])     # a duplicate may come before self
+    per_sample(one, p.shape[0])
     return torch.from_numpy(out).to(points.device)
 
 

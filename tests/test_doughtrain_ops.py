@@ -100,3 +100,13 @@ def test_crowding_is_zero_for_an_even_cloud_and_pushes_piled_points_apart(method
     assert torch.isclose(loss, torch.tensor(expected, dtype=torch.float64))
     loss.backward()
     assert piled.grad[0, 1, 0] < 0 < piled.grad[0, 0, 0]       # descending moves them apart along x
+
+
+def test_per_sample_keeps_order_and_the_threaded_kernels_match_one_at_a_time():
+    assert ops.per_sample(lambda i: i * i, 7) == [0, 1, 4, 9, 16, 25, 36]
+    a, b = _cloud(6, 300, 1), _cloud(6, 300, 2)
+    together = ops.nearest_index(a, b, "kdtree"), ops.nearest_other(a, "kdtree"), ops.emd_assignment(a[:, :64], b[:, :64])
+    alone = [(ops.nearest_index(a[i:i + 1], b[i:i + 1], "kdtree"), ops.nearest_other(a[i:i + 1], "kdtree"),
+              ops.emd_assignment(a[i:i + 1, :64], b[i:i + 1, :64])) for i in range(6)]
+    for k in range(3):
+        assert torch.equal(together[k], torch.cat([x[k] for x in alone]))
