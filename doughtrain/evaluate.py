@@ -485,7 +485,11 @@ def rollout(runs, dataset=None, which: str = "best", device: str = "auto", horiz
     cloud = opened[0][1].cloud
     warnings = []
     default_out = opened[0][0] / result_name("rollout", which, split)   # the asked split, before any fallback
-    rows_split = ds.state_split()
+    if split not in ("test", "val", "train"):
+        raise RunError(f"unknown split {split!r}; choose test, val or train")
+    tc = opened[0][1].config.get("train_config", {})   # val / train: as the first run drew its validation episodes
+    val_fraction, val_seed = tc.get("val_fraction", 0.0), tc.get("val_seed", 0)
+    rows_split = row_splits(ds, val_fraction, val_seed)
     if split == "test" and not len(ds.transitions("test")):
         split = "train"
         warnings.append("no test transitions; rollouts are on training data")
@@ -496,7 +500,7 @@ def rollout(runs, dataset=None, which: str = "best", device: str = "auto", horiz
         print(f"doughtrain: WARNING: {w}", file=sys.stderr)
     norm = fit_normaliser(ds, cloud)
     P = ds.clouds(cloud).astype(np.float64)
-    probe = TrainingData.build(ds, cloud, norm, torch.device("cpu"))
+    probe = TrainingData.build(ds, cloud, norm, torch.device("cpu"), val_fraction=val_fraction, val_seed=val_seed)
     chains = chain_lengths(probe, split).numpy()
     starts = np.flatnonzero((chains > 0) & (rows_split == split))
     H = int(min(horizon, chains.max() if len(chains) else 0))

@@ -10,6 +10,7 @@ from doughtrain import metrics as M
 from doughtrain.checkpoint import load_checkpoint, load_model, save_checkpoint
 from doughtrain.data import load_dataset
 from doughtrain.displacement import DisplacementConfig
+from doughtrain.errors import RunError
 from doughtrain.evaluate import evaluate, format_table, rollout
 from doughtrain.synthetic import write_synthetic
 from doughtrain.train import fit_displacement, train_config
@@ -158,6 +159,20 @@ def test_rollout_compares_with_no_change_and_the_push_prior(published, run):
     assert [s["n"] for s in per["no_change"]] == res["windows"]["per_step"]
     assert res["windows"]["per_step"][0] == len(load_dataset(published).transitions("test"))
     assert (run / "plots" / "rollout_cd.png").is_file()
+
+
+def test_rollout_on_the_validation_episodes(published, run):
+    """--split val rolls out over the episodes the run held out to select its checkpoint
+    (it once found no windows there and printed an empty table)."""
+    from doughtrain.data import row_splits
+    res = rollout([run], horizon=2, split="val", progress=False, out=run / "rollout-val.json")
+    ds = load_dataset(published)
+    val_rows = np.flatnonzero(ds.has_action & (row_splits(ds, 0.3, 0) == "val"))
+    assert res["split"] == "val" and len(val_rows) and res["windows"]["per_step"][0] == len(val_rows)
+    names = {w["episode"] for w in res["windows"]["list"]}
+    assert names == set(ds.episode_name[ds.episode_of_state[val_rows]])
+    with pytest.raises(RunError, match="unknown split"):
+        rollout([run], split="valid", progress=False)
 
 
 def test_zero_step_model_scores_exactly_no_change(published, tmp_path):
