@@ -252,17 +252,13 @@ class DisplacementModel(nn.Module):
 
     # ---------------------------------------------------------------------------- forward
 
-    def displacement_tcp(self, vec, scal, gvec, gscal, mask, nbr, fingers, flip=None):
-        """Δq (B,M,3) in the frame, averaged over the sign flips; with `flip` (B,) indices
-        into FLIPS, each sample through its one flip instead (training only)."""
+    def displacement_tcp(self, vec, scal, gvec, gscal, mask, nbr, fingers):
+        """Δq (B,M,3) in the frame, averaged over the sign flips."""
         B, M = scal.shape[:2]
-        if flip is None:
-            S = self.flips.to(vec)                                            # (G,3)
-            G = len(S)
-            rep = lambda x: x.repeat_interleave(G, 0)  # noqa: E731
-            s_b = S.repeat(B, 1)                                               # (B*G,3): batch-major
-        else:
-            G, rep, s_b = 1, (lambda x: x), FLIPS.to(vec)[flip]
+        S = self.flips.to(vec)                                                # (G,3)
+        G = len(S)
+        rep = lambda x: x.repeat_interleave(G, 0)  # noqa: E731
+        s_b = S.repeat(B, 1)                                                   # (B*G,3): batch-major
         v = rep(vec) * s_b[:, None, None, :]
         gv = rep(gvec) * s_b[:, None, :]
         x = torch.cat([v.flatten(2), rep(scal), gv.flatten(1)[:, None].expand(-1, M, -1),
@@ -290,19 +286,14 @@ class DisplacementModel(nn.Module):
         own = nn.functional.linear(e, first.weight[:, :h])
         return own + nn.functional.linear(pooled, first.weight[:, h:], first.bias)[:, None]
 
-    def forward(self, points, action, flip=None):
-        """(B,N,3) normalised points, (B,11) normalised actions -> P̂_t+1 (B,N,3).
-
-        flip (B,) long, training only: each sample goes through one of the four sign flips
-        (S f(S x)) instead of their average, a quarter of the network's cost. Training
-        on random flips teaches f the symmetry; predictions always average all four, so
-        they stay exactly equivariant."""
+    def forward(self, points, action):
+        """(B,N,3) normalised points, (B,11) normalised actions -> P̂_t+1 (B,N,3)."""
         with torch.no_grad():
             R, t = self.frame(points.detach(), action)
         q = to_tcp(points, R, t)
         with torch.no_grad():
             idx, mask = self.select(points, action, q.detach())
         vec, scal, gvec, gscal, nbr, fingers = self.features(points, action, q, idx, mask)
-        dq = self.displacement_tcp(vec, scal, gvec, gscal, mask, nbr, fingers, flip) * mask[..., None]
+        dq = self.displacement_tcp(vec, scal, gvec, gscal, mask, nbr, fingers) * mask[..., None]
         delta = torch.zeros_like(points).scatter(1, idx[..., None].expand(-1, -1, 3), dq)
         return points + vectors_to_base(delta, R)

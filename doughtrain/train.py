@@ -76,9 +76,6 @@ class TrainConfig:
     input_noise_m: float = _opt(0.0, "displacement: Gaussian noise (std, metres) on the first input state")
     emd_weight: float = _opt(0.0, "displacement: weight of the EMD term beside the Chamfer")
     emd_points: int = _opt(512, "displacement: points per cloud in the EMD term's matching")
-    train_flips: int = _opt(4, "displacement: sign flips each training sample goes through: 4 (their average, exact "
-                               "equivariance while training) or 1 (one random flip per sample, a quarter of the "
-                               "network's cost; predictions still average all four)")
     repulsion_weight: float = _opt(0.0, "displacement: weight of the spacing term, mean (1 - d/h)^2 over predicted points "
                                         "nearer than h (0.9 x the clouds' median spacing) to another")
     clip_grad: float = _opt(0.0, "clip the gradient's norm to this (0: off); steps with a non-finite loss or "
@@ -238,8 +235,6 @@ class DisplacementObjective:
     augmentation moves every state and action of a sample."""
 
     def __init__(self, model: DisplacementModel, data: TrainingData, cfg: TrainConfig):
-        if cfg.train_flips not in (1, 4):
-            raise RunError(f"train_flips {cfg.train_flips}: expected 1 or 4")
         self.model, self.data, self.cfg = model, data, cfg
         self.chains = chain_lengths(data, "train")
         self.noise = cfg.input_noise_m / data.normaliser.scale
@@ -275,10 +270,7 @@ class DisplacementObjective:
             if aug is not None:
                 T, m = aug[0][alive], aug[1][alive]
                 a, target = transform_action(a, T, m), transform_points(target, T)
-            flip = None
-            if cfg.train_flips == 1 and self.model.cfg.symmetrise:
-                flip = torch.randint(0, 4, (len(p),), generator=g).to(p.device)
-            p = self.model(p, a, flip)
+            p = self.model(p, a)
             losses.append(self.step_loss(p, target, g))
         return torch.cat(losses).mean()
 

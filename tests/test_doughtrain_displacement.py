@@ -80,23 +80,6 @@ def test_horizontal_shift_and_finger_swap(backbone):
     assert torch.allclose(m(pts, swapped), base, atol=1e-9)
 
 
-@pytest.mark.parametrize("backbone", BACKBONES)
-def test_one_flip_per_sample_averages_to_the_symmetrised_prediction(backbone):
-    """train_flips=1 runs each sample through one flip, S f(S x); the four flips' mean is
-    the prediction, and the flips differ (so the training signal does see each one)."""
-    m = _model(backbone, zero=False, seed=3)
-    with torch.no_grad():
-        for layer in m.encoder:
-            if isinstance(layer, torch.nn.Linear):
-                layer.weight.normal_(0, 1.0)
-    pts, a = _scene(seed=2)
-    each = [m(pts, a, torch.full((len(pts),), k)) for k in range(4)]
-    assert torch.allclose(torch.stack(each).mean(0), m(pts, a), atol=1e-9)
-    assert not torch.allclose(each[0], each[1], atol=1e-6)
-    mixed = m(pts, a, torch.tensor([2, 0, 3]))
-    assert torch.allclose(mixed, torch.stack([each[2][0], each[0][1], each[3][2]]), atol=1e-9)
-
-
 def test_without_symmetrisation_the_finger_swap_is_not_free():
     """The averaging over sign flips is what makes the swap exact (the test above can fail)."""
     m = _model("mlp", zero=False, seed=3, symmetrise=False)
