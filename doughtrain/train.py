@@ -87,9 +87,12 @@ class TrainConfig:
 # Per-model defaults, applied before the user's settings ("latent" is the thesis setting).
 MODEL_DEFAULTS: dict[str, dict] = {
     "latent": {},
-    # the CPU quick setting: 1000 steps of 8 two-grasp windows, 2-4 min on 2 cores (one thread)
-    "displacement": {"steps": 1000, "batch_size": 8, "lr": 2e-3, "lr_schedule": "cosine", "eval_every": 50,
-                     "horizon": 2, "input_noise_m": 0.0005, "emd_weight": 0.1, "emd_points": 256,
+    # the CPU quick setting: 2000 steps of 8 single grasps, 2-5 min on 2 cores (torch on one
+    # thread, the KD-trees and matchings on a second). Single grasps: unrolling two
+    # (horizon 2) gave the same single-step CD and 5-grasp rollouts on the validation
+    # episodes at 1.8x the cost of a step, so the time goes into more steps instead.
+    "displacement": {"steps": 2000, "batch_size": 8, "lr": 2e-3, "lr_schedule": "cosine", "eval_every": 100,
+                     "horizon": 1, "input_noise_m": 0.0005, "emd_weight": 0.1, "emd_points": 256,
                      "repulsion_weight": 0.01, "clip_grad": 1.0, "threads": 1},
 }
 

@@ -43,7 +43,7 @@ def test_choices_and_defaults_come_from_the_registries_and_train_config(capsys, 
     for names in (ENCODERS, DECODERS, DYNAMICS_MODELS, BACKBONES, STRATEGIES):
         for name in names:
             assert name in flat
-    assert f"{TrainConfig().steps} (latent), {MODEL_DEFAULTS['displacement']['steps']} (displacement)" in flat
+    assert f"{TrainConfig().batch_size} (latent), {MODEL_DEFAULTS['displacement']['batch_size']} (displacement)" in flat
     assert "--val-fraction" in flat and "--horizon" in flat and "--emd-weight" in flat
     import doughtrain.cli as cli
     src = open(cli.__file__).read()

@@ -115,7 +115,7 @@ def corresponding(tmp_path_factory):
 
 def _fit(dataset, out, steps=120, **model):
     cfg = train_config("displacement", steps=steps, eval_every=40, batch_size=8, device="cpu", emd_points=64,
-                       lr=5e-3, val_fraction=0.2, input_noise_m=0.0)
+                       lr=5e-3, val_fraction=0.2, input_noise_m=0.0, horizon=2)   # the unroll, fed back
     mcfg = DisplacementConfig(hidden=32, active_radius_m=0.2, max_active=64, **model)
     return fit_displacement(dataset, out, mcfg, cfg, progress=False)
 
