@@ -281,7 +281,7 @@ class DisplacementModel(nn.Module):
     def _head_in(self, e, pooled):
         """The head's first layer on [e_i, pooled] without repeating `pooled` per point: its
         weight splits into the point's columns and the pooled ones, and the pooled product is
-        made once per sample (the per-point product is 4x smaller: half the step's time)."""
+        made once per sample (the per-point product is 4x smaller; a training step 0.46 -> 0.34 s)."""
         first, h = self.head[0], e.shape[-1]
         own = nn.functional.linear(e, first.weight[:, :h])
         return own + nn.functional.linear(pooled, first.weight[:, h:], first.bias)[:, None]

@@ -216,9 +216,14 @@ def _split_rows(ds: PublishedDataset, split: str, tm: TrainedModel) -> np.ndarra
         return ds.transitions("test")
     if split not in ("val", "train"):
         raise RunError(f"unknown split {split!r}; choose test, val or train")
-    tc = tm.config.get("train_config", {})
-    rows = row_splits(ds, tc.get("val_fraction", 0.0), tc.get("val_seed", 0))
+    rows = row_splits(ds, *_val_draw(tm))
     return np.flatnonzero(ds.has_action & (rows == split))
+
+
+def _val_draw(tm: TrainedModel) -> tuple[float, int]:
+    """(val_fraction, val_seed) with which the run drew its validation episodes."""
+    tc = tm.config.get("train_config", {})
+    return tc.get("val_fraction", 0.0), tc.get("val_seed", 0)
 
 
 def evaluate(runs, dataset=None, which: str = "best", device: str = "auto", ground_truth=None,
@@ -487,8 +492,7 @@ def rollout(runs, dataset=None, which: str = "best", device: str = "auto", horiz
     default_out = opened[0][0] / result_name("rollout", which, split)   # the asked split, before any fallback
     if split not in ("test", "val", "train"):
         raise RunError(f"unknown split {split!r}; choose test, val or train")
-    tc = opened[0][1].config.get("train_config", {})   # val / train: as the first run drew its validation episodes
-    val_fraction, val_seed = tc.get("val_fraction", 0.0), tc.get("val_seed", 0)
+    val_fraction, val_seed = _val_draw(opened[0][1])   # val / train: as the first run drew its validation episodes
     rows_split = row_splits(ds, val_fraction, val_seed)
     if split == "test" and not len(ds.transitions("test")):
         split = "train"

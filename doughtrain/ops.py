@@ -32,8 +32,8 @@ _POOL_LOCK = threading.Lock()
 def per_sample(fn, n: int) -> list:
     """[fn(0), ..., fn(n-1)] on a small thread pool. The per-cloud scipy calls here (cKDTree,
     linear_sum_assignment) release the GIL, and training runs torch on one thread, so the
-    other cores would sit idle. Each fn(i)
-    writes only its own sample, so the result does not depend on the threads."""
+    other cores would sit idle. Each fn(i) writes only its own sample, so the result does
+    not depend on the threads."""
     global _POOL
     workers = min(4, os.cpu_count() or 1)
     if n < 2 or workers < 2:
