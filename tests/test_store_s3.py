@@ -113,21 +113,35 @@ def test_a_worker_process_opens_the_store_by_its_url_and_writes_directly(url):
 
 RACER = """
     import json, os, sys, time
+    from pathlib import Path
     from doughbuild.lock import LockBusy
     from doughbuild.store_s3 import S3Lease, acquire_lease
-    url, t1, t2, i = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
+    url, t1, i, sync = sys.argv[1], float(sys.argv[2]), sys.argv[3], Path(sys.argv[4])
+
+    def wait_for(cond, what):
+        deadline = time.time() + 60
+        while not cond():
+            assert time.time() < deadline, f"racer {i}: gave up waiting for {what}"
+            time.sleep(0.05)
+
     lease = S3Lease(url, "build", ttl=1.0)
     time.sleep(max(0.0, t1 - time.time()))
     try:
         lease.acquire(wait=False)
     except LockBusy:
         print(json.dumps({"round": 1, "won": False}), flush=True)
+        (sync / f"tried-{i}").touch()
     else:
         print(json.dumps({"round": 1, "won": True}), flush=True)
-        # Alive (heartbeating) while the others try, even late on a loaded machine: a dead holder
-        # on this host is taken over at once, which is not what round 1 tests.
-        time.sleep(max(0.0, t1 + 2.0 - time.time()))
+        (sync / f"tried-{i}").touch()
+        # Alive (heartbeating) until every racer has tried, however slowly a loaded machine imports:
+        # a dead holder on this host is taken over at once, which is not what round 1 tests.
+        wait_for(lambda: len(list(sync.glob("tried-*"))) == 4, "the other racers")
+        (sync / "died").write_text(repr(time.time()))
         os._exit(0)   # a build killed while it held the lease: never released, no more heartbeats
+    wait_for(lambda: (sync / "died").exists() and (sync / "died").read_text(), "the holder to die")
+    # the 1 s lease is expired by the server's clock at Last-Modified + ttl + 1 s (whole seconds)
+    t2 = float((sync / "died").read_text()) + 3.5
     time.sleep(max(0.0, t2 - time.time()))
     # another machine each (so no pid check): only the expiry, by the server's clock, frees it
     got = acquire_lease(url, {"host": f"machine-{i}", "pid": os.getpid()}, ttl=30)
@@ -135,14 +149,13 @@ RACER = """
 """
 
 
-def test_two_builds_racing_for_the_lease_from_processes_only_one_wins(url):
+def test_two_builds_racing_for_the_lease_from_processes_only_one_wins(url, tmp_path):
     Store(url)
-    t1 = time.time() + 2.5  # after every racer has imported doughbuild
-    t2 = t1 + 2.0 + 3.5     # after the winner died and its 1 s lease expired (Last-Modified + ttl + 1 s, whole seconds)
-    procs = [python(RACER, url, t1, t2, i) for i in range(4)]
+    t1 = time.time() + 2.5  # after every racer has imported doughbuild, on a quiet machine
+    procs = [python(RACER, url, t1, i, tmp_path) for i in range(4)]
     results = []
     for p in procs:
-        out, err = p.communicate(timeout=60)
+        out, err = p.communicate(timeout=120)
         assert p.returncode == 0, err
         results += [json.loads(ln) for ln in out.splitlines()]
     first = [r["won"] for r in results if r["round"] == 1]
