@@ -7,7 +7,7 @@ import torch
 
 from doughtrain.checkpoint import load_model
 from doughtrain.data import load_dataset, make_transforms, transform_action, transform_points
-from doughtrain.displacement import DisplacementConfig, DisplacementModel
+from doughtrain.displacement import DisplacementConfig, DisplacementModel, _pools
 from doughtrain.gripper import tcp_frame, vectors_to_base
 from doughtrain.synthetic import write_synthetic
 from doughtrain.train import fit_displacement, train_config
@@ -91,6 +91,31 @@ def test_without_symmetrisation_the_finger_swap_is_not_free():
     swapped = a.clone()
     swapped[:, 3:9] = -swapped[:, 3:9]
     assert not torch.allclose(m(pts, swapped), m(pts, a), atol=1e-6)
+
+
+def test_side_pools_equal_three_separate_masked_maxes_values_and_gradients():
+    """The pool over every point is built from the two sides' (and the points at y == 0):
+    the same values and gradients as masking three times, with empty pools at 0."""
+    g = torch.Generator().manual_seed(0)
+    e = torch.randn(5, 40, 6, generator=g, requires_grad=True)
+    mask = torch.rand(5, 40, generator=g) < 0.5
+    mask[0] = False                                     # no point at all
+    mask[1] = False
+    mask[1, 3] = True                                   # one point, on the axis
+    y = torch.randn(5, 40, generator=g)
+    y[1, 3] = 0.0
+    y[2, :10] = 0.0
+    y[3] = y[3].abs()                                   # no point at y < 0
+
+    def one(m):
+        return e.masked_fill(~m[..., None], float("-inf")).max(1).values.nan_to_num(0.0, neginf=0.0)
+    want = torch.cat([one(mask), one(mask & (y > 0)), one(mask & (y < 0))], -1)
+    got = _pools(e, mask, y)
+    weights = torch.randn(want.shape, generator=g)
+    assert torch.equal(got, want) and torch.equal(got[0], torch.zeros(18))
+    assert torch.equal(torch.autograd.grad((got * weights).sum(), e)[0],
+                       torch.autograd.grad((want * weights).sum(), e)[0])
+    assert torch.equal(_pools(e, mask), one(mask))
 
 
 def test_displacement_is_predicted_in_the_tcp_frame():
