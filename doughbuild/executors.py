@@ -210,7 +210,11 @@ class DistributedExecutor:
             except (OSError, TimeoutError) as e:
                 raise UsageError(f"--scheduler {address}: no dask scheduler answered within {CONNECT_TIMEOUT_S} s "
                                  f"({type(e).__name__})") from None
-        self.slots = max(1, sum(self.client.nthreads().values())) + 1
+        # One queued behind each worker's running unit: a worker that finishes starts its next
+        # at once instead of idling for the client <-> scheduler round trip (with one spare for
+        # all, as the process pool has, the demo's build ran 5 % slower than the pool's; with
+        # one per worker, 2.6 %, five alternated runs each; benchmarks/scale.py).
+        self.slots = 2 * max(1, sum(self.client.nthreads().values()))
 
     def submit(self, fn, task, priority):
         return self.client.submit(fn, task, key=f"{task['stage']}-{task['key']}", pure=False, retries=2,

@@ -16,7 +16,7 @@ def _worker_settings(_):
 def test_local_cluster_workers_run_without_dasks_profiler_malloc_trim_and_frequent_wakeups():
     ex = Starting(lambda: make_executor("local-cluster:2", 2)).get()
     try:
-        assert ex.slots == 3
+        assert ex.slots == 4   # one running and one queued per worker
         fut = ex.submit(_worker_settings, {"stage": "probe", "key": "k"}, 0)
         assert ex.wait({fut}) == {fut}
         assert ex.result(fut) == (None, False, "1s", "1s")
