@@ -42,7 +42,7 @@ LOCAL_CLUSTER_CONFIG = {
     "distributed.worker.memory.monitor-interval": "1s",
     # CPU, memory and network counters for the dashboard, which a build's cluster does not have
     "distributed.admin.system-monitor.interval": "5s",
-    # the runner keeps only a unit or two beyond the workers in flight: nothing to steal
+    # the runner keeps at most one unit queued behind each worker's running one: little to steal
     "distributed.scheduler.work-stealing": False,
 }
 
