@@ -116,7 +116,7 @@ RACER = """
     from pathlib import Path
     from doughbuild.lock import LockBusy
     from doughbuild.store_s3 import S3Lease, acquire_lease
-    url, t1, i, sync = sys.argv[1], float(sys.argv[2]), sys.argv[3], Path(sys.argv[4])
+    url, t1, i, sync, racers = sys.argv[1], float(sys.argv[2]), sys.argv[3], Path(sys.argv[4]), int(sys.argv[5])
 
     def wait_for(cond, what):
         deadline = time.time() + 60
@@ -136,7 +136,7 @@ RACER = """
         (sync / f"tried-{i}").touch()
         # Alive (heartbeating) until every racer has tried, however slowly a loaded machine imports:
         # a dead holder on this host is taken over at once, which is not what round 1 tests.
-        wait_for(lambda: len(list(sync.glob("tried-*"))) == 4, "the other racers")
+        wait_for(lambda: len(list(sync.glob("tried-*"))) == racers, "the other racers")
         (sync / "died").write_text(repr(time.time()))
         os._exit(0)   # a build killed while it held the lease: never released, no more heartbeats
     wait_for(lambda: (sync / "died").exists() and (sync / "died").read_text(), "the holder to die")
@@ -152,7 +152,8 @@ RACER = """
 def test_two_builds_racing_for_the_lease_from_processes_only_one_wins(url, tmp_path):
     Store(url)
     t1 = time.time() + 2.5  # after every racer has imported doughbuild, on a quiet machine
-    procs = [python(RACER, url, t1, i, tmp_path) for i in range(4)]
+    racers = 4
+    procs = [python(RACER, url, t1, i, tmp_path, racers) for i in range(racers)]
     results = []
     for p in procs:
         out, err = p.communicate(timeout=120)
