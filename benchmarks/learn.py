@@ -19,7 +19,8 @@ Phases (each one's wall time is printed):
             validation episodes like every run here
   evaluate  one table on the test transitions (doughtrain.evaluate.evaluate) with the
             simulator's ground truth (volume, IoU), and rollouts over 1-5 grasps
-  targets   issue 13's targets, each met or not
+  targets   issue 13's targets, each met or not, for each backbone trained (the wall-time
+            target is the MLP's: the CPU quick setting)
 
 Chamfer convention (doughtrain.evaluate): CD = mean_a min_b |a-b|^2 + mean_b min_a
 |a-b|^2, in normalised units (the unit sphere of the dataset's normaliser) and in mm^2;
@@ -52,17 +53,18 @@ from doughtrain.train import fit_autoencoder, fit_displacement, fit_dynamics, tr
 T0 = time.perf_counter()
 PHASES: dict[str, float] = {}
 
-TARGETS = [  # (name, key, test, must, aim)
-    ("single-step test CD / no change (MLP)", "ratio", "<=", 0.85, 0.82),
-    ("paired-difference CI upper end < 0 (MLP)", "ci_high", "<", 0.0, None),
-    ("gap closed G (MLP)", "gap", ">=", 0.70, 0.85),
-    ("transitions improved (MLP)", "improved", ">=", 0.90, 1.00),
-    ("5-step rollout CD / no change (MLP)", "rollout5", "<=", 0.60, 0.50),
-    ("rollout below the push prior at every step (MLP)", "below_push", "==", True, None),
+TARGETS = [  # (name, key, test, must, aim), checked for each displacement backbone trained
+    ("single-step test CD / no change", "ratio", "<=", 0.85, 0.82),
+    ("paired-difference CI upper end < 0", "ci_high", "<", 0.0, None),
+    ("gap closed G", "gap", ">=", 0.70, 0.85),
+    ("transitions improved", "improved", ">=", 0.90, 1.00),
+    ("5-step rollout CD / no change", "rollout5", "<=", 0.60, 0.50),
+    ("rollout below the push prior at every step", "below_push", "==", True, None),
     ("no-action control / no change", "control", ">=", 0.97, None),
-    ("predicted volume vs ground truth (MLP, mean signed error)", "volume", "abs<=", 0.03, 0.02),
-    ("training wall time, displacement MLP (s)", "train_s", "<=", 300.0, None),
+    ("predicted volume vs ground truth (mean signed error)", "volume", "abs<=", 0.03, 0.02),
+    ("training wall time, displacement MLP (s)", "train_s", "<=", 300.0, None),   # the quick setting's
 ]
+BACKBONES = {"mlp": "disp-mlp", "graph": "disp-graph"}
 
 
 def say(msg: str) -> None:
@@ -198,22 +200,27 @@ def train_thesis(args, ds_path, runs: Path, n_points: int) -> tuple[list[Path], 
 # ------------------------------------------------------------------------- targets
 
 
-def targets(table: dict, roll: dict, train_s: float) -> list[dict]:
+def targets(table: dict, roll: dict, backbone: str, train_s: float | None) -> list[dict]:
+    """Issue 13's targets for one displacement backbone's run (train_s: the MLP's training
+    seconds; the wall-time target is the quick setting's, None leaves it out)."""
     rows = table["table"]
-    mlp = next(r for r in rows if r["label"].startswith("displacement mlp ("))
+    label = f"displacement {backbone} ("
+    model = next(r for r in rows if r["label"].startswith(label))
     control = next((r for r in rows if "no-action" in r["label"]), None)
     per = roll["per_step"]
-    key = next(k for k in per if k.startswith("displacement mlp ("))
+    key = next(k for k in per if k.startswith(label))
     last = per[key][-1] if per[key] else {}
-    got = {"ratio": mlp["ratio_to_no_change"], "ci_high": mlp["diff_ci_mm2"][1], "gap": mlp["gap_closed"],
-           "improved": mlp["improved"],
+    got = {"ratio": model["ratio_to_no_change"], "ci_high": model["diff_ci_mm2"][1], "gap": model["gap_closed"],
+           "improved": model["improved"],
            "rollout5": last.get("ratio_to_no_change") if roll["horizon"] >= 5 else None,
            "below_push": all(s.get("below_push_prior", False) for s in per[key]),
            "control": control["ratio_to_no_change"] if control else None,
-           "volume": mlp.get("volume_error"), "train_s": train_s}
+           "volume": model.get("volume_error"), "train_s": train_s}
     out = []
     for name, k, op, must, aim in TARGETS:
         v = got[k]
+        if k == "train_s" and v is None:
+            continue
         if v is None:
             out.append({"target": name, "value": None, "met": None, "aim_met": None})
             continue
@@ -240,9 +247,9 @@ def main() -> None:
     ap.add_argument("--train-seed", type=int, default=0)
     ap.add_argument("--thesis", action=argparse.BooleanOptionalAction, default=True,
                     help="also train and evaluate the thesis latent models (the slow part)")
-    ap.add_argument("--graph-steps", type=int, default=600,
-                    help="steps of the graph backbone (a step costs ~4x the MLP's; 0 leaves it out); the MLP runs "
-                         "doughtrain's defaults")
+    ap.add_argument("--graph-steps", type=int, default=2000,
+                    help="steps of the graph backbone (doughtrain's default; a step costs ~4x the MLP's, ~15 min "
+                         "on 2 cores; 0 leaves it out); the MLP runs doughtrain's defaults")
     ap.add_argument("--ae-steps", type=int, default=600)
     ap.add_argument("--dyn-steps", type=int, default=400)
     ap.add_argument("--batch-size", type=int, default=16, help="thesis models' batch")
@@ -288,20 +295,23 @@ def main() -> None:
     report["evaluation"] = {k: v for k, v in table.items() if k != "per_transition"}
     report["rollout"] = roll
     mlp = report["training"]["disp-mlp"]
-    report["targets"] = targets(table, roll, max(mlp["call_s"], mlp["train_s"]))
+    report["targets"] = {b: targets(table, roll, b, max(mlp["call_s"], mlp["train_s"]) if b == "mlp" else None)
+                         for b, name in BACKBONES.items() if name in report["training"]}
     report["phases_s"] = {k: round(v, 1) for k, v in PHASES.items()}
 
     print("\n=== evaluation (test transitions) ===")
     print(format_table(table))
     print("\n=== rollouts ===")
     print(format_rollout(roll))
-    print("\n=== targets (issue 13) ===")
-    for t in report["targets"]:
-        v = t["value"]
-        shown = "n/a" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
-        status = "n/a" if t["met"] is None else ("MET" if t["met"] else "NOT MET")
-        aim = "" if t.get("aim") is None or t["met"] is None else f" (aim {t['aim']}: {'met' if t['aim_met'] else 'not met'})"
-        print(f"  {t['target']:<58} {shown:>10}  must {t.get('must')}: {status}{aim}")
+    for backbone, rows in report["targets"].items():
+        steps = report["training"][BACKBONES[backbone]]["steps"]
+        print(f"\n=== targets (issue 13): displacement {backbone}, {steps} steps ===")
+        for t in rows:
+            v = t["value"]
+            shown = "n/a" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+            status = "n/a" if t["met"] is None else ("MET" if t["met"] else "NOT MET")
+            aim = "" if t.get("aim") is None or t["met"] is None else f" (aim {t['aim']}: {'met' if t['aim_met'] else 'not met'})"
+            print(f"  {t['target']:<58} {shown:>10}  must {t.get('must')}: {status}{aim}")
     print("phases: " + ", ".join(f"{k} {v / 60:.1f} min" for k, v in PHASES.items()))
     out = args.workdir / f"learn-{ds.path.stem}.json"
     out.write_text(json.dumps(report, indent=2, default=str) + "\n")
