@@ -44,6 +44,9 @@ LOCAL_CLUSTER_CONFIG = {
     "distributed.admin.system-monitor.interval": "5s",
     # the runner keeps at most one unit queued behind each worker's running one: little to steal
     "distributed.scheduler.work-stealing": False,
+    # not a wake-up: workers end without the interpreter's shutdown (workerenv.exit_quickly);
+    # the cluster's close took 0.6-1.0 s, 5 % of the demo's build
+    "distributed.worker.preload": ["doughbuild.workerenv"],
 }
 
 
@@ -237,10 +240,11 @@ class DistributedExecutor:
 def init_worker(threads: int, parent: int) -> None:
     """A process worker's initializer: thread limits, Ctrl-C left to the client, and a
     watchdog that ends the worker when the client is gone (reparented: the pid changes)."""
-    from .workerenv import limit_threads
+    from .workerenv import exit_quickly, limit_threads
 
     limit_threads(threads)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    exit_quickly()
 
     def watch():
         while os.getppid() == parent:

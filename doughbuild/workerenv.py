@@ -24,3 +24,20 @@ def limit_threads(threads: int) -> None:
     """The pool's initializer: runs in the child before its first task."""
     for name in THREAD_VARIABLES:
         os.environ.setdefault(name, str(threads))
+
+
+def exit_quickly() -> None:
+    """End this worker process, when it exits, without the interpreter's shutdown: with
+    Open3D, SciPy and OpenCV loaded, that shutdown kept every build's close waiting 0.6-0.9 s
+    (benchmarks/scale.py). Exit hooks run last-registered first, so this one runs before the
+    others; by then a worker has sent its last result (the pool's result queue writes
+    synchronously; a dask worker has closed its connections) and nothing is left to flush."""
+    import atexit
+
+    atexit.register(os._exit, 0)
+
+
+def dask_setup(worker) -> None:
+    """dask.distributed's preload hook, for local-cluster:N's workers only (the build's own;
+    executors.LOCAL_CLUSTER_CONFIG): a tcp:// cluster's workers are the user's."""
+    exit_quickly()
