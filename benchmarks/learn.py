@@ -248,8 +248,8 @@ def main() -> None:
     ap.add_argument("--thesis", action=argparse.BooleanOptionalAction, default=True,
                     help="also train and evaluate the thesis latent models (the slow part)")
     ap.add_argument("--graph-steps", type=int, default=2000,
-                    help="steps of the graph backbone (doughtrain's default; a step costs ~4x the MLP's, ~15 min "
-                         "on 2 cores; 0 leaves it out); the MLP runs doughtrain's defaults")
+                    help="steps of the graph backbone (doughtrain's default; a step costs 4-6x the MLP's: 22-23 min "
+                         "on 2 cores beside a second training; 0 leaves it out); the MLP runs doughtrain's defaults")
     ap.add_argument("--ae-steps", type=int, default=600)
     ap.add_argument("--dyn-steps", type=int, default=400)
     ap.add_argument("--batch-size", type=int, default=16, help="thesis models' batch")
