@@ -64,7 +64,7 @@ TARGETS = [  # (name, key, test, must, aim), checked for each displacement backb
     ("predicted volume vs ground truth (mean signed error)", "volume", "abs<=", 0.03, 0.02),
     ("training wall time, displacement MLP (s)", "train_s", "<=", 300.0, None),   # the quick setting's
 ]
-BACKBONES = {"mlp": "disp-mlp", "graph": "disp-graph"}
+BACKBONES = {"mlp": "disp-mlp", "graph": "disp-graph"}   # backbone -> its run's folder name
 
 
 def say(msg: str) -> None:
@@ -275,9 +275,9 @@ def main() -> None:
     runs: list[Path] = []
     with phase("displacement"):
         report["training"] = {}
-        for name, model in (("disp-mlp", {}), ("disp-graph", {"backbone": "graph", "steps": args.graph_steps}),
+        for name, model in ((BACKBONES["mlp"], {}), (BACKBONES["graph"], {"backbone": "graph", "steps": args.graph_steps}),
                             ("disp-mlp-noaction", {"action_input": False})):
-            if name == "disp-graph" and args.graph_steps <= 0:
+            if name == BACKBONES["graph"] and args.graph_steps <= 0:
                 continue
             report["training"][name] = train_displacement(ds.path, runs_dir, name, args.train_seed, **model)
             runs.append(runs_dir / name)
@@ -290,11 +290,11 @@ def main() -> None:
         gt = args.workdir / "ground_truth"
         table = evaluate(runs, ds.path, ground_truth=gt if gt.is_dir() else None,
                          out=args.workdir / f"evaluation-{ds.path.stem}.json", progress=False)
-        roll = rollout([r for r in runs if r.name in ("disp-mlp", "disp-graph")], ds.path, horizon=5, progress=False,
+        roll = rollout([r for r in runs if r.name in BACKBONES.values()], ds.path, horizon=5, progress=False,
                        out=args.workdir / f"rollout-{ds.path.stem}.json")
     report["evaluation"] = {k: v for k, v in table.items() if k != "per_transition"}
     report["rollout"] = roll
-    mlp = report["training"]["disp-mlp"]
+    mlp = report["training"][BACKBONES["mlp"]]
     report["targets"] = {b: targets(table, roll, b, max(mlp["call_s"], mlp["train_s"]) if b == "mlp" else None)
                          for b, name in BACKBONES.items() if name in report["training"]}
     report["phases_s"] = {k: round(v, 1) for k, v in PHASES.items()}

@@ -29,9 +29,10 @@ def limit_threads(threads: int) -> None:
 def exit_quickly() -> None:
     """End this worker process, when it exits, without the interpreter's shutdown: with
     Open3D, SciPy and OpenCV loaded, that shutdown kept every build's close waiting 0.6-0.9 s
-    (benchmarks/scale.py). Exit hooks run last-registered first, so this one runs before the
-    others; by then a worker has sent its last result (the pool's result queue writes
-    synchronously; a dask worker has closed its connections) and nothing is left to flush."""
+    (benchmarks/scale.py). Exit hooks run last-registered first: hooks the stage libraries
+    register later still run, the ones registered before this (multiprocessing's, dask's)
+    and the module teardown are skipped. By then a worker has sent its last result (the
+    pool's result queue writes synchronously; a dask worker has closed its connections)."""
     import atexit
 
     atexit.register(os._exit, 0)
