@@ -232,8 +232,13 @@ def format_error(e: BaseException) -> str:
 
 DEPTH = 4             # at most this many times an executor's slots in flight ...
 SHORT_WORK_S = 0.05   # ... while their expected seconds stay under this per slot
-BATCH_S = 0.02        # units expected to take less go to a worker together, this many seconds' worth ...
-BATCH_UNITS = 32      # ... and at most this many
+# Units expected to take less go to a worker together, this many seconds' worth, and at most
+# BATCH_UNITS of them. A dask task costs ~5 ms of CPU across client, scheduler and worker, a
+# pool call ~1 ms; on the demo at 2 cores, 0.2 s (105 dask tasks for 194 units, 180 at 0.02)
+# made local-cluster:2 builds 6 % faster and -j 2 builds 3 % faster, 0.5 s no faster
+# (benchmarks/scale.py). A batch commits when its last unit ends: at most 0.2 s late.
+BATCH_S = 0.2
+BATCH_UNITS = 32
 
 @dataclass
 class BuildResult:
