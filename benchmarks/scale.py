@@ -5,8 +5,8 @@ with its target, its aim, what bounds it, and the machine's load when it was mea
                                [--scale-episodes 10000] [--scale-dir DIR] [--workdir DIR]
 
 1. Speedup: the demo recordings (simulated into DIR if it has none) built from an empty
-   store with `-j 1` twice and with `-j 2` (spawned processes) three times (in the order j1
-   j2 lc lc j2 j2 lc j1; the fastest of each counts), divided by this machine's ceiling for that work:
+   store with `-j 1` twice and with `-j 2` (spawned processes) five times (in the order j1
+   j2 lc lc j2 j2 lc lc j2 j2 lc j1; the fastest of each counts), divided by this machine's ceiling for that work:
    the build's own units run again with no engine (each as a worker runs it: inputs read,
    stage called, artifact written) in one single-threaded process, then split between two
    such processes at once, balanced by their seconds and free of the DAG. Every build and
@@ -22,7 +22,10 @@ with its target, its aim, what bounds it, and the machine's load when it was mea
    Target >= 0.90 (aim 0.95).
 2. Distributed overhead: the same build with `--scheduler local-cluster:2`, against `-j 2`:
    the whole command (the cluster's start-up and shut-down included, the target's figure)
-   and the build alone (the JSON's `seconds`). Target <= +5 % (aim +2 %).
+   and the build alone (the JSON's `seconds`): the median over the five pairs of builds that
+   ran next to each other, each pair's difference (a drift of the machine's speed falls on
+   both builds of a pair alike; one fast or slow build moved the fastest-of-three figure by
+   up to 6 points). The fastest of each is printed beside it. Target <= +5 % (aim +2 %).
 3. Runner overhead on a 1 s CPU-bound stage, in process (benchmarks/engine.py). Target <= 2 %.
 4. Cold build of N x 12 cheap units (benchmarks/engine_stages.py), the whole `doughbuild
    build -j 2` command, per unit. Target <= 3 ms at N = 1,000 (aim 1 ms).
@@ -140,13 +143,14 @@ def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
     shutil.copyfile(REPO / "pipeline.yaml", demo / "pipeline.yaml")
     store = demo / "artifacts" / "store.zarr"
     ceiling_before = parallel_ceiling(store) if store.exists() and any(store.glob("objects/floor/*")) else None
-    # In the order j1 j2 lc lc j2 j2 lc j1 (a drift of the machine's load falls on each alike);
-    # the fastest of each counts. -j 2 and the cluster run three times: their difference is a
-    # few per cent, and one build's time varies by 5 % on a shared machine.
+    # In the order j1 j2 lc lc j2 j2 lc lc j2 j2 lc j1 (a drift of the machine's load falls on
+    # each alike); for the speedup the fastest of each counts. -j 2 and the cluster run five
+    # times and are compared pair by pair: their difference is a few per cent, and one build's
+    # time varies by 5 % on a shared machine.
     runs: dict[str, list[tuple[float, dict, float]]] = {"j1": [], "j2": [], "lc": []}
     args = {"j1": ("-j", "1"), "j2": ("-j", "2", "--scheduler", "processes"),
             "lc": ("-j", "2", "--scheduler", "local-cluster:2")}
-    for name in ("j1", "j2", "lc", "lc", "j2", "j2", "lc", "j1"):
+    for name in ("j1", "j2", "lc", "lc", "j2", "j2", "lc", "lc", "j2", "j2", "lc", "j1"):
         t, r = fresh_build(demo, *args[name])
         runs[name].append((t, r, load()))
         if ceiling_before is None:  # the first run on these recordings: the probe reads floor's artifacts
@@ -169,8 +173,12 @@ def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
     # How full the runner kept its 2 slots: the units' own seconds over wall x 2. Unlike the
     # speedup, it does not fall when other work on the machine slows every unit alike.
     busy = r2.get("unit_seconds", 0.0) / (2 * r2["seconds"]) if r2.get("seconds") else float("nan")
-    over = 100 * (td / t2 - 1)
-    over_build = 100 * (bd / b2 - 1)
+    fastest_over = 100 * (td / t2 - 1)
+    fastest_over_build = 100 * (bd / b2 - 1)
+    # The i-th -j 2 and cluster builds ran next to each other (the order above)
+    pairs = sorted(100 * (c[0] / j[0] - 1) for j, c in zip(runs["j2"], runs["lc"]))
+    pairs_build = sorted(100 * (c[1]["seconds"] / j[1]["seconds"] - 1) for j, c in zip(runs["j2"], runs["lc"]))
+    over, over_build = pairs[len(pairs) // 2], pairs_build[len(pairs_build) // 2]
     times = {k: " ".join(f"{t:.1f}" for t, _, _ in v) for k, v in runs.items()}
     print(f"demo ({r1['built']} units, one thread per process): -j 1 {times['j1']} s, -j 2 {times['j2']} s: "
           f"speedup {speedup:.2f}x of the fastest of each (load {l1:.1f}, {l2:.1f})")
@@ -181,21 +189,27 @@ def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
     print(f"  -j 2 slot occupancy (units' own seconds / (build seconds x 2)): {busy:.2f}; the unit DAG bounds "
           f"the speedup at x{dag_bound:.2f} (units {total:.1f} s, longest chain {chain:.1f} s)")
     print(f"local-cluster:2 {times['lc']} s (the build alone {bd:.1f} s, -j 2's {b2:.1f} s): "
-          f"{over:+.1f} % over -j 2 with the cluster's start-up and shut-down, {over_build:+.1f} % without")
+          f"pair by pair {', '.join(f'{x:+.1f}' for x in pairs)} % (median {over:+.1f} %) over -j 2 with the "
+          f"cluster's start-up and shut-down, {', '.join(f'{x:+.1f}' for x in pairs_build)} % (median "
+          f"{over_build:+.1f} %) without; the fastest of each {fastest_over:+.1f} % and {fastest_over_build:+.1f} %")
     figures.update(j1_s=round(t1, 2), j2_s=round(t2, 2), speedup=round(speedup, 2), ceiling=round(ceiling, 2),
                    kernel_ceiling=round(kernel, 2), efficiency_over_kernel=round(speedup / kernel, 3),
                    ceiling_before=round(ceiling_before, 2), ceiling_after=round(ceiling_after, 2),
                    ceiling_steady=steady, efficiency=round(eff, 3), occupancy_j2=round(busy, 3),
                    dag_bound=round(dag_bound, 2), distributed_s=round(td, 2), distributed_overhead_pct=round(over, 1),
-                   distributed_build_overhead_pct=round(over_build, 1))
+                   distributed_build_overhead_pct=round(over_build, 1),
+                   distributed_fastest_overhead_pct=round(fastest_over, 1),
+                   distributed_fastest_build_overhead_pct=round(fastest_over_build, 1))
     return [Row("demo -j 2 speedup over -j 1 / machine ceiling", eff, f"{eff:.2f}", 0.90, 0.95, True,
                 f"speedup x{speedup:.2f}, ceiling x{ceiling:.2f} (its units, no engine); mesh kernel x{kernel:.2f} "
                 f"({ceiling_before:.2f}/{ceiling_after:.2f}: {speedup / kernel:.2f}); DAG bound x{dag_bound:.2f}; "
                 f"occupancy {busy:.2f}", l2, steady),
             Row("local-cluster:2 against -j 2, whole command", over, f"{over:+.1f} %", 5, 2, False,
-                f"{td:.1f} s vs {t2:.1f} s; cluster start-up and shut-down included", ld),
+                f"median of 5 side-by-side pairs, start-up and shut-down included; fastest of each {td:.1f} s vs "
+                f"{t2:.1f} s ({fastest_over:+.1f} %)", ld),
             Row("local-cluster:2 against -j 2, the build alone", over_build, f"{over_build:+.1f} %", 5, 2, False,
-                f"{bd:.1f} s vs {b2:.1f} s (JSON seconds: no cluster start-up)", ld)]
+                f"median of 5 pairs (JSON seconds: no cluster start-up); fastest of each {bd:.1f} s vs {b2:.1f} s "
+                f"({fastest_over_build:+.1f} %)", ld)]
 
 
 def engine_rows(work: Path, episodes: int, figures: dict) -> list[Row]:
