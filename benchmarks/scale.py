@@ -179,6 +179,11 @@ def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
     pairs = sorted(100 * (c[0] / j[0] - 1) for j, c in zip(runs["j2"], runs["lc"]))
     pairs_build = sorted(100 * (c[1]["seconds"] / j[1]["seconds"] - 1) for j, c in zip(runs["j2"], runs["lc"]))
     over, over_build = pairs[len(pairs) // 2], pairs_build[len(pairs_build) // 2]
+    # How full each kept its 2 slots (median of its runs): unlike the times, this does not move
+    # when the machine's speed changes between two builds (a throttled host's does, by 15 %).
+    occupancy = {k: sorted(r.get("unit_seconds", 0.0) / (2 * r["seconds"]) for _, r, _ in runs[k] if r.get("seconds"))
+                 for k in ("j2", "lc")}
+    occ_j2, occ_lc = (v[len(v) // 2] if v else float("nan") for v in (occupancy["j2"], occupancy["lc"]))
     times = {k: " ".join(f"{t:.1f}" for t, _, _ in v) for k, v in runs.items()}
     print(f"demo ({r1['built']} units, one thread per process): -j 1 {times['j1']} s, -j 2 {times['j2']} s: "
           f"speedup {speedup:.2f}x of the fastest of each (load {l1:.1f}, {l2:.1f})")
@@ -191,7 +196,8 @@ def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
     print(f"local-cluster:2 {times['lc']} s (the build alone {bd:.1f} s, -j 2's {b2:.1f} s): "
           f"pair by pair {', '.join(f'{x:+.1f}' for x in pairs)} % (median {over:+.1f} %) over -j 2 with the "
           f"cluster's start-up and shut-down, {', '.join(f'{x:+.1f}' for x in pairs_build)} % (median "
-          f"{over_build:+.1f} %) without; the fastest of each {fastest_over:+.1f} % and {fastest_over_build:+.1f} %")
+          f"{over_build:+.1f} %) without; the fastest of each {fastest_over:+.1f} % and {fastest_over_build:+.1f} %; "
+          f"slots busy {occ_lc:.3f} against -j 2's {occ_j2:.3f} (medians)")
     figures.update(j1_s=round(t1, 2), j2_s=round(t2, 2), speedup=round(speedup, 2), ceiling=round(ceiling, 2),
                    kernel_ceiling=round(kernel, 2), efficiency_over_kernel=round(speedup / kernel, 3),
                    ceiling_before=round(ceiling_before, 2), ceiling_after=round(ceiling_after, 2),
@@ -199,14 +205,15 @@ def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
                    dag_bound=round(dag_bound, 2), distributed_s=round(td, 2), distributed_overhead_pct=round(over, 1),
                    distributed_build_overhead_pct=round(over_build, 1),
                    distributed_fastest_overhead_pct=round(fastest_over, 1),
-                   distributed_fastest_build_overhead_pct=round(fastest_over_build, 1))
+                   distributed_fastest_build_overhead_pct=round(fastest_over_build, 1),
+                   occupancy_lc=round(occ_lc, 3), occupancy_j2_median=round(occ_j2, 3))
     return [Row("demo -j 2 speedup over -j 1 / machine ceiling", eff, f"{eff:.2f}", 0.90, 0.95, True,
                 f"speedup x{speedup:.2f}, ceiling x{ceiling:.2f} (its units, no engine); mesh kernel x{kernel:.2f} "
                 f"({ceiling_before:.2f}/{ceiling_after:.2f}: {speedup / kernel:.2f}); DAG bound x{dag_bound:.2f}; "
                 f"occupancy {busy:.2f}", l2, steady),
             Row("local-cluster:2 against -j 2, whole command", over, f"{over:+.1f} %", 5, 2, False,
                 f"median of 5 side-by-side pairs, start-up and shut-down included; fastest of each {td:.1f} s vs "
-                f"{t2:.1f} s ({fastest_over:+.1f} %)", ld),
+                f"{t2:.1f} s ({fastest_over:+.1f} %); slots busy {occ_lc:.3f} vs {occ_j2:.3f}", ld),
             Row("local-cluster:2 against -j 2, the build alone", over_build, f"{over_build:+.1f} %", 5, 2, False,
                 f"median of 5 pairs (JSON seconds: no cluster start-up); fastest of each {bd:.1f} s vs {b2:.1f} s "
                 f"({fastest_over_build:+.1f} %)", ld)]
