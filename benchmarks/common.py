@@ -24,7 +24,20 @@ from typing import Any, Callable
 
 import numpy as np
 
+from doughbuild.workerenv import THREAD_VARIABLES
+
 REPO = Path(__file__).resolve().parents[1]
+ONE_THREAD = {name: "1" for name in THREAD_VARIABLES}  # one OpenMP/BLAS thread, as each -j 2 worker gets
+
+
+def replay_task(planner, decision, tag: str) -> dict:
+    """A unit's task as the runner sends it, under a key of its own: run again (run.execute),
+    it writes its artifact afresh beside the build's (`doughbuild gc` removes it)."""
+    from doughbuild.run import make_task
+
+    task = make_task(planner, decision)
+    task["key"] += f"-replay{tag}"
+    return task
 
 
 # --- the doughbuild command ------------------------------------------------------------------

@@ -217,10 +217,8 @@ def targets(table: dict, roll: dict, backbone: str, train_s: float | None) -> li
            "control": control["ratio_to_no_change"] if control else None,
            "volume": model.get("volume_error"), "train_s": train_s}
     out = []
-    for name, k, op, must, aim in TARGETS:
+    for name, k, op, must, aim in (t for t in TARGETS if train_s is not None or t[1] != "train_s"):
         v = got[k]
-        if k == "train_s" and v is None:
-            continue
         if v is None:
             out.append({"target": name, "value": None, "met": None, "aim_met": None})
             continue

@@ -21,27 +21,22 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.scale import ONE_THREAD  # noqa: E402
+from benchmarks.common import ONE_THREAD, replay_task  # noqa: E402
 
 os.environ.update(ONE_THREAD)  # one OpenMP/BLAS thread per worker, as the builds in scale.py
 
-from doughbuild.executors import Starting, make_executor  # noqa: E402
+from doughbuild.executors import make_executor  # noqa: E402
 from doughbuild.project import Project  # noqa: E402
-from doughbuild.run import execute, make_task  # noqa: E402
+from doughbuild.run import execute  # noqa: E402
 
 SKIP = 2  # each worker's first unit imports the stage's libraries
 
 
 def replay(planner, decisions, scheduler: str, tag: str) -> tuple[float, list[float]]:
     """(wall seconds, each unit's own seconds) for the units run two at a time on `scheduler`."""
-    ex = Starting(lambda: make_executor(scheduler, 2)).get() if scheduler != "processes" else \
-        make_executor(scheduler, 2)
+    ex = make_executor(scheduler, 2)
     try:
-        tasks = []
-        for i, d in enumerate(decisions):
-            task = make_task(planner, d)
-            task["key"] += f"-replay{tag}{i}"
-            tasks.append(task)
+        tasks = [replay_task(planner, d, tag) for d in decisions]
         t0 = time.perf_counter()
         pending = {ex.submit(execute, task, 0) for task in tasks}
         seconds = []

@@ -49,15 +49,14 @@ import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from statistics import median
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import (REPO, doughbuild, json_output, make_project, simulate_unless_recorded,  # noqa: E402
-                               timed, timings)
+from benchmarks.common import (ONE_THREAD, REPO, doughbuild, json_output, make_project,  # noqa: E402
+                               simulate_unless_recorded, timed, timings)
 from benchmarks.engine import fresh_bytecode, runner_overhead  # noqa: E402
 
-ONE_THREAD = {name: "1" for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                                     "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS")}
 
 
 def load() -> float:
@@ -138,6 +137,11 @@ def main() -> None:
     print(json.dumps(figures))
 
 
+def occupancy(result: dict) -> float:
+    """How full a -j 2 build kept its 2 slots: its units' own seconds over wall seconds x 2."""
+    return result.get("unit_seconds", 0.0) / (2 * result["seconds"]) if result.get("seconds") else float("nan")
+
+
 def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
     simulate_unless_recorded(demo, episodes=episodes)
     shutil.copyfile(REPO / "pipeline.yaml", demo / "pipeline.yaml")
@@ -172,18 +176,16 @@ def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
     eff = speedup / ceiling
     # How full the runner kept its 2 slots: the units' own seconds over wall x 2. Unlike the
     # speedup, it does not fall when other work on the machine slows every unit alike.
-    busy = r2.get("unit_seconds", 0.0) / (2 * r2["seconds"]) if r2.get("seconds") else float("nan")
+    busy = occupancy(r2)
     fastest_over = 100 * (td / t2 - 1)
     fastest_over_build = 100 * (bd / b2 - 1)
     # The i-th -j 2 and cluster builds ran next to each other (the order above)
     pairs = sorted(100 * (c[0] / j[0] - 1) for j, c in zip(runs["j2"], runs["lc"]))
     pairs_build = sorted(100 * (c[1]["seconds"] / j[1]["seconds"] - 1) for j, c in zip(runs["j2"], runs["lc"]))
-    over, over_build = pairs[len(pairs) // 2], pairs_build[len(pairs_build) // 2]
+    over, over_build = median(pairs), median(pairs_build)
     # How full each kept its 2 slots (median of its runs): unlike the times, this does not move
     # when the machine's speed changes between two builds (a throttled host's does, by 15 %).
-    occupancy = {k: sorted(r.get("unit_seconds", 0.0) / (2 * r["seconds"]) for _, r, _ in runs[k] if r.get("seconds"))
-                 for k in ("j2", "lc")}
-    occ_j2, occ_lc = (v[len(v) // 2] if v else float("nan") for v in (occupancy["j2"], occupancy["lc"]))
+    occ_j2, occ_lc = (median([occupancy(r) for _, r, _ in runs[k]]) for k in ("j2", "lc"))
     times = {k: " ".join(f"{t:.1f}" for t, _, _ in v) for k, v in runs.items()}
     print(f"demo ({r1['built']} units, one thread per process): -j 1 {times['j1']} s, -j 2 {times['j2']} s: "
           f"speedup {speedup:.2f}x of the fastest of each (load {l1:.1f}, {l2:.1f})")
@@ -306,15 +308,12 @@ import json, sys, time
 sys.path.insert(0, {repo!r})
 from pathlib import Path
 from doughbuild.project import Project
-from doughbuild.run import execute, make_task
+from doughbuild.run import execute
+from benchmarks.common import replay_task
 proj = Project(Path({pipeline!r}))
 planner = proj.planner()
 decisions = {{(d.stage, d.partition): d for d in planner.plan()}}
-tasks = []
-for stage, part in json.loads(sys.stdin.read()):
-    task = make_task(planner, decisions[(stage, part)])
-    task["key"] += "-replay{tag}"  # a key of its own: the artifact is written again, as the build wrote it
-    tasks.append(task)
+tasks = [replay_task(planner, decisions[(stage, part)], {tag!r}) for stage, part in json.loads(sys.stdin.read())]
 t = time.perf_counter()
 failed = sum(execute(task)["status"] != "ok" for task in tasks)
 print(time.perf_counter() - t, failed)
