@@ -1,12 +1,12 @@
 """Scale: every figure of the runner's targets (issue 15), measured in one run, each printed
 with its target, its aim, what bounds it, and the machine's load when it was measured.
 
-    python benchmarks/scale.py [--demo DIR] [--skip-demo] [--engine-episodes 1000]
+    python benchmarks/scale.py [--demo DIR] [--skip-demo] [--pairs 5] [--engine-episodes 1000]
                                [--scale-episodes 10000] [--scale-dir DIR] [--workdir DIR]
 
 1. Speedup: the demo recordings (simulated into DIR if it has none) built from an empty
-   store with `-j 1` twice and with `-j 2` (spawned processes) five times (in the order j1
-   j2 lc lc j2 j2 lc lc j2 j2 lc j1; the fastest of each counts), divided by this machine's ceiling for that work:
+   store with `-j 1` twice and with `-j 2` (spawned processes) --pairs times (in the order j1
+   j2 lc lc j2 j2 lc ... j1; the fastest of each counts), divided by this machine's ceiling for that work:
    the build's own units run again with no engine (each as a worker runs it: inputs read,
    stage called, artifact written) in one single-threaded process, then split between two
    such processes at once, balanced by their seconds and free of the DAG. Every build and
@@ -22,10 +22,13 @@ with its target, its aim, what bounds it, and the machine's load when it was mea
    Target >= 0.90 (aim 0.95).
 2. Distributed overhead: the same build with `--scheduler local-cluster:2`, against `-j 2`:
    the whole command (the cluster's start-up and shut-down included, the target's figure)
-   and the build alone (the JSON's `seconds`): the median over the five pairs of builds that
-   ran next to each other, each pair's difference (a drift of the machine's speed falls on
-   both builds of a pair alike; one fast or slow build moved the fastest-of-three figure by
-   up to 6 points). The fastest of each is printed beside it. Target <= +5 % (aim +2 %).
+   and the build alone (the JSON's `seconds`): the median over the --pairs pairs of builds
+   that ran next to each other, each pair's difference (a drift of the machine's speed falls
+   on both builds of a pair alike; one fast or slow build moved the fastest-of-three figure
+   by up to 6 points), with a distribution-free interval for that median (the sign test's:
+   a throttled host moves one build by 10-20 %, so five pairs pin the median down to no
+   better than their spread; more pairs narrow it). The fastest of each is printed beside
+   it. Target <= +5 % (aim +2 %).
 3. Runner overhead on a 1 s CPU-bound stage, in process (benchmarks/engine.py). Target <= 2 %.
 4. Cold build of N x 12 cheap units (benchmarks/engine_stages.py), the whole `doughbuild
    build -j 2` command, per unit. Target <= 3 ms at N = 1,000 (aim 1 ms).
@@ -49,6 +52,7 @@ import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from math import comb
 from statistics import median
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -113,6 +117,7 @@ def main() -> None:
     ap.add_argument("--demo", type=Path, default=Path(tempfile.gettempdir()) / "doughbuild-scale-demo")
     ap.add_argument("--episodes", type=int, default=3, help="demo episodes to simulate if DIR is empty")
     ap.add_argument("--skip-demo", action="store_true")
+    ap.add_argument("--pairs", type=int, default=5, help="side-by-side pairs of -j 2 and local-cluster:2 builds")
     ap.add_argument("--engine-episodes", type=int, default=1000)
     ap.add_argument("--scale-episodes", type=int, default=10000)
     ap.add_argument("--scale-dir", type=Path, default=None, help="keep the scale project here (reused if built)")
@@ -123,7 +128,7 @@ def main() -> None:
     rows: list[Row] = []
     figures: dict = {}
     if not args.skip_demo:
-        rows += demo_rows(args.demo, args.episodes, figures)
+        rows += demo_rows(args.demo, args.episodes, figures, max(1, args.pairs))
     over, ld = runner_overhead(work / "overhead"), load()
     figures["runner_overhead_pct"] = round(over, 2)
     rows.append(Row("runner overhead on a 1 s stage", over, f"{over:.2f} %", 2, 1, False,
@@ -142,19 +147,32 @@ def occupancy(result: dict) -> float:
     return result.get("unit_seconds", 0.0) / (2 * result["seconds"]) if result.get("seconds") else float("nan")
 
 
-def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
+def median_interval(xs: list[float], level: float = 0.90) -> tuple[float, float, float]:
+    """(low, high, coverage): the narrowest interval of order statistics that holds the
+    median of what xs were drawn from with at least `level` (the sign test's interval: it
+    assumes nothing of the distribution, only that the draws are independent)."""
+    xs, n = sorted(xs), len(xs)
+    tail = [comb(n, i) / 2 ** n for i in range(n + 1)]
+    k = 1  # [x_k, x_{n-k+1}] misses the median when k-1 or fewer draws fall on one side
+    while k + 1 <= (n + 1) // 2 and 1 - 2 * sum(tail[:k + 1]) >= level:
+        k += 1
+    return xs[k - 1], xs[n - k], 1 - 2 * sum(tail[:k])
+
+
+def demo_rows(demo: Path, episodes: int, figures: dict, n_pairs: int = 5) -> list[Row]:
     simulate_unless_recorded(demo, episodes=episodes)
     shutil.copyfile(REPO / "pipeline.yaml", demo / "pipeline.yaml")
     store = demo / "artifacts" / "store.zarr"
     ceiling_before = parallel_ceiling(store) if store.exists() and any(store.glob("objects/floor/*")) else None
-    # In the order j1 j2 lc lc j2 j2 lc lc j2 j2 lc j1 (a drift of the machine's load falls on
-    # each alike); for the speedup the fastest of each counts. -j 2 and the cluster run five
+    # In the order j1 j2 lc lc j2 j2 lc ... j1 (a drift of the machine's load falls on each
+    # alike); for the speedup the fastest of each counts. -j 2 and the cluster run `n_pairs`
     # times and are compared pair by pair: their difference is a few per cent, and one build's
-    # time varies by 5 % on a shared machine.
+    # time varies by 5-20 % on a shared machine.
     runs: dict[str, list[tuple[float, dict, float]]] = {"j1": [], "j2": [], "lc": []}
     args = {"j1": ("-j", "1"), "j2": ("-j", "2", "--scheduler", "processes"),
             "lc": ("-j", "2", "--scheduler", "local-cluster:2")}
-    for name in ("j1", "j2", "lc", "lc", "j2", "j2", "lc", "lc", "j2", "j2", "lc", "j1"):
+    order = [name for i in range(n_pairs) for name in (("j2", "lc") if i % 2 == 0 else ("lc", "j2"))]
+    for name in ["j1", *order, "j1"]:
         t, r = fresh_build(demo, *args[name])
         runs[name].append((t, r, load()))
         if ceiling_before is None:  # the first run on these recordings: the probe reads floor's artifacts
@@ -183,6 +201,7 @@ def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
     pairs = sorted(100 * (c[0] / j[0] - 1) for j, c in zip(runs["j2"], runs["lc"]))
     pairs_build = sorted(100 * (c[1]["seconds"] / j[1]["seconds"] - 1) for j, c in zip(runs["j2"], runs["lc"]))
     over, over_build = median(pairs), median(pairs_build)
+    lo, hi, cover = median_interval(pairs)
     # How full each kept its 2 slots (median of its runs): unlike the times, this does not move
     # when the machine's speed changes between two builds (a throttled host's does, by 15 %).
     occ_j2, occ_lc = (median([occupancy(r) for _, r, _ in runs[k]]) for k in ("j2", "lc"))
@@ -196,7 +215,8 @@ def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
     print(f"  -j 2 slot occupancy (units' own seconds / (build seconds x 2)): {busy:.2f}; the unit DAG bounds "
           f"the speedup at x{dag_bound:.2f} (units {total:.1f} s, longest chain {chain:.1f} s)")
     print(f"local-cluster:2 {times['lc']} s (the build alone {bd:.1f} s, -j 2's {b2:.1f} s): "
-          f"pair by pair {', '.join(f'{x:+.1f}' for x in pairs)} % (median {over:+.1f} %) over -j 2 with the "
+          f"pair by pair {', '.join(f'{x:+.1f}' for x in pairs)} % (median {over:+.1f} %, {100 * cover:.0f} % "
+          f"interval [{lo:+.1f}, {hi:+.1f}] %) over -j 2 with the "
           f"cluster's start-up and shut-down, {', '.join(f'{x:+.1f}' for x in pairs_build)} % (median "
           f"{over_build:+.1f} %) without; the fastest of each {fastest_over:+.1f} % and {fastest_over_build:+.1f} %; "
           f"slots busy {occ_lc:.3f} against -j 2's {occ_j2:.3f} (medians)")
@@ -208,16 +228,19 @@ def demo_rows(demo: Path, episodes: int, figures: dict) -> list[Row]:
                    distributed_build_overhead_pct=round(over_build, 1),
                    distributed_fastest_overhead_pct=round(fastest_over, 1),
                    distributed_fastest_build_overhead_pct=round(fastest_over_build, 1),
+                   distributed_overhead_interval_pct=[round(lo, 1), round(hi, 1)],
+                   distributed_overhead_interval_coverage=round(cover, 3), distributed_pairs=len(pairs),
                    occupancy_lc=round(occ_lc, 3), occupancy_j2_median=round(occ_j2, 3))
     return [Row("demo -j 2 speedup over -j 1 / machine ceiling", eff, f"{eff:.2f}", 0.90, 0.95, True,
                 f"speedup x{speedup:.2f}, ceiling x{ceiling:.2f} (its units, no engine); mesh kernel x{kernel:.2f} "
                 f"({ceiling_before:.2f}/{ceiling_after:.2f}: {speedup / kernel:.2f}); DAG bound x{dag_bound:.2f}; "
                 f"occupancy {busy:.2f}", l2, steady),
             Row("local-cluster:2 against -j 2, whole command", over, f"{over:+.1f} %", 5, 2, False,
-                f"median of 5 side-by-side pairs, start-up and shut-down included; fastest of each {td:.1f} s vs "
+                f"median of {len(pairs)} side-by-side pairs, start-up and shut-down included ({100 * cover:.0f} % "
+                f"interval [{lo:+.1f}, {hi:+.1f}] %); fastest of each {td:.1f} s vs "
                 f"{t2:.1f} s ({fastest_over:+.1f} %); slots busy {occ_lc:.3f} vs {occ_j2:.3f}", ld),
             Row("local-cluster:2 against -j 2, the build alone", over_build, f"{over_build:+.1f} %", 5, 2, False,
-                f"median of 5 pairs (JSON seconds: no cluster start-up); fastest of each {bd:.1f} s vs {b2:.1f} s "
+                f"median of {len(pairs)} pairs (JSON seconds: no cluster start-up); fastest of each {bd:.1f} s vs {b2:.1f} s "
                 f"({fastest_over_build:+.1f} %)", ld)]
 
 
