@@ -29,7 +29,8 @@ with its target, its aim, what bounds it, and the machine's load when it was mea
    a throttled host moves one build by 10-20 %, so five pairs pin the median down to no
    better than their spread; more pairs narrow it). The fastest of each is printed beside
    it. Target <= +5 % (aim +2 %).
-3. Runner overhead on a 1 s CPU-bound stage, in process (benchmarks/engine.py). Target <= 2 %.
+3. Runner overhead on a 1 s CPU-bound stage, in process (benchmarks/engine.py): the process's
+   second such build (the first's, with the process's one-off imports, beside it). Target <= 2 %.
 4. Cold build of N x 12 cheap units (benchmarks/engine_stages.py), the whole `doughbuild
    build -j 2` command, per unit. Target <= 3 ms at N = 1,000 (aim 1 ms).
 5. Whole no-op `doughbuild build` of that project, best of 5 (interpreter start-up included;
@@ -129,10 +130,11 @@ def main() -> None:
     figures: dict = {}
     if not args.skip_demo:
         rows += demo_rows(args.demo, args.episodes, figures, max(1, args.pairs))
-    over, ld = runner_overhead(work / "overhead"), load()
-    figures["runner_overhead_pct"] = round(over, 2)
+    (over, first), ld = runner_overhead(work / "overhead"), load()
+    figures.update(runner_overhead_pct=round(over, 2), runner_overhead_first_pct=round(first, 2))
     rows.append(Row("runner overhead on a 1 s stage", over, f"{over:.2f} %", 2, 1, False,
-                    "6 units of a 1 s CPU-bound stage, in process", ld))
+                    f"6 units of a 1 s CPU-bound stage, in process; {first:.2f} % for the process's first build "
+                    "(its one-off imports)", ld))
     if args.engine_episodes > 0:
         rows += engine_rows(work / "engine", args.engine_episodes, figures)
     if args.scale_episodes > 0:
