@@ -292,7 +292,7 @@ def status(targets: Optional[list[str]] = typer.Argument(None, help="Only these 
 
 @app.command()
 @_guard
-def why(targets: list[str] = typer.Argument(..., help="EPISODE[/STATE] [STAGE] as always, or targets as "
+def why(targets: list[str] = typer.Argument(..., help="EPISODE\\[/STATE] \\[STAGE] as always, or targets as "
                                              "`build` takes them: STAGE, STAGE/PARTITION, an episode glob."),
         pipeline: Path = PIPELINE_OPT, json_out: bool = typer.Option(False, "--json"),
         set_: list[str] = typer.Option([], "--set", help="Explain as if these --set values were given."),

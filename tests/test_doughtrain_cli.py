@@ -10,6 +10,7 @@ import pytest
 from doughtrain.cli import main
 from doughtrain.data import load_dataset
 from doughtrain.synthetic import write_synthetic
+from tests.support.helptext import markup_losses
 
 
 @pytest.fixture(scope="module")
@@ -32,6 +33,14 @@ def test_help(cmd, capsys):
     if not cmd:
         for name in ("fit-ae", "fit-dynamics", "evaluate", "rollout"):
             assert name in out
+
+
+def test_help_text_survives_rich_markup():
+    from typer.main import get_command
+
+    from doughtrain.cli import app
+
+    assert markup_losses(get_command(app)) == []
 
 
 def test_choices_and_defaults_come_from_the_registries_and_train_config(capsys, monkeypatch):
