@@ -52,13 +52,14 @@ def runner_overhead(root: Path, n: int = 6) -> tuple[float, float]:
     (warm, first): the same build twice, each into a new store. The first in a process also
     pays what a process pays once (importing the stage module and zarr's codecs: ~0.1 s, 1-2
     points of this figure); the target is the engine's cost per unit, so the second counts."""
-    first = warm = 0.0
+    over = []
     for i in range(2):
         shutil.rmtree(root / str(i), ignore_errors=True)
         proj = Project(make_project(root / str(i), 1, n + 1, busy=1.0))
         wall, res = timed(lambda: build(proj.planner(), SyncExecutor()))
         assert len(res.built) == n + 1 and not res.failed
-        first, warm = (wall - n) / n * 100 if i == 0 else first, (wall - n) / n * 100
+        over.append((wall - n) / n * 100)
+    first, warm = over
     return warm, first
 
 
