@@ -200,8 +200,10 @@ def demo_rows(demo: Path, episodes: int, figures: dict, n_pairs: int = 5) -> lis
     fastest_over = 100 * (td / t2 - 1)
     fastest_over_build = 100 * (bd / b2 - 1)
     # The i-th -j 2 and cluster builds ran next to each other (the order above)
-    pairs = sorted(100 * (c[0] / j[0] - 1) for j, c in zip(runs["j2"], runs["lc"]))
-    pairs_build = sorted(100 * (c[1]["seconds"] / j[1]["seconds"] - 1) for j, c in zip(runs["j2"], runs["lc"]))
+    def pair_pct(seconds) -> list[float]:  # each pair's cluster over -j 2, per cent, sorted
+        return sorted(100 * (seconds(c) / seconds(j) - 1) for j, c in zip(runs["j2"], runs["lc"]))
+
+    pairs, pairs_build = pair_pct(lambda run: run[0]), pair_pct(lambda run: run[1]["seconds"])
     over, over_build = median(pairs), median(pairs_build)
     lo, hi, cover = median_interval(pairs)
     # How full each kept its 2 slots (median of its runs): unlike the times, this does not move

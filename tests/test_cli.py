@@ -1,13 +1,13 @@
-"""doughbuild.cli: every command's and subcommand's --help renders, as written."""
+"""doughbuild.cli: every command's --help renders, as written."""
 
 import pytest
 from typer.main import get_command
 from typer.testing import CliRunner
 
 from doughbuild.cli import app
-from tests.support.helptext import commands, markup_losses
+from tests.support.helptext import markup_losses, walk
 
-COMMANDS = [()] + list(commands(get_command(app)))
+COMMANDS = [path for path, _ in walk(get_command(app))]
 
 
 def test_every_command_is_listed():

@@ -1,27 +1,25 @@
-"""The help strings of a click command tree, for tests that check how --help renders them."""
-
-import click
-
-
-def commands(group: click.Group, prefix: tuple = ()):
-    """Every command path under group: ("review",), ("review", "list"), ..."""
-    for name, cmd in group.commands.items():
-        yield (*prefix, name)
-        if isinstance(cmd, click.Group):
-            yield from commands(cmd, (*prefix, name))
+"""The help strings of a typer app's command tree (typer.main.get_command), for tests that
+check how --help renders them. Typer carries its own copy of click, so groups are told by
+their `commands`, not by click.Group."""
 
 
-def help_strings(cmd: click.Command, name: str = ""):
-    """(where, text) for the command's help and each parameter's, recursively."""
-    yield name or cmd.name, cmd.help or ""
-    for p in cmd.params:
-        yield f"{name} {p.name}", getattr(p, "help", None) or ""
-    if isinstance(cmd, click.Group):
-        for sub, c in cmd.commands.items():
-            yield from help_strings(c, f"{name} {sub}".strip())
+def walk(cmd, path: tuple = ()):
+    """(path, command) for cmd and every command under it: ((), app), (("review",), review), ..."""
+    yield path, cmd
+    for name, sub in (getattr(cmd, "commands", None) or {}).items():
+        yield from walk(sub, (*path, name))
 
 
-def markup_losses(cmd: click.Command) -> list[str]:
+def help_strings(cmd):
+    """(where, text) for each command's help and each of its parameters'."""
+    for path, c in walk(cmd):
+        where = " ".join(path) or c.name
+        yield where, c.help or ""
+        for p in c.params:
+            yield f"{where} {p.name}", getattr(p, "help", None) or ""
+
+
+def markup_losses(cmd) -> list[str]:
     """Help strings that rich markup (typer's --help) would change beyond its escapes: a
     [word] read as a style tag vanishes, an unmatched [/WORD] raises at --help."""
     from rich.errors import MarkupError
