@@ -9,7 +9,7 @@ spawn (Open3D's OpenMP deadlocks in forked children once the parent has used it)
 workers ignore SIGINT (the client handles Ctrl-C once, for everyone) and exit within a
 second of the client's death (a watchdog on the parent pid), so `kill -9` of a build leaves
 no worker behind. Distributed workers of `local-cluster:N` have a short death timeout for
-the same reason."""
+the same reason, and are forked from a forkserver (`forkserver_context`)."""
 
 from __future__ import annotations
 
@@ -48,6 +48,32 @@ LOCAL_CLUSTER_CONFIG = {
     # the cluster's close took 0.6-1.0 s, 5 % of the demo's build
     "distributed.worker.preload": ["doughbuild.workerenv"],
 }
+
+# What the local cluster's forkserver imports once, so that each worker it forks starts with
+# them: spawned, every worker imported distributed and the runner's modules itself (0.4 s of
+# CPU each on the demo's 2 cores, while the client plans). Stage modules are left out: Open3D's
+# OpenMP must not be loaded in a process that forks. "__main__" is the client's main module,
+# which a spawned child would import again (the CLI: 40-50 ms).
+FORKSERVER_PRELOAD = ["__main__", "distributed", "doughbuild.run", "doughbuild.store"]
+
+
+def forkserver_context() -> bool:
+    """Set up the forkserver for the local cluster's workers; False where it cannot be (they are
+    spawned then). The server is started by the first worker's start, after the nanny has put
+    its pre-spawn environment (OMP_NUM_THREADS=1, ...) into this process's own, so numpy loads
+    in the server under the same thread limits as in a spawned worker."""
+    import multiprocessing
+
+    import distributed.utils
+
+    if "forkserver" not in multiprocessing.get_all_start_methods() or \
+            not hasattr(distributed.utils, "_forkserver_preload_set"):
+        return False
+    # dask's own preload for a forkserver imports every optional package (pandas, ...) into
+    # this process first; this one is set instead
+    distributed.utils._forkserver_preload_set = True
+    multiprocessing.get_context("forkserver").set_forkserver_preload(FORKSERVER_PRELOAD)
+    return True
 
 
 class Executor(Protocol):
@@ -203,7 +229,10 @@ class DistributedExecutor:
 
             # The cluster's workers are the build's own, short-lived ones: they get what the
             # process pool's workers get (LOCAL_CLUSTER_CONFIG).
-            with dask.config.set(LOCAL_CLUSTER_CONFIG):
+            config = dict(LOCAL_CLUSTER_CONFIG)
+            if forkserver_context():
+                config["distributed.worker.multiprocessing-method"] = "forkserver"
+            with dask.config.set(config):
                 self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                             dashboard_address=None, death_timeout=WORKER_DEATH_TIMEOUT_S)
             self.client = Client(self.cluster)

@@ -26,6 +26,28 @@ def test_local_cluster_workers_run_without_dasks_profiler_malloc_trim_and_freque
     assert LOCAL_CLUSTER_CONFIG["distributed.scheduler.work-stealing"] is False
 
 
+def _worker_process(_):
+    import sys
+    import threading
+
+    native = len(os.listdir("/proc/self/task")) - threading.active_count()
+    return os.getppid(), native, "doughbuild.store" in sys.modules
+
+
+def test_local_cluster_workers_are_forked_from_a_server_that_loaded_numpy_single_threaded():
+    ex = Starting(lambda: make_executor("local-cluster:2", 2)).get()
+    try:
+        futs = {ex.submit(_worker_process, {"stage": "probe", "key": f"k{i}"}, 0) for i in range(2)}
+        for fut in futs:
+            ex.wait({fut})
+        for parent, native, store in map(ex.result, futs):
+            assert parent != os.getpid()   # a spawned worker's parent is this process (its nanny's)
+            assert native == 0             # threads Python did not start: OpenBLAS's, had it 2 cores
+            assert store                   # the runner's modules came with the fork
+    finally:
+        ex.close()
+
+
 def test_starting_hands_on_what_making_the_executor_raised():
     def fail():
         raise ValueError("no cluster")

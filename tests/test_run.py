@@ -9,6 +9,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from doughbuild.store import Store
 from tests.conftest import write_engine_project
@@ -164,17 +165,20 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def test_kill9_of_the_client_leaves_no_worker_behind(engine_project):
+# The pool's 2 spawned workers and its resource tracker; the cluster's 2 workers, the forkserver
+# they are forked from, and the tracker.
+@pytest.mark.parametrize("scheduler, processes", [("processes", 2), ("local-cluster:2", 4)])
+def test_kill9_of_the_client_leaves_no_worker_behind(engine_project, scheduler, processes):
     engine_project.write_text(engine_project.read_text().replace(
         "inputs: {read: read}", "inputs: {read: read}\n    params: {delay: 2.0}"))
-    proc = cli("build", "-q", "-j", "2", "--scheduler", "processes", "-p", str(engine_project))
+    proc = cli("build", "-q", "-j", "2", "--scheduler", scheduler, "-p", str(engine_project))
     workers: set[int] = set()
-    for _ in range(300):  # the spawned workers and the resource tracker
+    for _ in range(300):
         workers = _children(proc.pid)
-        if len(workers) >= 2:
+        if len(workers) >= processes:
             break
         time.sleep(0.1)
-    assert len(workers) >= 2, "the build started no workers"
+    assert len(workers) >= processes, "the build started no workers"
     time.sleep(1.0)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
