@@ -235,7 +235,8 @@ class DistributedExecutor:
             with dask.config.set(config):
                 self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                             dashboard_address=None, death_timeout=WORKER_DEATH_TIMEOUT_S)
-            self.client = Client(self.cluster)
+            # results fetched from the worker that holds them, not relayed by the scheduler
+            self.client = Client(self.cluster, direct_to_workers=True)
         else:
             try:
                 self.client = Client(address, timeout=f"{CONNECT_TIMEOUT_S}s")
@@ -247,18 +248,33 @@ class DistributedExecutor:
         # all, as the process pool has, the demo's build ran 5 % slower than the pool's; with
         # one per worker, 2.6 %, five alternated runs each; benchmarks/scale.py).
         self.slots = 2 * max(1, sum(self.client.nthreads().values()))
+        # Each unit's result is fetched by the client's event loop as the unit ends, and queued
+        # here: waiting and reading a result then cost the build's thread no round trip to
+        # the loop (with distributed.wait and Future.result, two a unit).
+        from distributed import as_completed
+
+        self._ended = as_completed(with_results=True, raise_errors=False)
+        self._results: dict = {}
 
     def submit(self, fn, task, priority):
-        return self.client.submit(fn, task, key=f"{task['stage']}-{task['key']}", pure=False, retries=2,
-                                  priority=priority)
+        fut = self.client.submit(fn, task, key=f"{task['stage']}-{task['key']}", pure=False, retries=2,
+                                 priority=priority)
+        self._ended.add(fut)
+        return fut
 
     def wait(self, pending):
-        from distributed import wait
-
-        return set(wait(list(pending), return_when="FIRST_COMPLETED").done)
+        while not (done := {f for f in pending if f in self._results}):
+            for fut, result in self._ended.next_batch(block=True):
+                self._results[fut] = result
+        return done
 
     def result(self, fut):
-        return fut.result()
+        result = self._results.pop(fut)
+        if fut.status == "error":  # (type, exception, traceback), as the worker raised it
+            raise result[1].with_traceback(result[2])
+        if isinstance(result, BaseException):  # cancelled
+            raise result
+        return result
 
     def close(self, now=False):
         self.client.close()
