@@ -8,16 +8,19 @@ graph, and a unit's key is known only once its inputs are committed. Process poo
 spawn (Open3D's OpenMP deadlocks in forked children once the parent has used it). Their
 workers ignore SIGINT (the client handles Ctrl-C once, for everyone) and exit within a
 second of the client's death (a watchdog on the parent pid), so `kill -9` of a build leaves
-no worker behind. Distributed workers of `local-cluster:N` have a short death timeout for
-the same reason, and are forked from a forkserver (`forkserver_context`)."""
+no worker behind. The workers of a `local-cluster:N` are forked from a forkserver
+(`forkserver_context`), also leave Ctrl-C to the client (which ends them at once), and have a
+short death timeout."""
 
 from __future__ import annotations
 
 import concurrent.futures as cf
 import os
+import pickle
 import signal
 import threading
 import time
+import uuid
 from typing import Any, Callable, Protocol
 
 from .config import UsageError
@@ -248,28 +251,51 @@ class DistributedExecutor:
         # all, as the process pool has, the demo's build ran 5 % slower than the pool's; with
         # one per worker, 2.6 %, five alternated runs each; benchmarks/scale.py).
         self.slots = 2 * max(1, sum(self.client.nthreads().values()))
-        # Each unit's result is fetched by the client's event loop as the unit ends, and queued
-        # here: waiting and reading a result then cost the build's thread no round trip to
-        # the loop (with distributed.wait and Future.result, two a unit).
+        # A unit's result comes back ahead of its task's end. On the build's own cluster, the
+        # worker sends it as an event (`_sending`), on the streams that carry the task's end
+        # and in order with it: no gather (the client asking the scheduler who holds it, then
+        # fetching it: client CPU 2.0-3.0 ms a task against 2.9-3.9, workers' 1.7-2.6 against
+        # 2.5-3.4, no-op tasks alternated). A tcp:// cluster is shared, and its scheduler keeps
+        # every event: there the client's event loop gathers each result as its unit ends.
+        # Either way, waiting and reading a result cost the build's thread no round trip to
+        # the loop (distributed.wait and Future.result took two a unit).
         from distributed import as_completed
 
-        self._ended = as_completed(with_results=True, raise_errors=False)
+        self._topic = f"doughbuild-results-{uuid.uuid4().hex}" if self.cluster is not None else None
+        self._sent: dict = {}      # the dask key -> the pickled result, as events arrive
+        if self._topic:
+            self.client.subscribe_topic(self._topic, self._arrived)
+        self._ended = as_completed(with_results=self._topic is None, raise_errors=False)
         self._results: dict = {}
 
+    def _arrived(self, event) -> None:
+        """On the client's event loop, inline, before the task's end is handled (one stream, in order)."""
+        msg = event[1]
+        self._sent[msg["key"]] = msg["result"]
+
     def submit(self, fn, task, priority):
-        fut = self.client.submit(fn, task, key=f"{task['stage']}-{task['key']}", pure=False, retries=2,
-                                 priority=priority)
+        key = f"{task['stage']}-{task['key']}"
+        if self._topic:
+            fut = self.client.submit(_sending, fn, task, self._topic, key, key=key, pure=False, retries=2,
+                                     priority=priority)
+        else:
+            fut = self.client.submit(fn, task, key=key, pure=False, retries=2, priority=priority)
         self._ended.add(fut)
         return fut
 
     def wait(self, pending):
         while not (done := {f for f in pending if f in self._results}):
-            for fut, result in self._ended.next_batch(block=True):
+            for item in self._ended.next_batch(block=True):
+                fut, result = (item, _UNSENT) if self._topic else item
                 self._results[fut] = result
         return done
 
     def result(self, fut):
         result = self._results.pop(fut)
+        if result is _UNSENT:
+            sent = self._sent.pop(fut.key, None)
+            # no event: the task failed (result() raises its error) or its worker died after it
+            return pickle.loads(sent) if sent is not None and fut.status == "finished" else fut.result()
         if fut.status == "error":  # (type, exception, traceback), as the worker raised it
             raise result[1].with_traceback(result[2])
         if isinstance(result, BaseException):  # cancelled
@@ -277,9 +303,42 @@ class DistributedExecutor:
         return result
 
     def close(self, now=False):
-        self.client.close()
-        if self.cluster is not None:
-            self.cluster.close()
+        import logging
+
+        quiet = logging.getLogger("distributed")
+        level = quiet.level
+        if now and self.cluster is not None:
+            # Ctrl-C: the build's own workers end now, as the pool's do (a unit's half-staged
+            # artifact is cleared by the next build). Closed politely, a worker that runs a
+            # unit was killed by its nanny only after 4 s, and dask logged each death.
+            quiet.setLevel(logging.CRITICAL)
+            for nanny in list(self.cluster.workers.values()):
+                nanny.close_gracefully()  # not restarted
+                if nanny.pid:
+                    try:
+                        os.kill(nanny.pid, signal.SIGKILL)
+                    except OSError:
+                        pass
+        try:
+            self.client.close()
+            if self.cluster is not None:
+                self.cluster.close()
+        finally:
+            quiet.setLevel(level)
+
+
+_UNSENT = object()
+
+
+def _sending(fn: Callable, task: dict, topic: str, key: str):
+    """On a worker of the build's own cluster: fn(task), its result also sent to the client as
+    an event on `topic` before the task ends (DistributedExecutor). Pickled: an event is
+    msgpack, which would hand lists back as tuples."""
+    from distributed import get_worker
+
+    result = fn(task)
+    get_worker().log_event(topic, {"key": key, "result": pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL)})
+    return result
 
 
 def init_worker(threads: int, parent: int) -> None:

@@ -40,5 +40,11 @@ def exit_quickly() -> None:
 
 def dask_setup(worker) -> None:
     """dask.distributed's preload hook, for local-cluster:N's workers only (the build's own;
-    executors.LOCAL_CLUSTER_CONFIG): a tcp:// cluster's workers are the user's."""
+    executors.LOCAL_CLUSTER_CONFIG): a tcp:// cluster's workers are the user's. Ctrl-C is
+    left to the client, as in the pool's workers: it ends them at once (executors.close)."""
+    import signal
+    import threading
+
     exit_quickly()
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -48,6 +48,42 @@ def test_local_cluster_workers_are_forked_from_a_server_that_loaded_numpy_single
         ex.close()
 
 
+def _unit(task):
+    if task["key"] == "bad":
+        raise ValueError("a task's own error")
+    return {"key": task["key"], "partitions": ["s1", "s2"]}
+
+
+def test_local_cluster_results_arrive_as_events_without_a_gather(monkeypatch):
+    from distributed import Client
+
+    gathered = []
+    real = Client._gather
+
+    async def gather(self, futures, *args, **kwargs):  # every fetch of a result goes through it
+        gathered.extend(f.key for f in futures)
+        return await real(self, futures, *args, **kwargs)
+
+    monkeypatch.setattr(Client, "_gather", gather)
+    ex = Starting(lambda: make_executor("local-cluster:2", 2)).get()
+    try:
+        futs = {ex.submit(_unit, {"stage": "probe", "key": k}, 0): k for k in ("a", "b", "c", "bad")}
+        pending, results = set(futs), {}
+        while pending:
+            for fut in ex.wait(pending):
+                pending.discard(fut)
+                try:
+                    results[futs[fut]] = ex.result(fut)
+                except ValueError as e:
+                    results[futs[fut]] = str(e)
+        assert results == {"a": {"key": "a", "partitions": ["s1", "s2"]}, "b": {"key": "b", "partitions": ["s1", "s2"]},
+                           "c": {"key": "c", "partitions": ["s1", "s2"]}, "bad": "a task's own error"}
+        assert gathered == []   # a failed task's error comes with its end
+        assert not ex._sent
+    finally:
+        ex.close()
+
+
 def test_starting_hands_on_what_making_the_executor_raised():
     def fail():
         raise ValueError("no cluster")

@@ -188,12 +188,13 @@ def test_kill9_of_the_client_leaves_no_worker_behind(engine_project, scheduler, 
     assert not [w for w in workers if _alive(w)], "workers outlived the killed client"
 
 
-def test_ctrl_c_prints_one_line_and_a_rerun_continues(engine_project):
+@pytest.mark.parametrize("scheduler", ["processes", "local-cluster:2"])
+def test_ctrl_c_prints_one_line_and_a_rerun_continues(engine_project, scheduler):
     engine_project.write_text(engine_project.read_text().replace(
         "inputs: {read: read}", "inputs: {read: read}\n    params: {delay: 1.0}"))
     # its own process group, as a terminal's foreground job; and SIGINT at its default, as in a
     # terminal (a shell's background job, e.g. `.ci/run &`, hands its children SIGINT ignored)
-    proc = cli("build", "-q", "-j", "2", "--scheduler", "processes", "-p", str(engine_project),
+    proc = cli("build", "-q", "-j", "2", "--scheduler", scheduler, "-p", str(engine_project),
                start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     log = engine_project.parent / "artifacts" / "store.zarr" / "refs.log"
     for _ in range(600):  # until a few units are committed (the three reads, then states)
@@ -202,8 +203,10 @@ def test_ctrl_c_prints_one_line_and_a_rerun_continues(engine_project):
         time.sleep(0.05)
     assert proc.poll() is None, "the build ended before it could be interrupted"
     os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C reaches the client and its workers
+    t = time.time()
     out, errs = proc.communicate(timeout=60)
     assert proc.returncode == 130, errs
+    assert time.time() - t < 3, "a worker running a unit held the exit up"  # units take 1 s
     lines = [l for l in errs.splitlines() if l.strip()]
     assert len(lines) == 1 and "Traceback" not in errs, errs
     committed = int(lines[0].split("interrupted: ")[1].split()[0])
