@@ -62,9 +62,10 @@ FORKSERVER_PRELOAD = ["__main__", "distributed", "doughbuild.run", "doughbuild.s
 
 def forkserver_context() -> bool:
     """Set up the forkserver for the local cluster's workers; False where it cannot be (they are
-    spawned then). The server is started by the first worker's start, after the nanny has put
-    its pre-spawn environment (OMP_NUM_THREADS=1, ...) into this process's own, so numpy loads
-    in the server under the same thread limits as in a spawned worker."""
+    spawned then). Process-wide: multiprocessing keeps one forkserver a process. The server is
+    started by the first worker's start, after the nanny has put its pre-spawn environment
+    (OMP_NUM_THREADS=1, ...) into this process's own, so numpy loads in the server under the
+    same thread limits as in a spawned worker."""
     import multiprocessing
 
     import distributed.utils
@@ -238,8 +239,7 @@ class DistributedExecutor:
             with dask.config.set(config):
                 self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                             dashboard_address=None, death_timeout=WORKER_DEATH_TIMEOUT_S)
-            # results fetched from the worker that holds them, not relayed by the scheduler
-            self.client = Client(self.cluster, direct_to_workers=True)
+            self.client = Client(self.cluster)
         else:
             try:
                 self.client = Client(address, timeout=f"{CONNECT_TIMEOUT_S}s")
