@@ -34,13 +34,25 @@ def _worker_process(_):
     return os.getppid(), native, "doughbuild.store" in sys.modules
 
 
+def _run_all(ex, fn, keys) -> dict:
+    """fn on the executor once per key, waited for as the runner waits: key -> its result, or
+    the exception it raised."""
+    futs = {ex.submit(fn, {"stage": "probe", "key": k}, 0): k for k in keys}
+    pending, out = set(futs), {}
+    while pending:
+        for fut in ex.wait(pending):
+            pending.discard(fut)
+            try:
+                out[futs[fut]] = ex.result(fut)
+            except Exception as e:
+                out[futs[fut]] = e
+    return out
+
+
 def test_local_cluster_workers_are_forked_from_a_server_that_loaded_numpy_single_threaded():
     ex = Starting(lambda: make_executor("local-cluster:2", 2)).get()
     try:
-        futs = {ex.submit(_worker_process, {"stage": "probe", "key": f"k{i}"}, 0) for i in range(2)}
-        for fut in futs:
-            ex.wait({fut})
-        for parent, native, store in map(ex.result, futs):
+        for parent, native, store in _run_all(ex, _worker_process, ("k0", "k1")).values():
             assert parent != os.getpid()   # a spawned worker's parent is this process (its nanny's)
             assert native == 0             # threads Python did not start: OpenBLAS's, had it 2 cores
             assert store                   # the runner's modules came with the fork
@@ -67,17 +79,11 @@ def test_local_cluster_results_arrive_as_events_without_a_gather(monkeypatch):
     monkeypatch.setattr(Client, "_gather", gather)
     ex = Starting(lambda: make_executor("local-cluster:2", 2)).get()
     try:
-        futs = {ex.submit(_unit, {"stage": "probe", "key": k}, 0): k for k in ("a", "b", "c", "bad")}
-        pending, results = set(futs), {}
-        while pending:
-            for fut in ex.wait(pending):
-                pending.discard(fut)
-                try:
-                    results[futs[fut]] = ex.result(fut)
-                except ValueError as e:
-                    results[futs[fut]] = str(e)
+        results = _run_all(ex, _unit, ("a", "b", "c", "bad"))
+        error = results.pop("bad")
+        assert isinstance(error, ValueError) and str(error) == "a task's own error"
         assert results == {"a": {"key": "a", "partitions": ["s1", "s2"]}, "b": {"key": "b", "partitions": ["s1", "s2"]},
-                           "c": {"key": "c", "partitions": ["s1", "s2"]}, "bad": "a task's own error"}
+                           "c": {"key": "c", "partitions": ["s1", "s2"]}}
         assert gathered == []   # a failed task's error comes with its end
         assert not ex._sent
     finally:
