@@ -769,7 +769,33 @@ def main():
 
     if "COLUMNS" not in os.environ and not sys.stdout.isatty():  # a pipe or CI: help at a readable width
         os.environ["COLUMNS"] = "100"
-    app()
+    try:
+        app()
+    except SystemExit as e:  # typer ends every command so, with its exit code
+        if e.code is None or isinstance(e.code, int):
+            exit_now(e.code or 0)
+        raise
+    exit_now(0)
+
+
+def exit_now(code: int) -> None:
+    """End the command without the interpreter's teardown, once everything is written: the
+    exit hooks run (multiprocessing's, dask's, logging's), the output is flushed, then the
+    process ends. The teardown frees every object of every module one by one; after a
+    local-cluster build (distributed, SciPy, Open3D loaded) it took 0.3-0.4 s of the command,
+    after a process-pool build 0.04-0.06 s. Every write a command makes is complete before
+    it returns (the store's writes are synchronous, its lock released), so nothing is lost:
+    what is skipped is freeing memory the OS takes back anyway."""
+    import atexit
+    import sys
+
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more can reach the reader
+            pass
+    os._exit(code)
 
 
 if __name__ == "__main__":  # python -m doughbuild.cli: run the imported module's app, where cli_review registered

@@ -15,13 +15,15 @@ short death timeout."""
 from __future__ import annotations
 
 import concurrent.futures as cf
+import json
 import os
 import pickle
 import signal
+import sys
 import threading
 import time
 import uuid
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Protocol, Sequence
 
 from .config import UsageError
 
@@ -54,18 +56,30 @@ LOCAL_CLUSTER_CONFIG = {
 
 # What the local cluster's forkserver imports once, so that each worker it forks starts with
 # them: spawned, every worker imported distributed and the runner's modules itself (0.4 s of
-# CPU each on the demo's 2 cores, while the client plans). Stage modules are left out: Open3D's
-# OpenMP must not be loaded in a process that forks. "__main__" is the client's main module,
-# which a spawned child would import again (the CLI: 40-50 ms).
-FORKSERVER_PRELOAD = ["__main__", "distributed", "doughbuild.run", "doughbuild.store"]
+# CPU each on the demo's 2 cores, while the client plans). "__main__" is the client's main
+# module, which a spawned child would import again (the CLI: 40-50 ms). doughbuild.forkserver
+# comes last: it imports the build's stage modules (STAGE_MODULES_VARIABLE) and makes the
+# server itself end quickly.
+FORKSERVER_PRELOAD = ["__main__", "distributed", "doughbuild.run", "doughbuild.store", "doughbuild.forkserver"]
+STAGE_MODULES_VARIABLE = "DOUGHBUILD_FORKSERVER_IMPORTS"  # doughbuild.forkserver reads it
 
 
-def forkserver_context() -> bool:
+def forkserver_context(stage_modules: Sequence[str] = ()) -> bool:
     """Set up the forkserver for the local cluster's workers; False where it cannot be (they are
-    spawned then). Process-wide: multiprocessing keeps one forkserver a process. The server is
-    started by the first worker's start, after the nanny has put its pre-spawn environment
-    (OMP_NUM_THREADS=1, ...) into this process's own, so numpy loads in the server under the
-    same thread limits as in a spawned worker."""
+    spawned then). The server is started by the first worker's start, after the nanny has put
+    its pre-spawn environment (OMP_NUM_THREADS=1, ...) into this process's own, so numpy loads
+    in the server under the same thread limits as in a spawned worker.
+
+    The server also imports `stage_modules` (the stages the build will run), beside the plan,
+    on a core the plan leaves idle: each worker then starts its first unit at once, instead of
+    first importing SciPy, OpenCV, rosbags, ... itself (0.5-0.8 s on the demo), and the
+    imports are paid once instead of once per worker. Importing is safe before a fork where
+    running is not: Open3D's OpenMP breaks in forked children once the parent has *used* it,
+    and the server never calls a stage. The stage modules import Open3D itself only on use.
+
+    Process-wide: multiprocessing keeps one forkserver a process. A running server holds the
+    stage code of the build that started it, perhaps since edited: it is stopped first, and
+    again when the cluster closes (stop_forkserver)."""
     import multiprocessing
 
     import distributed.utils
@@ -76,8 +90,22 @@ def forkserver_context() -> bool:
     # dask's own preload for a forkserver imports every optional package (pandas, ...) into
     # this process first; this one is set instead
     distributed.utils._forkserver_preload_set = True
+    stop_forkserver()
+    # Read by the server as it starts, with this process's sys.path: Python 3.11's forkserver
+    # is handed the path but does not apply it, so the stage packages would not be found
+    os.environ[STAGE_MODULES_VARIABLE] = json.dumps({"path": sys.path, "modules": list(stage_modules)})
     multiprocessing.get_context("forkserver").set_forkserver_preload(FORKSERVER_PRELOAD)
     return True
+
+
+def stop_forkserver() -> None:
+    """Stop this process's forkserver if one runs (its workers, forked already, are not touched):
+    the next one starts afresh, with the stage code then on disk."""
+    from multiprocessing import forkserver
+
+    server = getattr(forkserver, "_forkserver", None)
+    if server is not None and getattr(server, "_forkserver_pid", None) is not None and hasattr(server, "_stop"):
+        server._stop()
 
 
 class Executor(Protocol):
@@ -150,13 +178,15 @@ class Starting:
             self._executor.close()
 
 
-def make_executor(scheduler: str, jobs: int) -> Executor:
+def make_executor(scheduler: str, jobs: int, stage_modules: Sequence[str] = ()) -> Executor:
+    """stage_modules: the modules of the stages the build will run (most likely), which a local
+    cluster's workers start with (forkserver_context); the other executors import on use."""
     kind, n = parse_scheduler(scheduler, jobs)
     if kind == "sync":
         return SyncExecutor()
     if kind in ("threads", "processes"):
         return PoolExecutor(kind, n)
-    return DistributedExecutor(scheduler, kind, n)
+    return DistributedExecutor(scheduler, kind, n, stage_modules)
 
 
 class SyncExecutor:
@@ -224,21 +254,26 @@ class DistributedExecutor:
 
     batches = True
 
-    def __init__(self, address: str, kind: str, workers: int):
+    def __init__(self, address: str, kind: str, workers: int, stage_modules: Sequence[str] = ()):
         from distributed import Client, LocalCluster
 
         self.cluster = None
+        self._forkserver = False
         if kind == "local-cluster":
             import dask
 
             # The cluster's workers are the build's own, short-lived ones: they get what the
             # process pool's workers get (LOCAL_CLUSTER_CONFIG).
             config = dict(LOCAL_CLUSTER_CONFIG)
-            if forkserver_context():
+            if forkserver_context(stage_modules):
                 config["distributed.worker.multiprocessing-method"] = "forkserver"
-            with dask.config.set(config):
-                self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                            dashboard_address=None, death_timeout=WORKER_DEATH_TIMEOUT_S)
+                self._forkserver = True
+            try:
+                with dask.config.set(config):
+                    self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                                dashboard_address=None, death_timeout=WORKER_DEATH_TIMEOUT_S)
+            finally:  # the server has read it (the workers' start started it)
+                os.environ.pop(STAGE_MODULES_VARIABLE, None)
             self.client = Client(self.cluster)
         else:
             try:
@@ -323,6 +358,8 @@ class DistributedExecutor:
             self.client.close()
             if self.cluster is not None:
                 self.cluster.close()
+            if self._forkserver:
+                stop_forkserver()
         finally:
             quiet.setLevel(level)
 

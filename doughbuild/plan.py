@@ -117,11 +117,11 @@ class _StageInfo:
 class Planner:
     def __init__(self, pipeline: Pipeline, store: Store, parts: Partitions,
                  sets: list[str] | None = None, extra_overrides: list[tuple[str, dict, str]] | None = None,
-                 statcache: StatCache | None = None, before_import: Callable[[], None] | None = None):
+                 statcache: StatCache | None = None, before_import: Callable[[list[str]], None] | None = None):
         self.p = pipeline
         # Called once, before the plan first imports a stage's module: its code is new to this
         # store's stat cache, so a build is about to run (project.build_locked starts a slow
-        # executor then, beside the imports)
+        # executor then, beside the imports), with the stages it will most likely run (new_code)
         self.before_import = before_import
         self.store = store
         self.parts = parts
@@ -225,19 +225,36 @@ class Planner:
         the modules of its package that it imports) and the stage API's own sources: while
         those are unchanged, a plan never imports a stage. A stage with an explicit `version:`
         is always described afresh."""
-        key = combine([("function", st.function), ("code", code), ("api", _api_digest())]) if code else None
-        facts = self.statcache.memo.get(key) if key else None
-        if facts is not None and {"inputs", "optional", "model", "valid"} <= facts.keys():
+        key, facts = self._known_facts(st, code)
+        if facts is not None:
             return facts
         if self.before_import is not None:
             hook, self.before_import = self.before_import, None
-            hook()
+            hook(self.new_code())
         desc = self._describe(name, st)
         facts = {"inputs": list(desc.inputs), "optional": sorted(desc.optional),
                  "model": desc.params_model is not None, "valid": {}}
         if key:
             self.statcache.remember(key, facts)
         return facts
+
+    def _known_facts(self, st, code: str | None) -> tuple[str | None, dict | None]:
+        """(the stat cache's key for the stage's facts, the facts if it holds them)."""
+        key = combine([("function", st.function), ("code", code), ("api", _api_digest())]) if code else None
+        facts = self.statcache.memo.get(key) if key else None
+        return key, facts if facts is not None and {"inputs", "optional", "model", "valid"} <= facts.keys() else None
+
+    def new_code(self) -> list[str]:
+        """The stages whose code is new to this store's stat cache (or that have an explicit
+        `version:`), and every stage that reads one, directly or not, in pipeline order: what
+        a build about to run will most likely run."""
+        new: set[str] = set()
+        for name in self.p.order:
+            st = self.p.spec.stages[name]
+            if st.version or self._known_facts(st, code_digest(st.function)[0])[1] is None or \
+                    any(kind == "stage" and ref in new for kind, ref in stage_inputs(st).values()):
+                new.add(name)
+        return [name for name in self.p.order if name in new]
 
     # --- partitions ---------------------------------------------------------------------
     def scopes(self, stage: str) -> tuple[list[Scope], list[Decision]]:

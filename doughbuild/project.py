@@ -62,10 +62,13 @@ class Project:
         return cls(self.pipeline, self.store, self.parts, self.sets, self.extra, self.statcache,
                    before_import=self.before_import)
 
-    def executor(self, scheduler: str, jobs: int):
+    def executor(self, scheduler: str, jobs: int, stages=()):
         """The executor units run on: objects among the sources are fetched into each worker's
-        cache first (sources_s3), and under an S3 lease a lost lease stops the build at once."""
-        ex = make_executor(scheduler, jobs)
+        cache first (sources_s3), and under an S3 lease a lost lease stops the build at once.
+        `stages`: those the build will run, whose modules a local cluster's workers start with."""
+        specs = self.pipeline.spec.stages
+        modules = list(dict.fromkeys(specs[s].function.split(":", 1)[0] for s in stages if s in specs))
+        ex = make_executor(scheduler, jobs, modules)
         if self.parts.objects:
             from .sources_s3 import ObjectSourcesExecutor
 
@@ -130,7 +133,7 @@ def build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, prog
     # starts then, beside those imports; a no-op plan imports nothing and starts nothing.
     starting: list[Starting] = []
     if starts_slowly(scheduler, jobs):
-        proj.before_import = lambda: starting.append(Starting(lambda: proj.executor(scheduler, jobs)))
+        proj.before_import = lambda stages: starting.append(Starting(lambda: proj.executor(scheduler, jobs, stages)))
     try:
         initial = proj.plan(targets, force)
     except BaseException:
@@ -159,7 +162,7 @@ def build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, prog
             s.discard()
         res = BuildResult(fresh=len(fresh), skipped=blocked, seconds=time.time() - started)
     else:
-        executor = starting[0].get() if starting else proj.executor(scheduler, jobs)
+        executor = starting[0].get() if starting else proj.executor(scheduler, jobs, list(totals))
         interrupted = False
         reporter = Reporter()
         try:

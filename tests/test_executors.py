@@ -34,10 +34,10 @@ def _worker_process(_):
     return os.getppid(), native, "doughbuild.store" in sys.modules
 
 
-def _run_all(ex, fn, keys) -> dict:
+def _run_all(ex, fn, keys, **task) -> dict:
     """fn on the executor once per key, waited for as the runner waits: key -> its result, or
     the exception it raised."""
-    futs = {ex.submit(fn, {"stage": "probe", "key": k}, 0): k for k in keys}
+    futs = {ex.submit(fn, {"stage": "probe", "key": k, **task}, 0): k for k in keys}
     pending, out = set(futs), {}
     while pending:
         for fut in ex.wait(pending):
@@ -102,3 +102,56 @@ def test_starting_hands_on_what_making_the_executor_raised():
     else:
         raise AssertionError("get() did not raise")
     s.discard()  # nothing was made: nothing to close
+
+
+def _stage_module(root, name: str, answer: str, extra: str = "") -> None:
+    """A stage module that notes the pid of every process that imports it."""
+    (root / f"{name}.py").write_text(
+        "import os\n"
+        f"with open({str(root / (name + '.imports'))!r}, 'a') as f:\n"
+        "    f.write(f'{os.getpid()}\\n')\n"
+        f"{extra}\n"
+        "def unit(task):\n"
+        f"    return os.getpid(), os.getppid(), {answer!r}\n")
+
+
+def _in_module(task):
+    import importlib
+
+    return importlib.import_module(task["module"]).unit(task)
+
+
+def test_local_cluster_workers_start_with_the_builds_stage_modules_and_never_a_stale_copy(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    _stage_module(tmp_path, "fs_stage_a", "first")
+    ex = Starting(lambda: make_executor("local-cluster:2", 2, ["fs_stage_a"])).get()
+    try:
+        results = _run_all(ex, _in_module, ("k0", "k1"), module="fs_stage_a")
+    finally:
+        ex.close()
+    imported = (tmp_path / "fs_stage_a.imports").read_text().split()
+    assert len(imported) == 1               # once, by the server: not by each worker
+    for pid, parent, answer in results.values():
+        assert answer == "first" and str(parent) == imported[0] and str(pid) not in imported
+    # The module is edited: the next cluster's workers run the new code, not the server's copy
+    _stage_module(tmp_path, "fs_stage_a", "second")
+    ex = Starting(lambda: make_executor("local-cluster:2", 2, ["fs_stage_a"])).get()
+    try:
+        answers = {answer for _, _, answer in _run_all(ex, _in_module, ("k0", "k1"), module="fs_stage_a").values()}
+    finally:
+        ex.close()
+    assert answers == {"second"}
+    assert "fs_stage_a" not in sys.modules   # this process (the client) never imported it
+
+
+def test_a_stage_module_that_cannot_import_is_left_to_its_unit(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(tmp_path))
+    _stage_module(tmp_path, "fs_stage_bad", "never", extra="raise RuntimeError('broken at import')")
+    ex = Starting(lambda: make_executor("local-cluster:2", 2, ["fs_stage_bad", "no_such_module_here"])).get()
+    try:
+        error = _run_all(ex, _in_module, ("k0",), module="fs_stage_bad")["k0"]
+    finally:
+        ex.close()
+    assert isinstance(error, RuntimeError) and str(error) == "broken at import"   # the unit's own error

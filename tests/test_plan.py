@@ -262,3 +262,41 @@ def test_the_fresh_units_fast_path_decides_exactly_as_decide(engine_project, mon
     run(engine_project)  # every unit fresh: each stage's readers also skip looking its units up
     fast, decided = fast_and_decided()
     assert fast == decided and {status for _, _, status, *_ in fast} == {"fresh"}
+
+
+def test_the_plan_says_which_stages_have_new_code_before_it_imports_one(tmp_path):
+    """before_import is handed the stages new to the store and every stage that reads one: the
+    modules a local cluster's workers start with."""
+    import sys
+
+    from doughbuild.stageapi import code_digest, describe
+
+    (tmp_path / "rec" / "s1" / "e1").mkdir(parents=True)
+    (tmp_path / "rec" / "s1" / "e1" / "a.bin").write_bytes(b"x")
+    for name in ("newcode_one", "newcode_two", "newcode_three"):
+        (tmp_path / f"{name}.py").write_text(
+            "import numpy as np\n\ndef count(files: list):\n    return {'n': np.array(len(files))}\n\n"
+            "def double(up: dict):\n    return {'n': up['n'] * 2}\n")
+    p = tmp_path / "pipeline.yaml"
+    p.write_text(f"pythonpath: [{tmp_path}]\nsources:\n  rec: {{glob: 'rec/{{session}}/{{episode}}/*.bin'}}\n"
+                 "stages:\n"
+                 "  a: {function: 'newcode_one:count', partition: episode, inputs: {files: source.rec}}\n"
+                 "  b: {function: 'newcode_two:double', partition: episode, inputs: {up: a}}\n"
+                 "  c: {function: 'newcode_one:count', partition: episode, inputs: {files: source.rec}}\n"
+                 "  d: {function: 'newcode_three:double', partition: episode, inputs: {up: b}}\n")
+
+    def hooked() -> list:
+        calls: list = []
+        proj = Project(p)
+        proj.before_import = calls.append
+        proj.planner()
+        return calls
+
+    assert hooked() == [["a", "b", "c", "d"]]   # a new store: everything
+    run(p)
+    assert hooked() == []                        # nothing new: nothing imported, no hook
+    (tmp_path / "newcode_two.py").write_text((tmp_path / "newcode_two.py").read_text() + "# edited\n")
+    describe.cache_clear()
+    code_digest.cache_clear()
+    sys.modules.pop("newcode_two", None)
+    assert hooked() == [["b", "d"]]              # the edited stage and what reads it, not a or c

@@ -17,8 +17,8 @@ def test_a_slow_executor_starts_during_a_cold_plan_and_not_for_a_no_op(tmp_path,
         def close(self, now=False):
             closed.append(threading.current_thread().name)
 
-    def executor(self, scheduler, jobs):
-        made.append(threading.current_thread().name)
+    def executor(self, scheduler, jobs, stages=()):
+        made.append((threading.current_thread().name, list(stages)))
         return Counting()
 
     monkeypatch.setattr(project, "starts_slowly", lambda scheduler, jobs: True)
@@ -26,11 +26,16 @@ def test_a_slow_executor_starts_during_a_cold_plan_and_not_for_a_no_op(tmp_path,
     path = write_engine_project(tmp_path)
     res, _ = build_locked(Project(path), 2, "local-cluster:2", show_plan=False, progress=False)
     assert res.built and not res.failed
-    # made in the background thread while the plan imported the stages, and closed after the build
-    assert made == ["doughbuild-executor"] and len(closed) == 1
+    # made in the background thread while the plan imported the stages (all of them new to this
+    # store: the modules its workers start with), and closed after the build
+    assert made == [("doughbuild-executor", ["read", "per_state", "quantize", "gather"])] and len(closed) == 1
     res, _ = build_locked(Project(path), 2, "local-cluster:2", show_plan=False, progress=False)
     assert not res.built and res.fresh  # a no-op: its plan imported nothing, so nothing started
     assert len(made) == 1
+    # known code, a changed parameter: made after the plan, for the stages it found stale
+    res, _ = build_locked(Project(path, None, ["quantize.factor=3"]), 2, "local-cluster:2", show_plan=False,
+                          progress=False)
+    assert res.built and made[1] == ("MainThread", ["quantize", "gather"])
 
 
 def test_an_executor_started_for_nothing_is_closed(tmp_path, monkeypatch):
@@ -45,6 +50,6 @@ def test_an_executor_started_for_nothing_is_closed(tmp_path, monkeypatch):
     build_locked(Project(path), 1, "sync", show_plan=False, progress=False)
     (path.parent / "artifacts" / "store.zarr" / "statcache.json").unlink()
     monkeypatch.setattr(project, "starts_slowly", lambda scheduler, jobs: True)
-    monkeypatch.setattr(Project, "executor", lambda self, scheduler, jobs: Counting())
+    monkeypatch.setattr(Project, "executor", lambda self, scheduler, jobs, stages=(): Counting())
     res, _ = build_locked(Project(path), 2, "local-cluster:2", show_plan=False, progress=False)
     assert not res.built and closed == [False]
