@@ -781,11 +781,10 @@ def main():
 def exit_now(code: int) -> None:
     """End the command without the interpreter's teardown, once everything is written: the
     exit hooks run (multiprocessing's, dask's, logging's), the output is flushed, then the
-    process ends. The teardown frees every object of every module one by one; after a
-    local-cluster build (distributed, SciPy, Open3D loaded) it took 0.3-0.4 s of the command,
-    after a process-pool build 0.04-0.06 s. Every write a command makes is complete before
-    it returns (the store's writes are synchronous, its lock released), so nothing is lost:
-    what is skipped is freeing memory the OS takes back anyway."""
+    process ends. The teardown frees every object of every module one by one: after the
+    demo's build 0.02-0.05 s (more with distributed loaded). Every write a command makes is
+    complete before it returns (the store's writes are synchronous, its lock released), so
+    nothing is lost: what is skipped is freeing memory the OS takes back anyway."""
     import atexit
     import sys
 

@@ -2,10 +2,10 @@
 else: the server imports the build's stage modules, and ends without the interpreter's
 teardown once the client has gone.
 
-Stage modules: named by the client in DOUGHBUILD_FORKSERVER_IMPORTS (with its sys.path, which
-Python 3.11's forkserver does not apply itself), so that every worker
-forked from here starts with them (executors.forkserver_context). One that fails to import is
-left out: the worker that runs its unit imports it again and reports the error with that unit.
+Stage modules: named by the client in DOUGHBUILD_FORKSERVER_IMPORTS, with its sys.path (which
+Python 3.11's forkserver is handed but does not apply), so that every worker forked from here
+starts with them (executors.forkserver_context). One that fails to import is left out: the
+worker that runs its unit imports it again and reports the error with that unit.
 A module that starts threads as it is imported would make a forked worker inherit a copy of
 their locks and not the threads: said on stderr, naming the modules, as the server starts.
 

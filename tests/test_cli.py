@@ -1,5 +1,7 @@
 """doughbuild.cli: every command's --help renders, as written."""
 
+import json
+
 import pytest
 from typer.main import get_command
 from typer.testing import CliRunner
@@ -27,3 +29,20 @@ def test_help_text_survives_rich_markup():
     assert markup_losses(get_command(app)) == []
     r = CliRunner().invoke(app, ["why", "--help"], env={"COLUMNS": "200"})
     assert "EPISODE[/STATE] [STAGE]" in r.output
+
+
+def test_the_command_ends_without_teardown_but_after_its_exit_hooks_and_output(tmp_path):
+    """cli.exit_now: exit hooks run, all output reaches a pipe, and the exit code is typer's."""
+    import subprocess
+    import sys
+
+    code = ("import atexit, sys\natexit.register(lambda: print('hook ran', flush=True))\n"
+            "from doughbuild.cli import main\nsys.argv = ['doughbuild', *sys.argv[1:]]\nmain()\n")
+    out = subprocess.run([sys.executable, "-c", code, "schema", "-p", str(tmp_path / "none.yaml")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0
+    schema, _, rest = out.stdout.rpartition("}")
+    assert json.loads(schema + "}")["type"] == "object" and rest.strip() == "hook ran"
+    out = subprocess.run([sys.executable, "-c", code, "build", "--jobs", "0", "-p", str(tmp_path / "none.yaml")],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "Traceback" not in out.stderr and "hook ran" in out.stdout
