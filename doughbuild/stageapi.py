@@ -45,13 +45,15 @@ class StageFunction:
 
 
 def import_function(ref: str) -> typing.Callable:
-    if ":" not in ref:
+    mod_name, _, fn_name = ref.partition(":")
+    if not mod_name or not fn_name:
         raise StageLoadError(f"'{ref}' is not 'module:function'")
-    mod_name, fn_name = ref.split(":", 1)
     try:
         mod = importlib.import_module(mod_name)
     except ImportError as e:
         raise StageLoadError(f"cannot import module '{mod_name}': {e}") from None
+    except Exception as e:  # a module that fails as it runs, or a name importlib refuses ('.x')
+        raise StageLoadError(f"cannot import module '{mod_name}': {type(e).__name__}: {e}") from None
     fn = getattr(mod, fn_name, None)
     if fn is None or not callable(fn):
         names = [n for n, v in vars(mod).items() if inspect.isfunction(v) and v.__module__ == mod.__name__]

@@ -108,3 +108,17 @@ def test_digest_imports_nothing(pkg):
     (heavy / "lazy.py").write_text("L = 2\n")
     stageapi.code_digest.cache_clear()
     assert stageapi.code_digest("mypkg.stage2:run")[0] != d0
+
+
+def test_a_function_reference_that_names_no_module_or_a_failing_one_is_a_load_error(tmp_path, monkeypatch):
+    import pytest
+
+    from doughbuild.stageapi import StageLoadError, import_function
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    (tmp_path / "raises_at_import_mod.py").write_text("raise RuntimeError('no calibration table')\n")
+    for ref, said in ((":", "is not 'module:function'"), ("mod:", "is not 'module:function'"),
+                      (":fn", "is not 'module:function'"), (".rel:fn", "cannot import module '.rel'"),
+                      ("raises_at_import_mod:fn", "RuntimeError: no calibration table")):
+        with pytest.raises(StageLoadError, match=said.replace(".", r"\.").replace("(", r"\(")):
+            import_function(ref)
