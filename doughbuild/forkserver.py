@@ -15,13 +15,14 @@ stderr (its workers write there) for that long, so whoever reads the command's o
 `$(...)`, CI) waited for it. The workers it forks end by os._exit already (multiprocessing's
 forkserver), so this hook runs in the server alone."""
 
-import atexit
 import importlib
 import json
 import os
 import sys
 
-atexit.register(os._exit, 0)
+from doughbuild.workerenv import exit_quickly
+
+exit_quickly()
 
 
 def _threads() -> int:

@@ -27,7 +27,8 @@ def limit_threads(threads: int) -> None:
 
 
 def exit_quickly() -> None:
-    """End this worker process, when it exits, without the interpreter's shutdown: with
+    """End this worker process (or the local cluster's forkserver, doughbuild.forkserver),
+    when it exits, without the interpreter's shutdown: with
     Open3D, SciPy and OpenCV loaded, that shutdown kept every build's close waiting 0.6-0.9 s
     (benchmarks/scale.py). Exit hooks run last-registered first: hooks the stage libraries
     register later still run, the ones registered before this (multiprocessing's, dask's)
