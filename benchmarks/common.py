@@ -128,6 +128,34 @@ def timed(fn: Callable[[], Any]) -> tuple[float, Any]:
     return time.perf_counter() - t, result
 
 
+def noop_timings(p: Path, repeats: int, *fns: Callable[[], Any]) -> list[Timing]:
+    """The whole no-op `doughbuild build -q --json` of pipeline `p` both ways, alternated with
+    `fns`: answered by the no-op stamp (doughbuild/noop.py; what a build after a no-op build
+    does), and planned in full (the stamp file removed first: what the first no-op after a
+    build does, and what `status` or a build with targets pays). The stamp is kept first: a
+    store that changed within noop.MARGIN_S keeps none, so that long is waited out. Each
+    result is the command's JSON; the stamped one is checked to have used the stamp."""
+    from doughbuild import noop
+
+    store = p.parent / "artifacts" / "store.zarr"
+    time.sleep(noop.MARGIN_S + 0.2)
+    doughbuild("build", "-q", "-p", p)
+    if not (store / noop.FILE).exists():
+        raise SystemExit(f"a no-op build of {p} kept no stamp in {store / noop.FILE}")
+
+    def stamped():
+        return json_output(doughbuild("build", "-q", "--json", "-p", p))
+
+    def planned():
+        (store / noop.FILE).unlink(missing_ok=True)
+        return json_output(doughbuild("build", "-q", "--json", "-p", p))  # and keeps the stamp again
+
+    out = timings(repeats, stamped, planned, *fns)
+    if not (out[0].result["stamped"] and not out[1].result["stamped"] and out[0].result["built"] == 0):
+        raise SystemExit(f"no-op builds of {p}: stamped {out[0].result}, planned {out[1].result}")
+    return out
+
+
 def timings(repeats: int, *fns: Callable[[], Any]) -> list[Timing]:
     """`repeats` rounds, each calling every one of `fns` in turn: on a shared machine the fastest
     run is the one least disturbed by other work, and alternating gives each the same chances."""

@@ -19,7 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import REPO, doughbuild, make_project, timed, timings  # noqa: E402
+from benchmarks.common import REPO, make_project, noop_timings, timed  # noqa: E402
 from doughbuild.cli import Project  # noqa: E402
 from doughbuild.executors import SyncExecutor, make_executor  # noqa: E402
 from doughbuild.run import build  # noqa: E402
@@ -36,12 +36,12 @@ def fresh_bytecode() -> None:
         compileall.compile_dir(REPO / package, quiet=1)
 
 
-def noop_seconds(p: Path, repeats: int = 3) -> tuple[float, float]:
-    """(in-process plan of a fresh build, whole `doughbuild build` command) best of N."""
-    plan, cli = timings(repeats, lambda: Project(p).planner().plan(),
-                        lambda: doughbuild("build", "-q", "--json", "-p", p))
+def noop_seconds(p: Path, repeats: int = 3) -> tuple[float, float, float]:
+    """(in-process plan of a fresh build, whole `doughbuild build` command answered by the
+    no-op stamp, the same command planned in full) best of N."""
+    cli, planned, plan = noop_timings(p, repeats, lambda: Project(p).planner().plan())
     assert all(d.status == "fresh" for d in plan.result)
-    return plan.best, cli.best
+    return plan.best, cli.best, planned.best
 
 
 def runner_overhead(root: Path, n: int = 6) -> tuple[float, float]:
@@ -86,12 +86,13 @@ def main() -> None:
     cold, res = timed(cold_build)
     assert not res.failed and len(res.built) == units
 
-    plan_s, cli_s = noop_seconds(p)
+    plan_s, cli_s, planned_s = noop_seconds(p)
     print(f"units: {args.episodes} episodes x {args.stages} stages = {units}")
     print(f"cold build ({args.jobs} jobs): {cold:.1f} s, {cold / units * 1e3:.2f} ms/unit (zarr write included)")
     print(f"no-op plan in process: {plan_s:.3f} s  ({plan_s / units * 1e6:.1f} us per unit)")
     print(f"no-op `doughbuild build` command (incl. interpreter start + imports): {cli_s:.3f} s  "
-          f"target <= 0.5 s: {'PASS' if plan_s <= 0.5 else 'FAIL'} (in-process)")
+          f"target <= 0.5 s: {'PASS' if plan_s <= 0.5 else 'FAIL'} (in-process); planned in full (no stamp) "
+          f"{planned_s:.3f} s")
     for tool, s in (("GNU make (mtimes only)", 0.04), ("Snakemake 9.27 dry-run", 6.4), ("DVC 3.67 status", 49.9)):
         print(f"  vs {tool:<24} {s:6.2f} s  ratio ours/theirs = {cli_s / s:.2f}")
 
@@ -99,7 +100,7 @@ def main() -> None:
     print(f"runner overhead: 6 units of a 1 s stage: {over:.2f} % (target <= 2 %: {'PASS' if over <= 2 else 'FAIL'}; "
           f"{first:.2f} % for the process's first build, its one-off imports included)")
     print(json.dumps({"units": units, "cold_s": round(cold, 2), "noop_plan_s": round(plan_s, 3),
-                      "noop_cli_s": round(cli_s, 3), "plan_us_per_unit": round(plan_s / units * 1e6, 1),
+                      "noop_cli_s": round(cli_s, 3), "noop_cli_planned_s": round(planned_s, 3), "plan_us_per_unit": round(plan_s / units * 1e6, 1),
                       "runner_overhead_pct": round(over, 2),
                       "runner_overhead_first_pct": round(first, 2)}))
 

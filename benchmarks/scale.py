@@ -58,8 +58,8 @@ from statistics import median
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import (ONE_THREAD, REPO, doughbuild, json_output, make_project,  # noqa: E402
-                               simulate_unless_recorded, timed, timings)
+from benchmarks.common import (ONE_THREAD, REPO, doughbuild, json_output, make_project, noop_timings,  # noqa: E402
+                               simulate_unless_recorded, timed)
 from benchmarks.engine import fresh_bytecode, runner_overhead  # noqa: E402
 
 
@@ -256,16 +256,21 @@ def engine_rows(work: Path, episodes: int, figures: dict) -> list[Row]:
     lc = load()
     assert r["built"] == units and not r["failed"], r
     per_unit = 1000 * t / units
-    (noop,) = timings(5, lambda: doughbuild("build", "-q", "--json", "-p", p))
+    noop, planned = noop_timings(p, 5)
     ln = load()
     print(f"{units} cheap units: cold `build -j 2` {t:.1f} s ({per_unit:.2f} ms/unit, load {lc:.1f}); "
-          f"warm no-op build best {noop.best:.3f} s, worst {noop.worst:.3f} s of 5 (load {ln:.1f})")
+          f"warm no-op build best {noop.best:.3f} s, worst {noop.worst:.3f} s of 5; planned in full "
+          f"{planned.best:.3f} s, worst {planned.worst:.3f} s (load {ln:.1f})")
     figures.update(engine_units=units, engine_cold_s=round(t, 1), engine_ms_per_unit=round(per_unit, 2),
-                   engine_noop_s=round(noop.best, 3), engine_noop_worst_s=round(noop.worst, 3))
+                   engine_noop_s=round(noop.best, 3), engine_noop_worst_s=round(noop.worst, 3),
+                   engine_noop_planned_s=round(planned.best, 3), engine_noop_planned_worst_s=round(planned.worst, 3))
     return [Row(f"cold build, {units:,} cheap units, per unit", per_unit, f"{per_unit:.2f} ms", 3, 1, False,
                 f"whole `build -j 2` {t:.1f} s, 2 processes", lc),
             Row(f"whole no-op `build`, {episodes:,} episodes x 12 stages", noop.best, f"{noop.best:.3f} s", 0.25,
-                0.15, False, f"best of 5 (worst {noop.worst:.3f} s), interpreter start-up included", ln)]
+                0.15, False, f"best of 5 (worst {noop.worst:.3f} s), interpreter start-up included; the no-op "
+                "stamp answers", ln),
+            Row("the same, planned in full (the first no-op after a build)", planned.best, f"{planned.best:.3f} s",
+                0.25, 0.15, False, f"best of 5 (worst {planned.worst:.3f} s)", ln)]
 
 
 def scale_rows(work: Path, episodes: int, figures: dict) -> list[Row]:
@@ -279,16 +284,19 @@ def scale_rows(work: Path, episodes: int, figures: dict) -> list[Row]:
     what = "checked (reused)" if reuse and r["built"] == 0 else "built cold"
     print(f"scale: {units} units {what} in {t:.0f} s ({1000 * t / units:.1f} ms/unit with 2 processes)")
     assert r["fresh"] + r["built"] == units, r
-    noop, status, grid = timings(3, lambda: doughbuild("build", "-q", "--json", "-p", p),
-                                 lambda: doughbuild("status", "--json", "-p", p), lambda: doughbuild("status", "-p", p))
+    noop, planned, status, grid = noop_timings(p, 3, lambda: doughbuild("status", "--json", "-p", p),
+                                               lambda: doughbuild("status", "-p", p))
     ld = load()
-    print(f"{units} units: warm no-op build {noop.best:.2f} s (worst of 3 {noop.worst:.2f}); status --json "
-          f"{status.best:.2f} s ({status.worst:.2f}); status grid {grid.best:.2f} s ({grid.worst:.2f}); "
-          f"all include interpreter start-up (load {ld:.1f})")
+    print(f"{units} units: warm no-op build {noop.best:.2f} s (worst of 3 {noop.worst:.2f}); planned in full "
+          f"{planned.best:.2f} s ({planned.worst:.2f}); status --json {status.best:.2f} s ({status.worst:.2f}); "
+          f"status grid {grid.best:.2f} s ({grid.worst:.2f}); all include interpreter start-up (load {ld:.1f})")
     figures.update(scale_units=units, scale_cold_s=round(t, 1) if what == "built cold" else None,
-                   noop_s=round(noop.best, 2), status_s=round(status.best, 2), status_grid_s=round(grid.best, 2))
+                   noop_s=round(noop.best, 2), noop_planned_s=round(planned.best, 2), status_s=round(status.best, 2),
+                   status_grid_s=round(grid.best, 2))
     return [Row(f"whole no-op `build`, {episodes:,} episodes x 12 stages", noop.best, f"{noop.best:.2f} s", 1.2, 1.0,
-                False, f"best of 3 (worst {noop.worst:.2f} s); status --json {status.best:.2f} s, grid "
+                False, f"best of 3 (worst {noop.worst:.2f} s); the no-op stamp answers", ld),
+            Row("the same, planned in full (the first no-op after a build)", planned.best, f"{planned.best:.2f} s",
+                1.2, 1.0, False, f"best of 3 (worst {planned.worst:.2f} s); status --json {status.best:.2f} s, grid "
                 f"{grid.best:.2f} s", ld)]
 
 

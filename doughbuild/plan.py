@@ -768,15 +768,14 @@ def _first_line(s: str | None) -> str:
     return (s or "").strip().splitlines()[0] if s else "(no message)"
 
 
-def render_plan(decisions, order: list[str] | None = None, restorable=None) -> list[str]:
+def render_plan(decisions, order: list[str] | None = None, restorable=None, fresh: int = 0) -> list[str]:
     """The plan, cause first: each own reason (a parameter, code, source, missing unit) with
     the units it makes rebuild per stage in pipeline order, then what may rebuild below them
     (or be cut off), and what a failure blocks; `restorable(d)` says which stale units the
-    run cache holds already."""
+    run cache holds already. `fresh`: units known fresh without a decision (a no-op stamp)."""
     rank = {s: i for i, s in enumerate(order or [])}
     causes: dict[tuple[str, str], Counter] = {}
     downstream, blocked, restore = Counter(), {}, Counter()
-    fresh = 0
     for d in decisions:
         r = d.reason
         if d.status == "fresh":

@@ -10,6 +10,7 @@ from pathlib import Path
 from .config import UsageError, load
 from .keys import StatCache
 from .lock import Lease, LockBusy
+from .noop import Stamp
 from .partitions import discover
 from .plan import Planner, render_plan
 from .executors import Starting, make_executor, starts_slowly
@@ -44,11 +45,11 @@ class Project:
 
         return parse(texts, self.pipeline, self.parts.episodes) if texts else None
 
-    def plan(self, targets=None, force=None) -> list:
+    def plan(self, targets=None, force=None, planner: Planner | None = None) -> list:
         """The plan, or the part of it the targets (and forced units) need."""
         from .targets import closure
 
-        planner = self.planner()
+        planner = planner or self.planner()
         decisions = planner.plan()
         wanted = list(targets or []) + list(force or [])
         return closure(planner, decisions, wanted) if wanted else decisions
@@ -135,7 +136,12 @@ def build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, prog
     if starts_slowly(scheduler, jobs):
         proj.before_import = lambda stages: starting.append(Starting(lambda: proj.executor(scheduler, jobs, stages)))
     try:
-        initial = proj.plan(targets, force)
+        planner = proj.planner()
+        # A whole build whose every input is as it was when a plan last found all fresh is a
+        # no-op without reading the refs or deciding a unit (noop.py).
+        stamp = Stamp.of(planner, proj.sets, proj.extra) if not targets and not force else None
+        known = stamp.fresh() if stamp is not None else None
+        initial = [] if known is not None else proj.plan(targets, force, planner)
     except BaseException:
         for s in starting:
             s.discard()
@@ -155,12 +161,16 @@ def build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, prog
                 waited.add((d.stage, d.partition))
     if force:  # forced units run although the plan calls them fresh
         totals.update(d.stage for d in fresh if any(t.matches(d.stage, d.scope) for t in force))
+    fresh_known = sum(known.values()) if known is not None else 0
+    if known is None and stamp is not None and initial and len(fresh) == len(initial):
+        stamp.keep(Counter(d.stage for d in initial))
     if show_plan:
-        say("\n".join(render_plan(initial, proj.pipeline.order)))
+        say("\n".join(render_plan(initial, proj.pipeline.order, fresh=fresh_known)))
     if not totals:  # nothing stale: the plan already is the result
         for s in starting:
             s.discard()
-        res = BuildResult(fresh=len(fresh), skipped=blocked, seconds=time.time() - started)
+        res = BuildResult(fresh=len(fresh) + fresh_known, skipped=blocked, seconds=time.time() - started,
+                          stamped=known is not None)
     else:
         executor = starting[0].get() if starting else proj.executor(scheduler, jobs, list(totals))
         interrupted = False

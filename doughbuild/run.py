@@ -249,6 +249,7 @@ class BuildResult:
     fresh: int = 0
     seconds: float = 0.0
     unit_seconds: float = 0.0   # the units' own time, summed: over seconds × workers, how full the slots were
+    stamped: bool = False       # a no-op answered by the no-op stamp (noop.py), without a plan
 
     @property
     def committed(self) -> int:
@@ -257,7 +258,7 @@ class BuildResult:
     def to_json(self) -> dict:
         return {"built": len(self.built), "restored": len(self.restored), "failed": len(self.failed),
                 "skipped": len(self.skipped), "fresh": self.fresh, "seconds": round(self.seconds, 3),
-                "unit_seconds": round(self.unit_seconds, 3),
+                "unit_seconds": round(self.unit_seconds, 3), "stamped": self.stamped,
                 "failures": [{"stage": d.stage, "partition": d.partition, "error": err} for d, err in self.failed]}
 
 

@@ -195,11 +195,12 @@ class Store:
 
     def __init__(self, root: str | Path, create: bool = True, load_logs: bool = True):
         self.root, self.artifacts, self.log = _open(str(root), create)
-        self.refs: dict[tuple[str, str], Ref] = {}
-        self.tables: dict[str, Any] = {}
+        # The logs are read on first use of .refs or .tables: a no-op build that its stamp
+        # answers (noop.py) never reads them. Workers only read and write artifacts; they
+        # never need the logs (load_logs=False: both start empty and stay so).
+        self._refs: dict[tuple[str, str], Ref] | None = None if load_logs else {}
+        self._tables: dict[str, Any] | None = None if load_logs else {}
         self._loaded_stamp: object = None
-        if load_logs:  # workers only read and write artifacts; they never need the logs
-            self.reload()
 
     @classmethod
     def memory(cls, name: str | None = None, **kw) -> Store:
@@ -275,16 +276,41 @@ class Store:
     snapshot_path = property(lambda self: self.log.snapshot_path)
 
     # --- logs -----------------------------------------------------------------------------
+    @property
+    def refs(self) -> dict[tuple[str, str], Ref]:
+        if self._refs is None:
+            self.reload()
+        return self._refs
+
+    @refs.setter
+    def refs(self, value: dict[tuple[str, str], Ref]) -> None:
+        self._refs = value
+
+    @property
+    def tables(self) -> dict[str, Any]:
+        if self._tables is None:
+            self.reload()
+        return self._tables
+
+    @tables.setter
+    def tables(self, value: dict[str, Any]) -> None:
+        self._tables = value
+
+    @property
+    def logs_loaded(self) -> bool:
+        return self._refs is not None
+
     def reload_if_changed(self) -> None:
-        """Re-read the logs only if another process appended to them since we read them."""
-        if self.log.stamp() != self._loaded_stamp:
+        """Re-read the logs only if another process appended to them since we read them (logs
+        not read yet are read as they are on first use)."""
+        if self._refs is not None and self.log.stamp() != self._loaded_stamp:
             self.reload()
 
     @gc_paused
     def reload(self) -> None:
         self._loaded_stamp = self.log.stamp()
-        self.refs = self.log.load_refs()
-        self.tables = self.log.load_tables()
+        self._refs = self.log.load_refs()
+        self._tables = self.log.load_tables()
 
     def commit_ref(self, ref: Ref) -> None:
         ref.time = ref.time or time.time()

@@ -154,8 +154,8 @@ def test_refs_snapshot_covers_a_prefix_of_the_log_and_the_tail_is_still_read(tmp
     for i in range(30):
         s.commit_ref(Ref(stage="a", partition=f"e{i % 20}", key=f"k{i}", status="ok", digest=f"d{i}",
                          inputs={"x": "y"}, partitions=["0", "1"] if i % 3 else None))
-    first = Store(tmp_path / "s.zarr")  # parses 30 lines, so it writes the snapshot
-    assert s.snapshot_path.exists() and _refs(first) == _refs(s)
+    first = _refs(Store(tmp_path / "s.zarr"))  # parses 30 lines, so it writes the snapshot
+    assert s.snapshot_path.exists() and first == _refs(s)
     s.commit_ref(Ref(stage="a", partition="e3", key="newer", status="failed", error="boom"))
     second = Store(tmp_path / "s.zarr")  # snapshot plus one line of tail
     assert second.refs[("a", "e3")].key == "newer" and _refs(second) == _refs(s)
@@ -176,7 +176,7 @@ def test_a_damaged_refs_snapshot_is_ignored(tmp_path, monkeypatch):
     s = Store(tmp_path / "s.zarr")
     for i in range(5):
         s.commit_ref(Ref(stage="a", partition=f"e{i}", key=f"k{i}", status="ok"))
-    Store(tmp_path / "s.zarr")
+    Store(tmp_path / "s.zarr").refs  # written when the logs are first read
     s.snapshot_path.write_bytes(b"\x00garbage")
     assert _refs(Store(tmp_path / "s.zarr")) == _refs(s)
 
@@ -310,3 +310,21 @@ def test_a_local_artifact_written_without_zarr_python_opens_in_zarr(tmp_path):
     g = zarr.open_group(str(s.artifact_path("a", "k1")), mode="r")
     assert g["x"][:].tolist() == [[0, 1, 2], [3, 4, 5]] and int(g["n"][...]) == 4
     assert g.attrs["metrics"] == {"m": 1} and g.attrs["doughbuild"]["p"] == 2
+
+
+def test_the_logs_are_read_on_first_use_and_then_as_they_were(tmp_path):
+    from doughbuild.store import Ref
+
+    s = Store(tmp_path / "s.zarr")
+    s.commit_ref(Ref(stage="a", partition="e1", key="k1", status="ok"))
+    lazy = Store(tmp_path / "s.zarr")
+    assert not lazy.logs_loaded
+    lazy.reload_if_changed()  # nothing read yet: nothing to re-read
+    s.commit_ref(Ref(stage="a", partition="e2", key="k2", status="ok"))
+    assert sorted(lazy.refs) == [("a", "e1"), ("a", "e2")] and lazy.logs_loaded  # read now, as they are now
+    s.commit_ref(Ref(stage="a", partition="e3", key="k3", status="ok"))
+    assert len(lazy.refs) == 2  # read once; reload_if_changed brings it up to date
+    lazy.reload_if_changed()
+    assert len(lazy.refs) == 3
+    worker = Store(tmp_path / "s.zarr", load_logs=False)
+    assert worker.refs == {} and worker.tables == {}
