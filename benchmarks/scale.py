@@ -34,8 +34,10 @@ with its target, its aim, what bounds it, and the machine's load when it was mea
 4. Cold build of N x 12 cheap units (benchmarks/engine_stages.py), the whole `doughbuild
    build -j 2` command, per unit. Target <= 3 ms at N = 1,000 (aim 1 ms).
 5. Whole no-op `doughbuild build` of that project, best of 5 (interpreter start-up included;
-   the packages' bytecode compiled first, as an installed doughbuild has it).
-   Target <= 0.25 s (aim 0.15 s, Bazel's no-op).
+   the packages' bytecode compiled first, as an installed doughbuild has it), both ways
+   (common.noop_timings, alternated): answered by the no-op stamp (doughbuild/noop.py: any
+   no-op build after a no-op build), and planned in full with the stamp file removed first
+   (the first no-op after a build). Target <= 0.25 s (aim 0.15 s, Bazel's no-op).
 6. The same at 10,000 episodes (120,000 units; built once, --scale-dir keeps and reuses it),
    with `status --json` and the status grid beside it. Target <= 1.2 s (aim 1.0 s).
 
@@ -269,8 +271,8 @@ def engine_rows(work: Path, episodes: int, figures: dict) -> list[Row]:
             Row(f"whole no-op `build`, {episodes:,} episodes x 12 stages", noop.best, f"{noop.best:.3f} s", 0.25,
                 0.15, False, f"best of 5 (worst {noop.worst:.3f} s), interpreter start-up included; the no-op "
                 "stamp answers", ln),
-            Row("the same, planned in full (the first no-op after a build)", planned.best, f"{planned.best:.3f} s",
-                0.25, 0.15, False, f"best of 5 (worst {planned.worst:.3f} s)", ln)]
+            Row(f"whole no-op `build` planned in full, {episodes:,} episodes x 12 stages", planned.best,
+                f"{planned.best:.3f} s", 0.25, 0.15, False, f"best of 5 (worst {planned.worst:.3f} s)", ln)]
 
 
 def scale_rows(work: Path, episodes: int, figures: dict) -> list[Row]:
@@ -295,8 +297,8 @@ def scale_rows(work: Path, episodes: int, figures: dict) -> list[Row]:
                    status_grid_s=round(grid.best, 2))
     return [Row(f"whole no-op `build`, {episodes:,} episodes x 12 stages", noop.best, f"{noop.best:.2f} s", 1.2, 1.0,
                 False, f"best of 3 (worst {noop.worst:.2f} s); the no-op stamp answers", ld),
-            Row("the same, planned in full (the first no-op after a build)", planned.best, f"{planned.best:.2f} s",
-                1.2, 1.0, False, f"best of 3 (worst {planned.worst:.2f} s); status --json {status.best:.2f} s, grid "
+            Row(f"whole no-op `build` planned in full, {episodes:,} episodes x 12 stages", planned.best,
+                f"{planned.best:.2f} s", 1.2, 1.0, False, f"best of 3 (worst {planned.worst:.2f} s); status --json {status.best:.2f} s, grid "
                 f"{grid.best:.2f} s", ld)]
 
 
