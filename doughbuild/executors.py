@@ -64,7 +64,66 @@ FORKSERVER_PRELOAD = ["__main__", "distributed", "doughbuild.run", "doughbuild.s
 STAGE_MODULES_VARIABLE = "DOUGHBUILD_FORKSERVER_IMPORTS"  # doughbuild.forkserver reads it
 
 
-def forkserver_context(stage_modules: Sequence[str] = ()) -> bool:
+# What a nanny puts into the environment before it starts a worker (distributed.yaml's
+# distributed.nanny.pre-spawn-environ under LOCAL_CLUSTER_CONFIG, and its PYTHONHASHSEED),
+# which a forkserver started before distributed is imported gets from here instead: the
+# cluster checks it against the nanny's own before it uses that server (forkserver_context).
+SERVER_ENVIRON = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+                  "PYTHONHASHSEED": "6640"}
+
+
+def start_forkserver(scheduler: str, jobs: int, stage_modules: Sequence[str] = ()) -> dict | None:
+    """For a local cluster: start its forkserver now, before this process imports distributed
+    (0.3-0.5 s): the server's own imports (distributed, the runner, the stage modules) then
+    run beside the client's, on the other core, instead of after them. The demo's cluster
+    was ready 0.37-0.60 s after the plan, the server started by the first worker's start.
+    Returns the environment the server started with, for the cluster's check
+    (DistributedExecutor's `started`); None for other schedulers, or with no forkserver."""
+    import multiprocessing
+
+    if parse_scheduler(scheduler, jobs)[0] != "local-cluster" or \
+            "forkserver" not in multiprocessing.get_all_start_methods():
+        return None
+    from multiprocessing import forkserver
+
+    stop_forkserver()
+    env = {name: os.environ.get(name, value) for name, value in SERVER_ENVIRON.items()}
+    saved = {name: os.environ.get(name) for name in [*env, STAGE_MODULES_VARIABLE]}
+    os.environ.update(env)
+    os.environ[STAGE_MODULES_VARIABLE] = json.dumps({"path": sys.path, "modules": list(stage_modules)})
+    try:
+        multiprocessing.get_context("forkserver").set_forkserver_preload(FORKSERVER_PRELOAD)
+        forkserver.ensure_running()  # spawns the server; its imports run while we go on
+    finally:  # the server has its copy of the environment; ours is as it was
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+    return env
+
+
+def _nanny_environ() -> dict | None:
+    """The environment the nanny would start the forkserver with, under the config in force."""
+    try:
+        from distributed.nanny import _get_env_variables
+
+        env = _get_env_variables("distributed.nanny.pre-spawn-environ")
+    except (ImportError, AttributeError, TypeError):
+        return None
+    if env.get("PYTHONHASHSEED") in (None, "0"):  # as Nanny.__init__ sets it
+        env["PYTHONHASHSEED"] = "6640"
+    return env
+
+
+def _forkserver_running() -> bool:
+    from multiprocessing import forkserver
+
+    server = getattr(forkserver, "_forkserver", None)
+    return server is not None and getattr(server, "_forkserver_pid", None) is not None
+
+
+def forkserver_context(stage_modules: Sequence[str] = (), started: dict | None = None) -> bool:
     """Set up the forkserver for the local cluster's workers; False where it cannot be (they are
     spawned then). The server is started by the first worker's start, after the nanny has put
     its pre-spawn environment (OMP_NUM_THREADS=1, ...) into this process's own, so numpy loads
@@ -79,7 +138,11 @@ def forkserver_context(stage_modules: Sequence[str] = ()) -> bool:
 
     Process-wide: multiprocessing keeps one forkserver a process. A running server holds the
     stage code of the build that started it, perhaps since edited: it is stopped first, and
-    again when the cluster closes (stop_forkserver)."""
+    again when the cluster closes (stop_forkserver).
+
+    `started`: the environment of a server start_forkserver started for this cluster, which
+    is used if it still runs and the nanny would have started it with the same environment
+    (call this under the cluster's dask config); else it is stopped and the nanny starts one."""
     import multiprocessing
 
     import distributed.utils
@@ -90,6 +153,8 @@ def forkserver_context(stage_modules: Sequence[str] = ()) -> bool:
     # dask's own preload for a forkserver imports every optional package (pandas, ...) into
     # this process first; this one is set instead
     distributed.utils._forkserver_preload_set = True
+    if started is not None and _forkserver_running() and started == _nanny_environ():
+        return True
     stop_forkserver()
     # Read by the server as it starts, with this process's sys.path: Python 3.11's forkserver
     # is handed the path but does not apply it, so the stage packages would not be found
@@ -104,7 +169,7 @@ def stop_forkserver() -> None:
     from multiprocessing import forkserver
 
     server = getattr(forkserver, "_forkserver", None)
-    if server is not None and getattr(server, "_forkserver_pid", None) is not None and hasattr(server, "_stop"):
+    if _forkserver_running() and hasattr(server, "_stop"):
         server._stop()
 
 
@@ -178,15 +243,17 @@ class Starting:
             self._executor.close()
 
 
-def make_executor(scheduler: str, jobs: int, stage_modules: Sequence[str] = ()) -> Executor:
+def make_executor(scheduler: str, jobs: int, stage_modules: Sequence[str] = (),
+                  forkserver: dict | None = None) -> Executor:
     """stage_modules: the modules of the stages the build will run (most likely), which a local
-    cluster's workers start with (forkserver_context); the other executors import on use."""
+    cluster's workers start with (forkserver_context); the other executors import on use.
+    forkserver: what start_forkserver returned for this cluster, if it was called."""
     kind, n = parse_scheduler(scheduler, jobs)
     if kind == "sync":
         return SyncExecutor()
     if kind in ("threads", "processes"):
         return PoolExecutor(kind, n)
-    return DistributedExecutor(scheduler, kind, n, stage_modules)
+    return DistributedExecutor(scheduler, kind, n, stage_modules, forkserver)
 
 
 class SyncExecutor:
@@ -254,7 +321,8 @@ class DistributedExecutor:
 
     batches = True
 
-    def __init__(self, address: str, kind: str, workers: int, stage_modules: Sequence[str] = ()):
+    def __init__(self, address: str, kind: str, workers: int, stage_modules: Sequence[str] = (),
+                 forkserver: dict | None = None):
         from distributed import Client, LocalCluster
 
         self.cluster = None
@@ -264,14 +332,13 @@ class DistributedExecutor:
 
             # The cluster's workers are the build's own, short-lived ones: they get what the
             # process pool's workers get (LOCAL_CLUSTER_CONFIG).
-            config = dict(LOCAL_CLUSTER_CONFIG)
-            if forkserver_context(stage_modules):
-                config["distributed.worker.multiprocessing-method"] = "forkserver"
-                self._forkserver = True
             try:
-                with dask.config.set(config):
-                    self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                                dashboard_address=None, death_timeout=WORKER_DEATH_TIMEOUT_S)
+                with dask.config.set(LOCAL_CLUSTER_CONFIG):
+                    self._forkserver = forkserver_context(stage_modules, forkserver)
+                    method = {"distributed.worker.multiprocessing-method": "forkserver"} if self._forkserver else {}
+                    with dask.config.set(method):
+                        self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                                    dashboard_address=None, death_timeout=WORKER_DEATH_TIMEOUT_S)
             finally:  # the server has read it (the workers' start started it)
                 os.environ.pop(STAGE_MODULES_VARIABLE, None)
             self.client = Client(self.cluster)

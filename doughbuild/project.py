@@ -13,7 +13,7 @@ from .lock import Lease, LockBusy
 from .noop import Stamp
 from .partitions import discover
 from .plan import Planner, render_plan
-from .executors import Starting, make_executor, starts_slowly
+from .executors import Starting, make_executor, start_forkserver, starts_slowly
 from .run import BuildResult, Interrupted, Reporter, build as run_build
 from .store import Store
 
@@ -63,13 +63,16 @@ class Project:
         return cls(self.pipeline, self.store, self.parts, self.sets, self.extra, self.statcache,
                    before_import=self.before_import)
 
-    def executor(self, scheduler: str, jobs: int, stages=()):
+    def stage_modules(self, stages) -> list[str]:
+        specs = self.pipeline.spec.stages
+        return list(dict.fromkeys(specs[s].function.split(":", 1)[0] for s in stages if s in specs))
+
+    def executor(self, scheduler: str, jobs: int, stages=(), forkserver: dict | None = None):
         """The executor units run on: objects among the sources are fetched into each worker's
         cache first (sources_s3), and under an S3 lease a lost lease stops the build at once.
-        `stages`: those the build will run, whose modules a local cluster's workers start with."""
-        specs = self.pipeline.spec.stages
-        modules = list(dict.fromkeys(specs[s].function.split(":", 1)[0] for s in stages if s in specs))
-        ex = make_executor(scheduler, jobs, modules)
+        `stages`: those the build will run, whose modules a local cluster's workers start with;
+        `forkserver`: what executors.start_forkserver returned for them."""
+        ex = make_executor(scheduler, jobs, self.stage_modules(stages), forkserver)
         if self.parts.objects:
             from .sources_s3 import ObjectSourcesExecutor
 
@@ -134,7 +137,11 @@ def build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, prog
     # starts then, beside those imports; a no-op plan imports nothing and starts nothing.
     starting: list[Starting] = []
     if starts_slowly(scheduler, jobs):
-        proj.before_import = lambda stages: starting.append(Starting(lambda: proj.executor(scheduler, jobs, stages)))
+        def start(stages):
+            # a local cluster's forkserver first: its imports run beside ours of distributed
+            server = start_forkserver(scheduler, jobs, proj.stage_modules(stages))
+            starting.append(Starting(lambda: proj.executor(scheduler, jobs, stages, server)))
+        proj.before_import = start
     try:
         planner = proj.planner()
         # A whole build whose every input is as it was when a plan last found all fresh is a

@@ -155,3 +155,43 @@ def test_a_stage_module_that_cannot_import_is_left_to_its_unit(tmp_path, monkeyp
     finally:
         ex.close()
     assert isinstance(error, RuntimeError) and str(error) == "broken at import"   # the unit's own error
+
+
+def _server_pid():
+    from multiprocessing import forkserver
+
+    return getattr(forkserver._forkserver, "_forkserver_pid", None)
+
+
+def test_a_forkserver_started_before_the_cluster_is_the_one_its_workers_fork_from(tmp_path, monkeypatch):
+    from doughbuild.executors import start_forkserver
+
+    monkeypatch.syspath_prepend(str(tmp_path))
+    _stage_module(tmp_path, "fs_stage_early", "early")
+    assert start_forkserver("processes", 2, ["fs_stage_early"]) is None  # only a local cluster has one
+    started = start_forkserver("local-cluster:2", 2, ["fs_stage_early"])
+    early = _server_pid()
+    assert started is not None and early is not None
+    assert "DOUGHBUILD_FORKSERVER_IMPORTS" not in os.environ  # handed to the server only
+    ex = Starting(lambda: make_executor("local-cluster:2", 2, ["fs_stage_early"], started)).get()
+    try:
+        results = _run_all(ex, _in_module, ("k0", "k1"), module="fs_stage_early")
+        parents = {parent for parent, _, _ in _run_all(ex, _worker_process, ("k2", "k3")).values()}
+    finally:
+        ex.close()
+    assert parents == {early} and {answer for _, _, answer in results.values()} == {"early"}
+    assert (tmp_path / "fs_stage_early.imports").read_text().split() == [str(early)]  # once, by that server
+    assert _server_pid() is None  # stopped with the cluster
+
+
+def test_a_forkserver_started_with_another_environment_is_replaced():
+    from doughbuild.executors import start_forkserver
+
+    started = start_forkserver("local-cluster:2", 2)
+    early = _server_pid()
+    ex = Starting(lambda: make_executor("local-cluster:2", 2, (), {**started, "OMP_NUM_THREADS": "7"})).get()
+    try:
+        parents = {parent for parent, _, _ in _run_all(ex, _worker_process, ("k0", "k1")).values()}
+    finally:
+        ex.close()
+    assert early not in parents and len(parents) == 1

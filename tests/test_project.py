@@ -17,7 +17,7 @@ def test_a_slow_executor_starts_during_a_cold_plan_and_not_for_a_no_op(tmp_path,
         def close(self, now=False):
             closed.append(threading.current_thread().name)
 
-    def executor(self, scheduler, jobs, stages=()):
+    def executor(self, scheduler, jobs, stages=(), forkserver=None):
         made.append((threading.current_thread().name, list(stages)))
         return Counting()
 
@@ -50,6 +50,6 @@ def test_an_executor_started_for_nothing_is_closed(tmp_path, monkeypatch):
     build_locked(Project(path), 1, "sync", show_plan=False, progress=False)
     (path.parent / "artifacts" / "store.zarr" / "statcache.json").unlink()
     monkeypatch.setattr(project, "starts_slowly", lambda scheduler, jobs: True)
-    monkeypatch.setattr(Project, "executor", lambda self, scheduler, jobs, stages=(): Counting())
+    monkeypatch.setattr(Project, "executor", lambda self, scheduler, jobs, stages=(), forkserver=None: Counting())
     res, _ = build_locked(Project(path), 2, "local-cluster:2", show_plan=False, progress=False)
     assert not res.built and closed == [False]
