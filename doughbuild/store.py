@@ -282,19 +282,11 @@ class Store:
             self.reload()
         return self._refs
 
-    @refs.setter
-    def refs(self, value: dict[tuple[str, str], Ref]) -> None:
-        self._refs = value
-
     @property
     def tables(self) -> dict[str, Any]:
         if self._tables is None:
             self.reload()
         return self._tables
-
-    @tables.setter
-    def tables(self, value: dict[str, Any]) -> None:
-        self._tables = value
 
     @property
     def logs_loaded(self) -> bool:

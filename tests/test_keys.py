@@ -13,3 +13,16 @@ def test_a_stages_keyer_gives_its_units_keys():
     key = stage_keyer("mesh", "c0de", "p1")
     for partition, inputs in (("e1/0", {"cloud": "d"}), ("e2/1", {"b": "x", "a": "y"}), ("all", {})):
         assert key(partition, inputs) == stage_key("mesh", partition, "c0de", "p1", inputs)
+
+
+def test_within_one_pass_a_file_is_stated_once(tmp_path):
+    from doughbuild.keys import StatCache
+
+    f = tmp_path / "a.bin"
+    f.write_bytes(b"one")
+    cache = StatCache(None)
+    with cache.one_pass():
+        first = cache.digest(str(f))
+        f.write_bytes(b"two, longer")
+        assert cache.digest(str(f)) == first  # the pass's answer: the plan sees what the stamp saw
+    assert cache.digest(str(f)) != first  # outside it, stat'ed again
