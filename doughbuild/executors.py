@@ -77,8 +77,8 @@ def start_forkserver(scheduler: str, jobs: int, stage_modules: Sequence[str] = (
     (0.3-0.5 s): the server's own imports (distributed, the runner, the stage modules) then
     run beside the client's, on the other core, instead of after them. The demo's cluster
     was ready 0.37-0.60 s after the plan, the server started by the first worker's start.
-    Returns the environment the server started with, for the cluster's check
-    (DistributedExecutor's `started`); None for other schedulers, or with no forkserver."""
+    Returns the environment the server started with, for the cluster's check (make_executor's
+    `forkserver`); None for other schedulers, or where there is no forkserver."""
     import multiprocessing
 
     if parse_scheduler(scheduler, jobs)[0] != "local-cluster" or \
@@ -125,9 +125,10 @@ def _forkserver_running() -> bool:
 
 def forkserver_context(stage_modules: Sequence[str] = (), started: dict | None = None) -> bool:
     """Set up the forkserver for the local cluster's workers; False where it cannot be (they are
-    spawned then). The server is started by the first worker's start, after the nanny has put
-    its pre-spawn environment (OMP_NUM_THREADS=1, ...) into this process's own, so numpy loads
-    in the server under the same thread limits as in a spawned worker.
+    spawned then). Unless start_forkserver started it (`started`, below), the server is
+    started by the first worker's start, after the nanny has put its pre-spawn environment
+    (OMP_NUM_THREADS=1, ...) into this process's own, so numpy loads in the server under the
+    same thread limits as in a spawned worker.
 
     The server also imports `stage_modules` (the stages the build will run), beside the plan,
     on a core the plan leaves idle: each worker then starts its first unit at once, instead of
@@ -149,6 +150,8 @@ def forkserver_context(stage_modules: Sequence[str] = (), started: dict | None =
 
     if "forkserver" not in multiprocessing.get_all_start_methods() or \
             not hasattr(distributed.utils, "_forkserver_preload_set"):
+        if started is not None:  # the workers are spawned: the early server is not needed
+            stop_forkserver()
         return False
     # dask's own preload for a forkserver imports every optional package (pandas, ...) into
     # this process first; this one is set instead
