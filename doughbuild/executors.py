@@ -86,13 +86,11 @@ def start_forkserver(scheduler: str, jobs: int, stage_modules: Sequence[str] = (
         return None
     from multiprocessing import forkserver
 
-    stop_forkserver()
     env = {name: os.environ.get(name, value) for name, value in SERVER_ENVIRON.items()}
     saved = {name: os.environ.get(name) for name in [*env, STAGE_MODULES_VARIABLE]}
     os.environ.update(env)
-    os.environ[STAGE_MODULES_VARIABLE] = json.dumps({"path": sys.path, "modules": list(stage_modules)})
     try:
-        multiprocessing.get_context("forkserver").set_forkserver_preload(FORKSERVER_PRELOAD)
+        _next_server(stage_modules)
         forkserver.ensure_running()  # spawns the server; its imports run while we go on
     finally:  # the server has its copy of the environment; ours is as it was
         for name, value in saved.items():
@@ -158,12 +156,19 @@ def forkserver_context(stage_modules: Sequence[str] = (), started: dict | None =
     distributed.utils._forkserver_preload_set = True
     if started is not None and _forkserver_running() and started == _nanny_environ():
         return True
+    _next_server(stage_modules)
+    return True
+
+
+def _next_server(stage_modules: Sequence[str]) -> None:
+    """Stop a running forkserver and set up what the next one imports as it starts."""
+    import multiprocessing
+
     stop_forkserver()
     # Read by the server as it starts, with this process's sys.path: Python 3.11's forkserver
     # is handed the path but does not apply it, so the stage packages would not be found
     os.environ[STAGE_MODULES_VARIABLE] = json.dumps({"path": sys.path, "modules": list(stage_modules)})
     multiprocessing.get_context("forkserver").set_forkserver_preload(FORKSERVER_PRELOAD)
-    return True
 
 
 def stop_forkserver() -> None:

@@ -4,9 +4,9 @@ the refs or deciding a unit (10,000 episodes x 12 stages: most of a no-op's seco
 
 What the digest covers, and why that is all a plan reads:
   - the engine's own sources (doughbuild/*.py): a planner fix must re-plan;
-  - the validated pipeline, the --set values, the review overrides, and each stage as the
-    planner prepared it: its code digest (through the stat cache, as the plan takes it),
-    parameters, inputs and the overrides that apply to it;
+  - the validated pipeline, and each stage as the planner prepared it: its code digest
+    (through the stat cache, as the plan takes it), parameters, inputs, and the overrides
+    that apply to it (the pipeline's, the review's and --set's alike);
   - the partitions: every episode and session with each source file's path and content
     digest (through the stat cache);
   - the store: refs.log and tables.log by (size, mtime_ns, inode). They are only appended
@@ -51,7 +51,7 @@ class Stamp:
         self.digest, self.mtimes, self.path, self.started = digest, mtimes, path, started
 
     @classmethod
-    def of(cls, planner, sets: list[str], extra: list) -> Stamp | None:
+    def of(cls, planner) -> Stamp | None:
         """None where a plan cannot be stamped: a store or sources not on this machine, or a
         parameter value JSON cannot hold (canonical() refuses it)."""
         store, parts = planner.store, planner.parts
@@ -68,7 +68,7 @@ class Stamp:
                    [(match, path, value) for match, path, value, _ in info.patches]]
                   for name, info in planner.stages.items()]
         try:
-            h.update(canonical([str(planner.p.path), planner.p.spec_json, sets, extra, stages]).encode())
+            h.update(canonical([str(planner.p.path), planner.p.spec_json, stages]).encode())
         except (TypeError, ValueError):
             return None
         h.update(f"\0filtered={parts.filtered}\0".encode())

@@ -147,7 +147,7 @@ def build_locked(proj: Project, jobs: int, scheduler: str, show_plan: bool, prog
         with proj.statcache.one_pass():
             # A whole build whose every input is as it was when a plan last found all fresh
             # is a no-op without reading the refs or deciding a unit (noop.py).
-            stamp = Stamp.of(planner, proj.sets, proj.extra) if not targets and not force else None
+            stamp = Stamp.of(planner) if not targets and not force else None
             known = stamp.fresh() if stamp is not None else None
             initial = [] if known is not None else proj.plan(targets, force, planner)
     except BaseException:
