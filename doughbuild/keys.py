@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterable
@@ -143,6 +144,7 @@ def _clean_nan(o):
 # --- source files ------------------------------------------------------------------------
 
 MEMO_ENTRIES = 256
+RACY_S = 1.0  # see StatCache.digest
 
 
 class StatCache:
@@ -190,8 +192,14 @@ class StatCache:
         else:
             d = hash_file(path)
             self.bytes_read += st.st_size
-            self.entries[path] = sig + [d]
-            self.dirty = True
+            # git's "racy clean" rule: a file written again within one tick of the file
+            # system's clock keeps its (size, mtime), so a digest is remembered only for a
+            # file whose mtime is RACY_S older than its read; a younger one is read again.
+            if st.st_mtime_ns < time.time_ns() - RACY_S * 1e9:
+                self.entries[path] = sig + [d]
+                self.dirty = True
+            elif self.entries.pop(path, None) is not None:
+                self.dirty = True
         if self._pass is not None:
             self._pass[path] = d
         return d

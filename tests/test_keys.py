@@ -26,3 +26,27 @@ def test_within_one_pass_a_file_is_stated_once(tmp_path):
         f.write_bytes(b"two, longer")
         assert cache.digest(str(f)) == first  # the pass's answer: the plan sees what the stamp saw
     assert cache.digest(str(f)) != first  # outside it, stat'ed again
+
+
+def test_a_file_written_again_within_a_clock_tick_is_read_again(tmp_path):
+    """Same size and the same mtime (one tick of the file system's clock): only the racy
+    rule tells the two contents apart."""
+    import os
+
+    from doughbuild.keys import StatCache
+
+    f = tmp_path / "a.bin"
+    f.write_bytes(b"one")
+    cache = StatCache(None)
+    first = cache.digest(str(f))
+    tick = os.stat(f).st_mtime_ns
+    f.write_bytes(b"two")
+    os.utime(f, ns=(tick, tick))
+    assert cache.digest(str(f)) != first
+    old = tick - 5_000_000_000  # written 5 s ago: remembered, and trusted by (size, mtime)
+    os.utime(f, ns=(old, old))
+    second = cache.digest(str(f))
+    assert str(f) in cache.entries
+    f.write_bytes(b"six")
+    os.utime(f, ns=(old, old))
+    assert cache.digest(str(f)) == second  # what the rule buys: no read of an old file

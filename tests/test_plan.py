@@ -82,11 +82,15 @@ def test_code_change_names_the_module(tmp_path, monkeypatch):
 
 
 def test_touched_identical_source_is_not_reread(engine_project):
+    # written a minute ago: a file younger than keys.RACY_S is read again by every plan
+    ago = time.time_ns() - 60 * 10**9
+    for path in (engine_project.parent / "rec").rglob("*"):
+        os.utime(path, ns=(ago, ago))
     _, proj = run(engine_project)
     f = engine_project.parent / "rec" / "s1" / "e1" / "a.bin"
     data = f.read_bytes()
-    f.write_bytes(data)  # new mtime, same bytes
-    os.utime(f, ns=(time.time_ns(), time.time_ns() + 10**9))
+    f.write_bytes(data)  # a new mtime, the same bytes
+    os.utime(f, ns=(ago + 10**9, ago + 10**9))
     res, proj = run(engine_project)
     assert built(res) == set()
     assert proj.statcache.bytes_read == len(data)  # re-hashed once, because the stat changed
