@@ -21,14 +21,16 @@ with its target, its aim, what bounds it, and the machine's load when it was mea
    and the bound the unit DAG puts on the speedup (its longest chain of unit seconds).
    Target >= 0.90 (aim 0.95).
 2. Distributed overhead: the same build with `--scheduler local-cluster:2`, against `-j 2`:
-   the whole command (the cluster's start-up and shut-down included, the target's figure)
-   and the build alone (the JSON's `seconds`): the median over the --pairs pairs of builds
+   the whole command (the cluster's start-up and shut-down included, the target's figure):
+   the median over the --pairs pairs of builds
    that ran next to each other, each pair's difference (a drift of the machine's speed falls
    on both builds of a pair alike; one fast or slow build moved the fastest-of-three figure
    by up to 6 points), with a distribution-free interval for that median (the sign test's:
    a throttled host moves one build by 10-20 %, so five pairs pin the median down to no
    better than their spread; more pairs narrow it). The fastest of each is printed beside
-   it. Target <= +5 % (aim +2 %).
+   it. Target <= +5 % (aim +2 %). Printed beside it, not a target: the same for the JSON's
+   `seconds`, which start when the plan ends, so that `-j 2`'s spawned workers start inside
+   them (0.7-1.1 s to its first commit) and the cluster's before them, beside the plan.
 3. Runner overhead on a 1 s CPU-bound stage, in process (benchmarks/engine.py): the process's
    second such build (the first's, with the process's one-off imports, beside it). Target <= 2 %.
 4. Cold build of N x 12 cheap units (benchmarks/engine_stages.py), the whole `doughbuild
@@ -42,6 +44,12 @@ with its target, its aim, what bounds it, and the machine's load when it was mea
    with `status --json` and the status grid beside it. Target <= 1.2 s (aim 1.0 s).
 
 --engine-episodes 0 skips 4 and 5, --scale-episodes 0 skips 6.
+
+    python benchmarks/scale.py --pool LOG [LOG ...]
+
+pools the cluster's pairs of earlier runs (their printed output, saved): one run's pairs
+cover one recording and one stretch of the machine's load; the median and its interval
+over several fresh seeds' pairs is the figure that holds beyond any one of them.
 """
 
 from __future__ import annotations
@@ -49,6 +57,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -125,7 +134,10 @@ def main() -> None:
     ap.add_argument("--scale-episodes", type=int, default=10000)
     ap.add_argument("--scale-dir", type=Path, default=None, help="keep the scale project here (reused if built)")
     ap.add_argument("--workdir", type=Path, default=None, help="where the engine projects go (default: a temp dir)")
+    ap.add_argument("--pool", type=Path, nargs="+", metavar="LOG", help="pool the cluster pairs of these runs' output")
     args = ap.parse_args()
+    if args.pool:
+        return pool_pairs(args.pool)
     work = args.workdir or Path(tempfile.mkdtemp(prefix="doughbuild-scale-"))
     fresh_bytecode()  # the commands' start-up as installed, not recompiling edited modules each time
     rows: list[Row] = []
@@ -144,6 +156,32 @@ def main() -> None:
     print_rows(rows)
     figures["met"] = {r.figure: r.met if r.steady else None for r in rows}
     print(json.dumps(figures))
+
+
+def pool_pairs(logs: list[Path]) -> None:
+    """The median and its interval over the cluster's pairs of several runs (each run's last
+    JSON line, `distributed_pairs_pct`; or its printed "pair by pair" list, as runs before
+    that key printed it)."""
+    pooled: list[float] = []
+    for log in logs:
+        text = log.read_text() if log.is_file() else ""
+        figures = next((json.loads(line) for line in reversed(text.splitlines()) if line.startswith("{")), {})
+        pairs = figures.get("distributed_pairs_pct")
+        if pairs is None and (m := re.search(r"pair by pair ([-+0-9., ]+) %", text)):
+            pairs = [float(x) for x in m.group(1).split(", ")]
+        if not pairs:
+            raise SystemExit(f"{log}: no local-cluster:2 pairs in it (the output of scale.py with the demo rows?)")
+        lo, hi, cover = median_interval(pairs)
+        print(f"{log}: {len(pairs)} pairs, median {median(pairs):+.1f} % ({100 * cover:.0f} % interval "
+              f"[{lo:+.1f}, {hi:+.1f}] %)")
+        pooled += pairs
+    lo, hi, cover = median_interval(pooled)
+    over = median(pooled)
+    print(f"pooled: {len(pooled)} pairs, median {over:+.1f} % ({100 * cover:.0f} % interval [{lo:+.1f}, {hi:+.1f}] %); "
+          f"target <= +5 % ({'met' if hi <= 5 else 'met by the median only' if over <= 5 else 'NOT MET'}), "
+          f"aim +2 % ({'met' if hi <= 2 else 'met by the median only' if over <= 2 else 'not met'})")
+    print(json.dumps({"pairs": len(pooled), "median_pct": round(over, 1), "interval_pct": [round(lo, 1), round(hi, 1)],
+                      "coverage": round(cover, 3)}))
 
 
 def occupancy(result: dict) -> float:
@@ -220,11 +258,12 @@ def demo_rows(demo: Path, episodes: int, figures: dict, n_pairs: int = 5) -> lis
           f"{'' if steady else ': they disagree, the machine load moved'}; speedup over it {speedup / kernel:.2f})")
     print(f"  -j 2 slot occupancy (units' own seconds / (build seconds x 2)): {busy:.2f}; the unit DAG bounds "
           f"the speedup at x{dag_bound:.2f} (units {total:.1f} s, longest chain {chain:.1f} s)")
-    print(f"local-cluster:2 {times['lc']} s (the build alone {bd:.1f} s, -j 2's {b2:.1f} s): "
+    print(f"local-cluster:2 {times['lc']} s (in the JSON's seconds {bd:.1f} s, -j 2's {b2:.1f} s): "
           f"pair by pair {', '.join(f'{x:+.1f}' for x in pairs)} % (median {over:+.1f} %, {100 * cover:.0f} % "
           f"interval [{lo:+.1f}, {hi:+.1f}] %) over -j 2 with the "
-          f"cluster's start-up and shut-down, {', '.join(f'{x:+.1f}' for x in pairs_build)} % (median "
-          f"{over_build:+.1f} %) without; the fastest of each {fastest_over:+.1f} % and {fastest_over_build:+.1f} %; "
+          f"cluster's start-up and shut-down; {', '.join(f'{x:+.1f}' for x in pairs_build)} % (median "
+          f"{over_build:+.1f} %) in the JSON's seconds (from the plan's end: -j 2's workers start inside "
+          f"them, the cluster's before them); the fastest of each {fastest_over:+.1f} % and {fastest_over_build:+.1f} %; "
           f"slots busy {occ_lc:.3f} against -j 2's {occ_j2:.3f} (medians)")
     figures.update(j1_s=round(t1, 2), j2_s=round(t2, 2), speedup=round(speedup, 2), ceiling=round(ceiling, 2),
                    kernel_ceiling=round(kernel, 2), efficiency_over_kernel=round(speedup / kernel, 3),
@@ -236,6 +275,7 @@ def demo_rows(demo: Path, episodes: int, figures: dict, n_pairs: int = 5) -> lis
                    distributed_fastest_build_overhead_pct=round(fastest_over_build, 1),
                    distributed_overhead_interval_pct=[round(lo, 1), round(hi, 1)],
                    distributed_overhead_interval_coverage=round(cover, 3), distributed_pairs=len(pairs),
+                   distributed_pairs_pct=[round(x, 2) for x in pairs],
                    occupancy_lc=round(occ_lc, 3), occupancy_j2_median=round(occ_j2, 3))
     return [Row("demo -j 2 speedup over -j 1 / machine ceiling", eff, f"{eff:.2f}", 0.90, 0.95, True,
                 f"speedup x{speedup:.2f}, ceiling x{ceiling:.2f} (its units, no engine); mesh kernel x{kernel:.2f} "
@@ -244,10 +284,7 @@ def demo_rows(demo: Path, episodes: int, figures: dict, n_pairs: int = 5) -> lis
             Row("local-cluster:2 against -j 2, whole command", over, f"{over:+.1f} %", 5, 2, False,
                 f"median of {len(pairs)} side-by-side pairs, start-up and shut-down included ({100 * cover:.0f} % "
                 f"interval [{lo:+.1f}, {hi:+.1f}] %); fastest of each {td:.1f} s vs "
-                f"{t2:.1f} s ({fastest_over:+.1f} %); slots busy {occ_lc:.3f} vs {occ_j2:.3f}", ld),
-            Row("local-cluster:2 against -j 2, the build alone", over_build, f"{over_build:+.1f} %", 5, 2, False,
-                f"median of {len(pairs)} pairs (JSON seconds: no cluster start-up); fastest of each {bd:.1f} s vs {b2:.1f} s "
-                f"({fastest_over_build:+.1f} %)", ld)]
+                f"{t2:.1f} s ({fastest_over:+.1f} %); slots busy {occ_lc:.3f} vs {occ_j2:.3f}", ld)]
 
 
 def engine_rows(work: Path, episodes: int, figures: dict) -> list[Row]:
