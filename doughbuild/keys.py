@@ -190,12 +190,13 @@ class StatCache:
         if hit is not None and hit[:3] == sig:
             d = hit[3]
         else:
+            stated = time.time_ns()  # of the stat, not of the read's end: a 40 GB read takes minutes
             d = hash_file(path)
             self.bytes_read += st.st_size
             # git's "racy clean" rule: a file written again within one tick of the file
             # system's clock keeps its (size, mtime), so a digest is remembered only for a
-            # file whose mtime is RACY_S older than its read; a younger one is read again.
-            if st.st_mtime_ns < time.time_ns() - RACY_S * 1e9:
+            # file whose mtime is RACY_S older than its stat; a younger one is read again.
+            if st.st_mtime_ns < stated - RACY_S * 1e9:
                 self.entries[path] = sig + [d]
                 self.dirty = True
             elif self.entries.pop(path, None) is not None:
