@@ -49,4 +49,6 @@ def test_a_file_written_again_within_a_clock_tick_is_read_again(tmp_path):
     assert str(f) in cache.entries
     f.write_bytes(b"six")
     os.utime(f, ns=(old, old))
-    assert cache.digest(str(f)) == second  # what the rule buys: no read of an old file
+    # an old file is trusted by its (size, mtime) and not read, as make trusts an mtime: a
+    # same-size write that sets the mtime back is not seen
+    assert cache.digest(str(f)) == second
