@@ -141,7 +141,7 @@ def build(targets: Optional[list[str]] = typer.Argument(None, help="What to buil
           episodes: Optional[str] = typer.Option(None, "--episodes", help="Only episodes matching this glob."),
           set_: list[str] = typer.Option([], "--set", help="STAGE.PARAM=VALUE for this run (keyed like any change)."),
           no_wait: bool = typer.Option(False, "--no-wait", help="Fail at once if another build holds the store."),
-          quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+          quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars, and no plan on stderr."),
           store: Optional[str] = STORE_OPT):
     """Build every stale (stage, partition) unit, and say why each one ran."""
     parse_scheduler(scheduler, jobs)  # a bad --scheduler or -j fails before any work
@@ -225,7 +225,7 @@ def status(targets: Optional[list[str]] = typer.Argument(None, help="Only these 
            show_all: bool = typer.Option(False, "--all", help="List every partition, not only those with work left "
                                          f"(the grid lists all anyway up to {GRID_ALL_ROWS} partitions)."),
            store: Optional[str] = STORE_OPT):
-    """Stage × episode: fresh, stale, failed or missing, with counts."""
+    """Stage × episode: fresh, stale, failed, missing or blocked (an upstream unit failed), with counts."""
     proj = Project(pipeline, episodes, store=store)
     decisions = proj.plan(proj.targets(targets))
     # One flat count over (row, stage, word), then folded: 10^5 nested-dict updates cost 0.3 s.
@@ -564,7 +564,7 @@ def publish(pipeline: Path = PIPELINE_OPT, name: str = typer.Option("dough", "--
             to: Optional[str] = typer.Option(None, "--to", help="The dataset's own location instead of OUT/NAME: "
                                              "s3://BUCKET/PREFIX/NAME (or a folder)."),
             jobs: int = typer.Option(1, "--jobs", "-j"), scheduler: str = typer.Option("processes", "--scheduler"),
-            json_out: bool = typer.Option(False, "--json"), quiet: bool = typer.Option(False, "--quiet", "-q"),
+            json_out: bool = typer.Option(False, "--json"), quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
             no_wait: bool = typer.Option(False, "--no-wait"),
             allow_partial: bool = typer.Option(False, "--allow-partial", help="Publish and move `latest` even "
                                                "when units the dataset depends on failed; their episodes are listed."),
