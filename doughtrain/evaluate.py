@@ -15,7 +15,7 @@ Columns of the table (doughtrain.metrics has the definitions):
                (mm^2), resampling whole test episodes
     EMD        exact matching, mean squared distance (mm^2)
     local      Chamfer of the points within 10 mm of the swept finger volume (mm^2)
-    volume, IoU  with --ground-truth on simulated data: the alpha-shape volume of the
+    volume, IoU  with --ground-truth on simulated data: the BallShape volume (metrics.py) of the
                predicted cloud (scaled by the factor that maps the measured training
                clouds onto their true volumes) against the true volume of state t+1, and
                the IoU of that shape with the true mesh
