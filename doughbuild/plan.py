@@ -707,7 +707,7 @@ def _parse_sets(sets: list[str], pipeline: Pipeline) -> list[dict]:
     out = []
     for s in sets:
         if "=" not in s or "." not in s.split("=", 1)[0]:
-            raise SpecError(f"--set '{s}': expected STAGE.PARAM=VALUE, e.g. --set mesh.depth=7")
+            raise SpecError(f"--set '{s}': expected STAGE.PARAM=VALUE, e.g. --set mesh.poisson_depth=7")
         import yaml  # here: most builds have no --set
 
         k, v = s.split("=", 1)
