@@ -291,19 +291,29 @@ class PoolExecutor:
 
     def __init__(self, kind: str, jobs: int):
         self.slots = jobs + 1  # one queued behind the running ones hides the round trip
-        if kind == "threads":
-            self.pool: cf.Executor = cf.ThreadPoolExecutor(max_workers=jobs)
-        else:
-            import multiprocessing
+        self.kind, self.jobs = kind, jobs
+        # A dead worker process breaks the whole pool: the runner runs its units again, each
+        # alone, this many times (dask's own retries do that for the clusters).
+        self.lost_retries = 2 if kind == "processes" else 0
+        self.pool = self._new_pool()
 
-            from .workerenv import threads_per_worker
+    def _new_pool(self) -> cf.Executor:
+        if self.kind == "threads":
+            return cf.ThreadPoolExecutor(max_workers=self.jobs)
+        import multiprocessing
 
-            self.pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                                               initializer=init_worker,
-                                               initargs=(threads_per_worker(jobs), os.getpid()))
+        from .workerenv import threads_per_worker
+
+        return cf.ProcessPoolExecutor(max_workers=self.jobs, mp_context=multiprocessing.get_context("spawn"),
+                                      initializer=init_worker, initargs=(threads_per_worker(self.jobs), os.getpid()))
 
     def submit(self, fn, task, priority):
-        return self.pool.submit(fn, task)
+        try:
+            return self.pool.submit(fn, task)
+        except cf.BrokenExecutor:  # a worker died: its futures have failed; later units get a fresh pool
+            self.pool.shutdown(wait=False, cancel_futures=True)
+            self.pool = self._new_pool()
+            return self.pool.submit(fn, task)
 
     def wait(self, pending):
         return cf.wait(pending, return_when=cf.FIRST_COMPLETED).done

@@ -317,6 +317,7 @@ class _Build:
         self.ran: dict[str, list[float]] = defaultdict(lambda: [0.0, 0])   # stage -> [seconds, units] this build
         self.inflight_s = 0.0                                    # the expected seconds of what is in flight
         self.pythonpath = worker_pythonpath()
+        self.lost: dict[tuple[str, str], int] = {}              # unit -> times its worker died under it
 
     # --- the unit DAG, as it becomes known ---------------------------------------------
     def seed(self) -> None:
@@ -489,6 +490,28 @@ class _Build:
         self.rep.unit_done(d, result)
         self.finalize(d)
 
+    def worker_lost(self, batch: list[Decision], error: Exception) -> list[dict | None]:
+        """The process that ran `batch` died (killed, out of memory, a crash in native code),
+        and took with it whatever else it held. Each unit runs again, alone: as many times as
+        the executor's `lost_retries` (the pool's; dask retries a task by itself), and once
+        more where it died in a batch beside others. An innocent unit then succeeds, and the
+        one that kills its worker fails with this message. None for a unit queued again,
+        else its failed result."""
+        retries = getattr(self.ex, "lost_retries", 0)
+        out: list[dict | None] = []
+        for d in batch:
+            unit = (d.stage, d.partition)
+            self.lost[unit] = self.lost.get(unit, 0) + 1
+            if self.lost[unit] <= retries or (len(batch) > 1 and self.lost[unit] == 1):
+                heapq.heappush(self.runq, (-self.priority[d.stage], self.seq, d))
+                self.seq += 1
+                out.append(None)
+            else:
+                times = f" ({self.lost[unit]} times, the last time alone)" if self.lost[unit] > 1 else ""
+                out.append({"status": "failed", "error": f"worker lost{times}: its process died while running this "
+                            f"unit (killed, out of memory, or a crash in native code): {format_error(error)}"})
+        return out
+
     def expected_s(self, stage: str) -> float:
         """A unit's expected seconds: this build's mean for its stage, else the refs' (1 s if unknown)."""
         total, n = self.ran[stage]
@@ -499,6 +522,8 @@ class _Build:
         are in flight; beyond that (up to DEPTH times as many) while what is in flight is short
         work: with units of a millisecond, a worker otherwise waits on the round trip, not on work."""
         n = len(inflight)
+        if self.runq and (self.runq[0][2].stage, self.runq[0][2].partition) in self.lost:
+            return n == 0  # a unit whose worker died runs alone: if it kills the next one too, it is the cause
         if n < self.ex.slots:
             return True
         if self.ex.slots < 2 or n >= DEPTH * self.ex.slots:
@@ -511,8 +536,9 @@ class _Build:
         millisecond otherwise spend most of their time in the pool's round trip, one by one."""
         prio, _, d = heapq.heappop(self.runq)
         batch, work = [d], self.expected_s(d.stage)
-        if getattr(self.ex, "batches", False):
-            while self.runq and len(batch) < BATCH_UNITS and work + self.expected_s(self.runq[0][2].stage) <= BATCH_S:
+        if getattr(self.ex, "batches", False) and (d.stage, d.partition) not in self.lost:
+            while self.runq and len(batch) < BATCH_UNITS and work + self.expected_s(self.runq[0][2].stage) <= BATCH_S \
+                    and (self.runq[0][2].stage, self.runq[0][2].partition) not in self.lost:
                 d = heapq.heappop(self.runq)[2]
                 batch.append(d)
                 work += self.expected_s(d.stage)
@@ -543,9 +569,11 @@ class _Build:
                     try:
                         results = self.ex.result(fut)
                     except Exception as e:  # the worker itself died (a distributed retry ran out)
-                        results = [{"status": "failed", "error": f"worker lost: {format_error(e)}"}] * len(batch)
+                        results = self.worker_lost(batch, e)
                     for d, result in zip(batch, results if isinstance(results, list) else [results]):
                         self.inflight_s = max(0.0, self.inflight_s - self.expected_s(d.stage)) if inflight else 0.0
+                        if result is None:  # queued again
+                            continue
                         ran = self.ran[d.stage]
                         ran[0] += result.get("seconds", 0.0)
                         ran[1] += 1

@@ -427,6 +427,7 @@ class ObjectSourcesExecutor:
         self.inner = inner
         self.objects = objects
         self.slots = inner.slots
+        self.lost_retries = getattr(inner, "lost_retries", 0)  # the runner's, for a pool's dead worker
 
     def submit(self, fn, task, priority):
         used = {f: self.objects[f].as_dict() for load in task["loads"].values() if load.kind == "files"

@@ -949,6 +949,7 @@ class LeaseWatch:
         self.inner = inner
         self.lease = lease
         self.slots = inner.slots
+        self.lost_retries = getattr(inner, "lost_retries", 0)  # the runner's, for a pool's dead worker
 
     def submit(self, fn, task, priority):
         self.lease.check()

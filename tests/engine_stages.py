@@ -1,5 +1,6 @@
 """Cheap stages for engine tests: no point clouds, just bytes and counts."""
 
+import os
 import time
 from pathlib import Path
 
@@ -33,6 +34,8 @@ def per_state(read: dict, partition: dict, params: ScaleParams, seed: int) -> di
     CALLS.append(("per_state", f"{partition['episode']}/{partition['state']}"))
     if f"{partition['episode']}/{partition['state']}" == params.fail_on:
         raise StageError("injected state failure")
+    if f"{partition['episode']}/{partition['state']}" == os.environ.get("ENGINE_DIE_ON"):
+        os._exit(3)  # its worker process dies, as one killed or out of memory does (test_run)
     time.sleep(params.delay)
     k = int(partition["state"])
     v = read["values"]

@@ -90,6 +90,31 @@ def test_threads_and_processes_give_identical_artifacts(tmp_path):
     assert {k: r.digest for k, r in sa.refs.items()} == {k: r.digest for k, r in sb.refs.items()}
 
 
+@pytest.mark.parametrize("scheduler, says", [("processes", "worker lost (3 times, the last time alone): "),
+                                             ("local-cluster:2", "KilledWorker")])
+def test_a_worker_that_dies_fails_only_its_unit(engine_project, scheduler, says):
+    """A process-pool worker that dies breaks the pool and every unit it held: the build
+    goes on in a fresh pool, runs the lost units again each alone, and fails only the unit
+    that kills its worker, with a message, not a traceback. On a cluster, dask retries the
+    task on other workers, and a batch's other units run again alone."""
+    env = dict(os.environ, ENGINE_DIE_ON="e1/1")
+    out = subprocess.run([sys.executable, "-m", "doughbuild.cli", "build", "-q", "--json", "-j", "2",
+                          "--scheduler", scheduler, "-p", str(engine_project)], capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert out.returncode == 1, out.stderr
+    assert "Traceback" not in out.stderr, out.stderr
+    j = json.loads(out.stdout)
+    assert [(f["stage"], f["partition"]) for f in j["failures"]] == [("per_state", "e1/1")]
+    assert "its process died while running this unit" in j["failures"][0]["error"]
+    assert says in j["failures"][0]["error"]
+    s = Store(engine_project.parent / "artifacts" / "store.zarr")
+    states = {p: r.status for (stage, p), r in s.refs.items() if stage == "per_state"}
+    assert states.pop("e1/1") == "failed" and states and set(states.values()) == {"ok"}
+    again = subprocess.run([sys.executable, "-m", "doughbuild.cli", "build", "-q", "--json", "-p",
+                            str(engine_project)], capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and json.loads(again.stdout)["failed"] == 0, again.stderr
+
+
 def test_build_exit_code_and_json_on_failure(engine_project):
     out = subprocess.run([sys.executable, "-m", "doughbuild.cli", "build", "-q", "--json", "-p", str(engine_project),
                           "--set", "read.fail_on=e1"], capture_output=True, text=True)
