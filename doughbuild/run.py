@@ -522,8 +522,10 @@ class _Build:
         are in flight; beyond that (up to DEPTH times as many) while what is in flight is short
         work: with units of a millisecond, a worker otherwise waits on the round trip, not on work."""
         n = len(inflight)
-        if self.runq and (self.runq[0][2].stage, self.runq[0][2].partition) in self.lost:
-            return n == 0  # a unit whose worker died runs alone: if it kills the next one too, it is the cause
+        # A unit whose worker died runs alone: if it kills the next one too, it is the cause.
+        if self.lost and (any((d.stage, d.partition) in self.lost for batch in inflight.values() for d in batch)
+                          or (self.runq and (self.runq[0][2].stage, self.runq[0][2].partition) in self.lost)):
+            return n == 0 and (self.runq[0][2].stage, self.runq[0][2].partition) in self.lost
         if n < self.ex.slots:
             return True
         if self.ex.slots < 2 or n >= DEPTH * self.ex.slots:
