@@ -239,6 +239,9 @@ SHORT_WORK_S = 0.05   # ... while their expected seconds stay under this per slo
 # (benchmarks/scale.py). A batch commits when its last unit ends: at most 0.2 s late.
 BATCH_S = 0.2
 BATCH_UNITS = 32
+# Workers that died this many times in a row, no unit ending in between, die of something
+# no unit causes (a broken environment): the units left fail without a pool started for each.
+LOST_IN_A_ROW = 10
 
 @dataclass
 class BuildResult:
@@ -318,6 +321,8 @@ class _Build:
         self.inflight_s = 0.0                                    # the expected seconds of what is in flight
         self.pythonpath = worker_pythonpath()
         self.lost: dict[tuple[str, str], int] = {}              # unit -> times its worker died under it
+        self.lost_in_a_row = 0
+        self.lost_error = ""                                     # the last, once LOST_IN_A_ROW is reached
 
     # --- the unit DAG, as it becomes known ---------------------------------------------
     def seed(self) -> None:
@@ -498,6 +503,12 @@ class _Build:
         one that kills its worker fails with this message. None for a unit queued again,
         else its failed result."""
         retries = getattr(self.ex, "lost_retries", 0)
+        self.lost_in_a_row += 1
+        if self.lost_in_a_row >= LOST_IN_A_ROW:
+            self.lost_error = (f"worker lost: the workers died {self.lost_in_a_row} times in a row with no unit "
+                               "ending in between, so the units left are not run (a cause no one unit has: the "
+                               f"environment, the machine's memory?): {format_error(error)}")
+            return [{"status": "failed", "error": self.lost_error}] * len(batch)
         out: list[dict | None] = []
         for d in batch:
             unit = (d.stage, d.partition)
@@ -557,6 +568,11 @@ class _Build:
                     self.decide(self.decide_next.popleft())
                 while self.runq and self.room(inflight):
                     prio, batch = self.next_batch()
+                    if self.lost_error:  # the workers keep dying: starting one for each unit would take hours
+                        for d in batch:
+                            self.inflight_s = max(0.0, self.inflight_s - self.expected_s(d.stage))
+                            self.commit(d, {"status": "failed", "error": self.lost_error})
+                        continue
                     tasks = [make_task(self.p, d, self.pythonpath) for d in batch]
                     if len(batch) == 1:
                         fut = self.ex.submit(execute, tasks[0], prio)
@@ -565,11 +581,15 @@ class _Build:
                                                              "batch": tasks}, prio)
                     inflight[fut] = batch
                 if not inflight:
+                    if self.decide_next:  # units failed above, unsubmitted: what read them is decided next
+                        continue
                     break
                 for fut in self.ex.wait(set(inflight)):
                     batch = inflight.pop(fut)
                     try:
                         results = self.ex.result(fut)
+                        if not self.lost_error:
+                            self.lost_in_a_row = 0
                     except Exception as e:  # the worker itself died (a distributed retry ran out)
                         results = self.worker_lost(batch, e)
                     for d, result in zip(batch, results if isinstance(results, list) else [results]):

@@ -34,7 +34,7 @@ def per_state(read: dict, partition: dict, params: ScaleParams, seed: int) -> di
     CALLS.append(("per_state", f"{partition['episode']}/{partition['state']}"))
     if f"{partition['episode']}/{partition['state']}" == params.fail_on:
         raise StageError("injected state failure")
-    if f"{partition['episode']}/{partition['state']}" == os.environ.get("ENGINE_DIE_ON"):
+    if os.environ.get("ENGINE_DIE_ON") in (f"{partition['episode']}/{partition['state']}", "*"):
         os._exit(3)  # its worker process dies, as one killed or out of memory does (test_run)
     time.sleep(params.delay)
     k = int(partition["state"])

@@ -115,6 +115,26 @@ def test_a_worker_that_dies_fails_only_its_unit(engine_project, scheduler, says)
     assert again.returncode == 0 and json.loads(again.stdout)["failed"] == 0, again.stderr
 
 
+def test_workers_that_always_die_fail_the_units_left_without_a_pool_each(engine_project):
+    """Every unit of a stage kills its worker (as a broken environment would): after
+    run.LOST_IN_A_ROW deaths in a row the units left fail at once, each saying why."""
+    from doughbuild.run import LOST_IN_A_ROW
+
+    env = dict(os.environ, ENGINE_DIE_ON="*")
+    t = time.time()
+    out = subprocess.run([sys.executable, "-m", "doughbuild.cli", "build", "-q", "--json", "-j", "2",
+                          "--scheduler", "processes", "-p", str(engine_project)], capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr
+    j = json.loads(out.stdout)
+    errors = [f["error"] for f in j["failures"]]
+    states = [f for f in j["failures"] if f["stage"] == "per_state"]
+    assert len(states) == 9 and {f["stage"] for f in j["failures"]} <= {"per_state", "gather"}
+    assert all(f"the workers died {LOST_IN_A_ROW} times in a row" in e for e in errors[-2:])
+    assert j["built"] == 3  # the reads
+    assert time.time() - t < 120
+
+
 def test_build_exit_code_and_json_on_failure(engine_project):
     out = subprocess.run([sys.executable, "-m", "doughbuild.cli", "build", "-q", "--json", "-p", str(engine_project),
                           "--set", "read.fail_on=e1"], capture_output=True, text=True)
