@@ -4,7 +4,7 @@
   surface_points (S, 20000, 3) f4   uniform samples of each state's true surface, bottom included, m, panda_link0
   volume (S,) f8                    m^3, of the state meshes
   mesh_vertices_<k>, mesh_faces_<k> state k's closed surface mesh
-  actions (G, 11) f4                TCP xyz; TCP rotation column 1 then column 2 (base frame); width before; min width
+  actions (G, 11) f4                TCP xyz; TCP rotation columns 0 and 1 (its x and y axes, base frame); width before; min width
   state_times (S,) f8               robot-clock (pc1) epoch seconds of the still hovers chosen as states
   grasp_start_times, grasp_end_times (G,) f8   fingers start closing / fingers closest, about to open
   camera_names (C,), extrinsics_true, extrinsics_published (C, 4, 4)
