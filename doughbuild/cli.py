@@ -516,7 +516,7 @@ def params(stage: str = typer.Argument(..., help="A stage of the pipeline."), pi
     from .plan import _flatten
     from .stageapi import describe
 
-    proj = Project(pipeline, None, set_)
+    proj = Project(pipeline, None, set_, sources=False)  # the recordings need not exist yet
     if stage not in proj.pipeline.spec.stages:
         raise UsageError(f"no stage '{stage}'{_near(stage, proj.pipeline.spec.stages)}")
     planner = proj.planner()

@@ -11,7 +11,7 @@ from .config import UsageError, load
 from .keys import StatCache
 from .lock import Lease, LockBusy
 from .noop import Stamp
-from .partitions import discover
+from .partitions import Partitions, discover
 from .plan import Planner, render_plan
 from .executors import Starting, make_executor, start_forkserver, starts_slowly
 from .run import BuildResult, Interrupted, Reporter, build as run_build
@@ -22,12 +22,14 @@ class Project:
     """A loaded pipeline with its store, partitions and a planner."""
 
     def __init__(self, pipeline_path: Path, episodes: str | None = None, sets: list[str] | None = None,
-                 store: str | None = None):
+                 store: str | None = None, sources: bool = True):
+        """sources=False: the pipeline alone, for `params`: no recordings are looked for and
+        no store is opened or created (an empty one in memory stands in)."""
         if store is not None and not isinstance(store, str):  # e.g. a typer default passed on by a caller
             raise TypeError(f"store must be a path or URL string, got {type(store).__name__}")
         self.pipeline = load(pipeline_path)
-        self.store = Store(store or self.pipeline.store_path)
-        self.parts = discover(self.pipeline, episodes)
+        self.store = Store(store or self.pipeline.store_path) if sources else Store.memory()
+        self.parts = discover(self.pipeline, episodes) if sources else Partitions({}, {})
         if self.parts.objects:  # sources on object storage: their digests are their listing's (sources_s3)
             from .sources_s3 import ObjectStatCache
 

@@ -127,6 +127,17 @@ def test_params_lists_defaults_values_and_their_sources(engine_project):
     assert rows["note"]["changed_by"] == [{"match": "*", "value": "x", "from": "--set"}]
 
 
+def test_params_needs_neither_recordings_nor_a_store(engine_project):
+    """The repository's own pipeline.yaml has no recordings beside it: params reads the
+    pipeline alone, and creates no store."""
+    import shutil
+
+    shutil.rmtree(engine_project.parent / "rec")
+    out = doughbuild_cli("params", "per_state", "--json", "-p", str(engine_project))
+    assert {r["param"] for r in json.loads(out.stdout)["params"]} >= {"factor", "states"}
+    assert not (engine_project.parent / "artifacts").exists()
+
+
 def test_schema_describes_each_stage_params(engine_project):
     out = doughbuild_cli("schema", "-p", str(engine_project))
     schema = json.loads(out.stdout)
