@@ -171,17 +171,23 @@ def pool_pairs(logs: list[Path]) -> None:
             pairs = [float(x) for x in m.group(1).split(", ")]
         if not pairs:
             raise SystemExit(f"{log}: no local-cluster:2 pairs in it (the output of scale.py with the demo rows?)")
-        lo, hi, cover = median_interval(pairs)
-        print(f"{log}: {len(pairs)} pairs, median {median(pairs):+.1f} % ({100 * cover:.0f} % interval "
-              f"[{lo:+.1f}, {hi:+.1f}] %)")
+        print(f"{log}: {_pairs_summary(pairs)}")
         pooled += pairs
     lo, hi, cover = median_interval(pooled)
     over = median(pooled)
-    print(f"pooled: {len(pooled)} pairs, median {over:+.1f} % ({100 * cover:.0f} % interval [{lo:+.1f}, {hi:+.1f}] %); "
-          f"target <= +5 % ({'met' if hi <= 5 else 'met by the median only' if over <= 5 else 'NOT MET'}), "
-          f"aim +2 % ({'met' if hi <= 2 else 'met by the median only' if over <= 2 else 'not met'})")
+
+    def verdict(limit: float, missed: str) -> str:
+        return "met" if hi <= limit else "met by the median only" if over <= limit else missed
+
+    print(f"pooled: {_pairs_summary(pooled)}; target <= +5 % ({verdict(5, 'NOT MET')}), "
+          f"aim +2 % ({verdict(2, 'not met')})")
     print(json.dumps({"pairs": len(pooled), "median_pct": round(over, 1), "interval_pct": [round(lo, 1), round(hi, 1)],
                       "coverage": round(cover, 3)}))
+
+
+def _pairs_summary(pairs: list[float]) -> str:
+    lo, hi, cover = median_interval(pairs)
+    return f"{len(pairs)} pairs, median {median(pairs):+.1f} % ({100 * cover:.0f} % interval [{lo:+.1f}, {hi:+.1f}] %)"
 
 
 def occupancy(result: dict) -> float:

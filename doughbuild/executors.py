@@ -110,7 +110,7 @@ def _nanny_environ() -> dict | None:
     except (ImportError, AttributeError, TypeError):
         return None
     if env.get("PYTHONHASHSEED") in (None, "0"):  # as Nanny.__init__ sets it
-        env["PYTHONHASHSEED"] = "6640"
+        env["PYTHONHASHSEED"] = SERVER_ENVIRON["PYTHONHASHSEED"]
     return env
 
 

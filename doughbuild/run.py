@@ -322,7 +322,7 @@ class _Build:
         self.pythonpath = worker_pythonpath()
         self.lost: dict[tuple[str, str], int] = {}              # unit -> times its worker died under it
         self.lost_in_a_row = 0
-        self.lost_error = ""                                     # the last, once LOST_IN_A_ROW is reached
+        self.lost_error = ""                                     # set once LOST_IN_A_ROW is reached
 
     # --- the unit DAG, as it becomes known ---------------------------------------------
     def seed(self) -> None:
@@ -446,9 +446,7 @@ class _Build:
             d.status, d.reason = "stale", Reason("forced", why)
             self.forced.add(unit)
             self.p.remember(d)
-            heapq.heappush(self.runq, (-self.priority[stage], self.seq, d))
-            self.seq += 1
-            self.rep.queued(d)
+            self.enqueue(d)
             return
         if d.status == "fresh":
             self.res.fresh += 1
@@ -466,9 +464,17 @@ class _Build:
                 self.res.restored.append(d)
                 self.finalize(d)
                 return
-            heapq.heappush(self.runq, (-self.priority[stage], self.seq, d))
-            self.seq += 1
+            self.enqueue(d)
+
+    def enqueue(self, d: Decision, again: bool = False) -> None:
+        """Into the ready queue, by priority; `again`: a lost unit's retry, already counted."""
+        heapq.heappush(self.runq, (-self.priority[d.stage], self.seq, d))
+        self.seq += 1
+        if not again:
             self.rep.queued(d)
+
+    def was_lost(self, d: Decision) -> bool:
+        return bool(self.lost) and (d.stage, d.partition) in self.lost
 
     def forced_now(self, d: Decision) -> str | None:
         """Why this unit is rebuilt although fresh: a --force target, or (--force-downstream)
@@ -504,18 +510,18 @@ class _Build:
         else its failed result."""
         retries = getattr(self.ex, "lost_retries", 0)
         self.lost_in_a_row += 1
-        if self.lost_in_a_row >= LOST_IN_A_ROW:
+        if self.lost_in_a_row >= LOST_IN_A_ROW and not self.lost_error:
             self.lost_error = (f"worker lost: the workers died {self.lost_in_a_row} times in a row with no unit "
                                "ending in between, so the units left are not run (a cause no one unit has: the "
                                f"environment, the machine's memory?): {format_error(error)}")
+        if self.lost_error:
             return [{"status": "failed", "error": self.lost_error}] * len(batch)
         out: list[dict | None] = []
         for d in batch:
             unit = (d.stage, d.partition)
             self.lost[unit] = self.lost.get(unit, 0) + 1
             if self.lost[unit] <= retries or (len(batch) > 1 and self.lost[unit] == 1):
-                heapq.heappush(self.runq, (-self.priority[d.stage], self.seq, d))
-                self.seq += 1
+                self.enqueue(d, again=True)
                 out.append(None)
             else:
                 times = f" ({self.lost[unit]} times, the last time alone)" if self.lost[unit] > 1 else ""
@@ -533,10 +539,10 @@ class _Build:
         are in flight; beyond that (up to DEPTH times as many) while what is in flight is short
         work: with units of a millisecond, a worker otherwise waits on the round trip, not on work."""
         n = len(inflight)
-        # A unit whose worker died runs alone: if it kills the next one too, it is the cause.
-        if self.lost and (any((d.stage, d.partition) in self.lost for batch in inflight.values() for d in batch)
-                          or (self.runq and (self.runq[0][2].stage, self.runq[0][2].partition) in self.lost)):
-            return n == 0 and (self.runq[0][2].stage, self.runq[0][2].partition) in self.lost
+        if self.lost:  # a unit whose worker died runs alone: if it kills the next one too, it is the cause
+            head = self.was_lost(self.runq[0][2])
+            if head or any(self.was_lost(d) for batch in inflight.values() for d in batch):
+                return n == 0 and head
         if n < self.ex.slots:
             return True
         if self.ex.slots < 2 or n >= DEPTH * self.ex.slots:
@@ -549,9 +555,9 @@ class _Build:
         millisecond otherwise spend most of their time in the pool's round trip, one by one."""
         prio, _, d = heapq.heappop(self.runq)
         batch, work = [d], self.expected_s(d.stage)
-        if getattr(self.ex, "batches", False) and (d.stage, d.partition) not in self.lost:
+        if getattr(self.ex, "batches", False) and not self.was_lost(d):
             while self.runq and len(batch) < BATCH_UNITS and work + self.expected_s(self.runq[0][2].stage) <= BATCH_S \
-                    and (self.runq[0][2].stage, self.runq[0][2].partition) not in self.lost:
+                    and not self.was_lost(self.runq[0][2]):
                 d = heapq.heappop(self.runq)[2]
                 batch.append(d)
                 work += self.expected_s(d.stage)
@@ -588,8 +594,7 @@ class _Build:
                     batch = inflight.pop(fut)
                     try:
                         results = self.ex.result(fut)
-                        if not self.lost_error:
-                            self.lost_in_a_row = 0
+                        self.lost_in_a_row = 0
                     except Exception as e:  # the worker itself died (a distributed retry ran out)
                         results = self.worker_lost(batch, e)
                     for d, result in zip(batch, results if isinstance(results, list) else [results]):
