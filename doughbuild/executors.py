@@ -293,7 +293,7 @@ class PoolExecutor:
         self.slots = jobs + 1  # one queued behind the running ones hides the round trip
         self.kind, self.jobs = kind, jobs
         # A dead worker process breaks the whole pool: the runner runs its units again, each
-        # alone, this many times (dask's own retries do that for the clusters).
+        # alone, this many times.
         self.lost_retries = 2 if kind == "processes" else 0
         self.pool = self._new_pool()
 
@@ -371,6 +371,10 @@ class DistributedExecutor:
         # all, as the process pool has, the demo's build ran 5 % slower than the pool's; with
         # one per worker, 2.6 %, five alternated runs each; benchmarks/scale.py).
         self.slots = 2 * max(1, sum(self.client.nthreads().values()))
+        # dask retries a task whose worker died on other workers, but the units queued behind
+        # it on that worker die with it, and a batch's units with their batch: the runner runs
+        # each once more, alone (a unit that kills its worker again then fails by itself).
+        self.lost_retries = 1
         # A unit's result comes back ahead of its task's end. On the build's own cluster, the
         # worker sends it as an event (`_sending`), on the streams that carry the task's end
         # and in order with it: no gather (the client asking the scheduler who holds it, then

@@ -503,11 +503,10 @@ class _Build:
 
     def worker_lost(self, batch: list[Decision], error: Exception) -> list[dict | None]:
         """The process that ran `batch` died (killed, out of memory, a crash in native code),
-        and took with it whatever else it held. Each unit runs again, alone: as many times as
-        the executor's `lost_retries` (the pool's; dask retries a task by itself), and once
-        more where it died in a batch beside others. An innocent unit then succeeds, and the
-        one that kills its worker fails with this message. None for a unit queued again,
-        else its failed result."""
+        and took with it whatever else it held. Each unit runs again, alone, as many times as
+        the executor's `lost_retries`: an innocent unit then succeeds, and the one that kills
+        its worker fails with this message. None for a unit queued again, else its failed
+        result."""
         retries = getattr(self.ex, "lost_retries", 0)
         self.lost_in_a_row += 1
         if self.lost_in_a_row >= LOST_IN_A_ROW and not self.lost_error:
@@ -520,7 +519,7 @@ class _Build:
         for d in batch:
             unit = (d.stage, d.partition)
             self.lost[unit] = self.lost.get(unit, 0) + 1
-            if self.lost[unit] <= retries or (len(batch) > 1 and self.lost[unit] == 1):
+            if self.lost[unit] <= retries:
                 self.enqueue(d, again=True)
                 out.append(None)
             else:

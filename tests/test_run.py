@@ -91,12 +91,12 @@ def test_threads_and_processes_give_identical_artifacts(tmp_path):
 
 
 @pytest.mark.parametrize("scheduler, says", [("processes", "worker lost (3 times, the last time alone): "),
-                                             ("local-cluster:2", "KilledWorker")])
+                                             ("local-cluster:2", "worker lost (2 times, the last time alone): ")])
 def test_a_worker_that_dies_fails_only_its_unit(engine_project, scheduler, says):
     """A process-pool worker that dies breaks the pool and every unit it held: the build
     goes on in a fresh pool, runs the lost units again each alone, and fails only the unit
     that kills its worker, with a message, not a traceback. On a cluster, dask retries the
-    task on other workers, and a batch's other units run again alone."""
+    task on other workers, and the units that died with it run once more alone."""
     env = dict(os.environ, ENGINE_DIE_ON="e1/1")
     out = subprocess.run([sys.executable, "-m", "doughbuild.cli", "build", "-q", "--json", "-j", "2",
                           "--scheduler", scheduler, "-p", str(engine_project)], capture_output=True, text=True,
